@@ -1,0 +1,31 @@
+# Every target sets itself up: a fresh machine needs nothing but python3.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: install test lint train bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests experiments
+
+test: $(STAMP) lint
+	$(BIN)/pytest
+
+# Until meta-training lands this runs the planner demo on the built-in grid.
+train: $(STAMP)
+	$(BIN)/jmandril demo planner --out runs/planner-demo
+
+bench: $(STAMP)
+	$(BIN)/jmandril bench planner --json
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -1,0 +1,96 @@
+"""Benchmarks: commands that print figures (never timed tests).
+
+Machines here are shared and noisy: compare ratios taken side by side in one run.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jmandril import planning
+from jmandril.mdp import TabularMDP, grid_mdp
+
+
+def median_seconds(fn: Callable[[], object], *, repeats: int, warmup: int = 1) -> float:
+    """Returns the median wall time of `fn()` (its outputs blocked on) over repeats."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def imitation_reference_mdp(dtype=jnp.float32) -> tuple[TabularMDP, np.ndarray]:
+    """Returns the MDP and reward of `shared/peers/imitation_solver.py`.
+
+    20x20 grid, 8 king moves clipped at the border, T = 15, start in state 0,
+    reward N(0, 1) per state from numpy seed 0.
+    """
+    init = np.zeros(400)
+    init[0] = 1.0
+    mdp = grid_mdp(20, 20, moves=8, horizon=15, init=init, dtype=dtype)
+    reward = np.random.default_rng(0).normal(size=400)
+    return mdp, reward
+
+
+def _solve(mdp: TabularMDP, reward: jax.Array) -> jax.Array:
+    _, log_policy = planning.soft_value_iteration(mdp, reward)
+    return planning.state_visitations(mdp, log_policy)
+
+
+def bench_planner(
+    *, tasks: int = 1000, repeats: int = 20, imitation_occupancy: str | None = None
+) -> dict:
+    """Times soft value iteration + state visitations, single and batched.
+
+    Args:
+      tasks: batch size of the vmapped call (one shared dynamics, one reward each).
+      repeats: timed repetitions (median reported).
+      imitation_occupancy: optional .npy of imitation's D [T+1, S] on the reference
+        MDP (`imitation_solver.py --save-occupancy`), to report the max difference.
+    """
+    mdp, reward_np = imitation_reference_mdp()
+    reward = jnp.asarray(reward_np, jnp.float32)
+    single = jax.jit(_solve)
+    batched = jax.jit(jax.vmap(_solve, in_axes=(None, 0)))
+    rewards = jax.random.normal(jax.random.key(0), (tasks, mdp.num_states))
+    t_single = median_seconds(lambda: single(mdp, reward), repeats=repeats * 5)
+    t_batched = median_seconds(lambda: batched(mdp, rewards), repeats=repeats)
+    out = {
+        "impl": "jmandril",
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "machine": platform.machine(),
+        "states": mdp.num_states,
+        "actions": mdp.num_actions,
+        "horizon": mdp.horizon,
+        "dtype": "float32",
+        "tasks_batched": tasks,
+        "median_ms_per_task_single": 1e3 * t_single,
+        "median_ms_per_task_batched": 1e3 * t_batched / tasks,
+    }
+    if imitation_occupancy:
+        ref = np.load(imitation_occupancy)
+        ours = np.asarray(single(mdp, reward), np.float64)
+        if ref.shape != ours.shape:
+            raise ValueError(f"{imitation_occupancy}: shape {ref.shape}, expected {ours.shape}.")
+        out["max_abs_diff_vs_imitation"] = float(np.abs(ref - ours).max())
+    return out
+
+
+def print_result(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>32}: {v:.4g}" if isinstance(v, float) else f"{k:>32}: {v}")

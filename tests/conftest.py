@@ -1,0 +1,78 @@
+"""Shared fixtures: float64 is enabled so brute-force checks are exact to ~1e-12;
+float32 behaviour is tested by building MDPs and rewards with dtype=float32."""
+
+import itertools
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+
+def reference_soft_vi(P, r, horizon, discount, mask=None):
+    """Independent float64 loop implementation: returns V [T+1, S], logpi [T, S, A]."""
+    S, A, _ = P.shape
+    r = np.broadcast_to(r[:, None], (S, A)) if r.ndim == 1 else r
+    V = np.zeros((horizon + 1, S))
+    logpi = np.zeros((horizon, S, A))
+    for t in reversed(range(horizon)):
+        for s in range(S):
+            q = np.array([r[s, a] + discount * P[s, a] @ V[t + 1] for a in range(A)])
+            if mask is not None:
+                q = np.where(mask[s], q, -np.inf)
+            m = q.max()
+            V[t, s] = m + np.log(np.exp(q - m).sum())
+            logpi[t, s] = q - V[t, s]
+    return V, logpi
+
+
+def enumerate_trajectories(P, init, logpi, mask=None):
+    """Yields (prob, states, actions) for every trajectory with non-zero probability."""
+    T, S, A = logpi.shape
+    for s0 in range(S):
+        if init[s0] == 0:
+            continue
+        for acts in itertools.product(range(A), repeat=T):
+            for nexts in itertools.product(range(S), repeat=T):
+                states = (s0,) + nexts
+                p = init[s0]
+                for t in range(T):
+                    s, a, s2 = states[t], acts[t], states[t + 1]
+                    if mask is not None and not mask[s, a]:
+                        p = 0.0
+                        break
+                    p *= np.exp(logpi[t, s, a]) * P[s, a, s2]
+                    if p == 0.0:
+                        break
+                if p > 0:
+                    yield p, np.array(states), np.array(acts)
+
+
+def counts(states, S, discount):
+    """Discounted visitation counts mu_tau over t = 0..T-1, [S]."""
+    mu = np.zeros(S)
+    for t, s in enumerate(states[:-1]):
+        mu[s] += discount**t
+    return mu
+
+
+@pytest.fixture
+def tiny_stochastic():
+    rng = np.random.default_rng(3)
+    S, A = 3, 2
+    P = rng.dirichlet(np.ones(S) * 0.7, size=(S, A))
+    init = rng.dirichlet(np.ones(S))
+    r = rng.normal(size=S)
+    return P, init, r
+
+
+@pytest.fixture
+def tiny_deterministic():
+    rng = np.random.default_rng(4)
+    S, A = 4, 3
+    nxt = rng.integers(0, S, size=(S, A))
+    init = np.zeros(S)
+    init[1] = 1.0
+    r = rng.normal(size=S)
+    return nxt, init, r
