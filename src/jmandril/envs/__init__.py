@@ -1,0 +1,1 @@
+"""Environments: `spriteworld` (the paper's main experiment)."""

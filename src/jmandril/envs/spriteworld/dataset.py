@@ -1,0 +1,315 @@
+"""SpriteWorld data sets: generation, the versioned on-disk format, and loading.
+
+A data set is a directory:
+
+  manifest.json         format name, version, seed, config, per-split sha256
+  meta_train.npz        1000 tasks (units anywhere)
+  meta_val.npz          32 tasks (seen units, kept EVAL_MARGIN cells from the border)
+  test_new_positions.npz  32 tasks (seen units, margin)
+  test_new_sprites.npz    32 tasks (the 5 held-out units, margin)
+
+Every task has two environments (axis E = 2): index 0 is the *training* environment
+(whose demos adapt the reward), index 1 the *test* environment: the same units and the
+same goal at new positions, on new terrain. Arrays of a split (N tasks, K demos):
+
+  units               [N, 3] int16       goal, obstacle, obstacle (library indices)
+  image               [N, E, 80, 80, 3] uint8
+  cost                [N, E, 400] float32  true cost (reward = -cost)
+  init                [N, E, 400] float32  start distribution
+  tiles               [N, E, 20, 20] int8
+  unit_cells          [N, E, 3, 400] bool
+  expert_values       [N, E, T+1, 400] float32  soft values under the true reward; the
+                      expert policy is exp(-cost(s) + V_{t+1}(s') - V_t(s))
+  expert_visitations  [N, E, T+1, 400] float32  exact state visitations of the expert
+  demo_states         [N, E, K, T+1] int16
+  demo_actions        [N, E, K, T] int8
+
+The .npz files are stored uncompressed with fixed zip timestamps, so the same seed
+gives byte-identical files. The whole directory is written under a temporary name and
+renamed into place, so an interrupted run leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jmandril import planning
+from jmandril.envs.spriteworld import sprites as sprites_lib
+from jmandril.envs.spriteworld import task as task_lib
+
+FORMAT = "jmandril-spriteworld"
+VERSION = 1
+SPLITS = ("meta_train", "meta_val", "test_new_positions", "test_new_sprites")
+DEFAULT_SIZES = {"meta_train": 1000, "meta_val": 32, "test_new_positions": 32,
+                 "test_new_sprites": 32}
+DEFAULT_DEMOS = 40  # per environment: 20 to adapt with, 20 more disjoint ones
+
+
+@struct.dataclass
+class Split:
+    """One split of a data set; shapes in the module docstring."""
+
+    units: np.ndarray
+    image: np.ndarray
+    cost: np.ndarray
+    init: np.ndarray
+    tiles: np.ndarray
+    unit_cells: np.ndarray
+    expert_values: np.ndarray
+    expert_visitations: np.ndarray
+    demo_states: np.ndarray
+    demo_actions: np.ndarray
+
+    @property
+    def num_tasks(self) -> int:
+        return self.units.shape[0]
+
+    @property
+    def num_demos(self) -> int:
+        return self.demo_states.shape[2]
+
+
+_T, _S, _A = task_lib.HORIZON, task_lib.GRID * task_lib.GRID, 8
+
+
+def _expected_layout(n: int, k: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    return {
+        "units": ((n, 3), np.dtype(np.int16)),
+        "image": ((n, 2, 80, 80, 3), np.dtype(np.uint8)),
+        "cost": ((n, 2, _S), np.dtype(np.float32)),
+        "init": ((n, 2, _S), np.dtype(np.float32)),
+        "tiles": ((n, 2, 20, 20), np.dtype(np.int8)),
+        "unit_cells": ((n, 2, 3, _S), np.dtype(bool)),
+        "expert_values": ((n, 2, _T + 1, _S), np.dtype(np.float32)),
+        "expert_visitations": ((n, 2, _T + 1, _S), np.dtype(np.float32)),
+        "demo_states": ((n, 2, k, _T + 1), np.dtype(np.int16)),
+        "demo_actions": ((n, 2, k, _T), np.dtype(np.int8)),
+    }
+
+
+class DataError(ValueError):
+    """A data set on disk is missing, old, truncated, corrupt or foreign."""
+
+
+def _expert(init: jax.Array, cost: jax.Array, key: jax.Array, num_demos: int):
+    mdp = task_lib.spriteworld_mdp().replace(init=init)
+    values, log_policy = planning.soft_value_iteration(mdp, -cost)
+    visits = planning.state_visitations(mdp, log_policy)
+    states, actions = planning.sample_trajectories(key, mdp, log_policy, num_demos)
+    return values, visits, states, actions
+
+
+_expert_batch = jax.jit(jax.vmap(_expert, in_axes=(0, 0, 0, None)), static_argnums=3)
+
+
+def generate_split(
+    seed: int, split: str, num_tasks: int, num_demos: int, library: sprites_lib.SpriteLibrary
+) -> Split:
+    """Generates one split; task i depends only on (seed, split, i)."""
+    split_id = SPLITS.index(split)
+    pool = library.held_out_ids if split == "test_new_sprites" else library.seen_ids
+    margin = 0 if split == "meta_train" else task_lib.EVAL_MARGIN
+    envs, units = [], []
+    for i in range(num_tasks):
+        rng = np.random.default_rng(np.random.SeedSequence([seed, split_id, i]))
+        ids = rng.choice(pool, size=3, replace=False)
+        units.append(ids)
+        envs.append([task_lib.sample_environment(rng, library, ids, margin=margin)
+                     for _ in range(2)])
+    flat = [e for pair in envs for e in pair]
+    init = np.stack([e.init for e in flat])
+    cost = np.stack([e.cost for e in flat])
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), split_id), len(flat))
+    values, visits, states, actions = (
+        np.asarray(x) for x in _expert_batch(jnp.asarray(init), jnp.asarray(cost), keys,
+                                             num_demos)
+    )
+
+    def pair(x):
+        return x.reshape((num_tasks, 2) + x.shape[1:])
+
+    return Split(
+        units=np.array(units, np.int16).reshape(num_tasks, 3),
+        image=pair(np.stack([e.image for e in flat])),
+        cost=pair(cost),
+        init=pair(init),
+        tiles=pair(np.stack([e.tiles for e in flat])),
+        unit_cells=pair(np.stack([e.unit_cells for e in flat])),
+        expert_values=pair(values.astype(np.float32)),
+        expert_visitations=pair(visits.astype(np.float32)),
+        demo_states=pair(states.astype(np.int16)),
+        demo_actions=pair(actions.astype(np.int8)),
+    )
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    """Writes an uncompressed npz with fixed timestamps; returns its sha256."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]),
+                                      allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)),
+                        buf.getvalue())
+    return _sha256(path)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _library_digest(library: sprites_lib.SpriteLibrary) -> str:
+    digest = hashlib.sha256(library.rgba.tobytes())
+    digest.update(library.footprint.tobytes())
+    digest.update("\n".join(library.names).encode())
+    return digest.hexdigest()[:16]
+
+
+def generate(
+    out: str | os.PathLike,
+    *,
+    seed: int = 0,
+    sizes: dict[str, int] | None = None,
+    num_demos: int = DEFAULT_DEMOS,
+    progress: bool = True,
+) -> dict:
+    """Generates a SpriteWorld data set into `out` atomically; returns the manifest.
+
+    Raises:
+      FileExistsError: `out` exists (it is never overwritten).
+    """
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; remove it or choose another --out.")
+    sizes = {**DEFAULT_SIZES, **(sizes or {})}
+    if any(n < 1 for n in sizes.values()) or num_demos < 1:
+        raise ValueError(f"sizes and num_demos must be >= 1, got {sizes}, {num_demos}.")
+    library = sprites_lib.build_library()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    tmp.chmod(0o755)  # mkdtemp makes it private; a data set is meant to be shared
+    t0 = time.perf_counter()
+    try:
+        manifest = {
+            "format": FORMAT,
+            "version": VERSION,
+            "seed": seed,
+            "num_demos": num_demos,
+            "horizon": task_lib.HORIZON,
+            "grid": task_lib.GRID,
+            "sprite_library": _library_digest(library),
+            "splits": {},
+        }
+        for split in SPLITS:
+            data = generate_split(seed, split, sizes[split], num_demos, library)
+            digest = _write_npz(tmp / f"{split}.npz", _arrays(data))
+            manifest["splits"][split] = {"num_tasks": data.num_tasks, "sha256": digest}
+            if progress:
+                print(f"  {split:>20}: {data.num_tasks} tasks "
+                      f"({time.perf_counter() - t0:.1f} s)", flush=True)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return manifest
+
+
+def _arrays(data: Split) -> dict[str, np.ndarray]:
+    return {name: getattr(data, name) for name in _expected_layout(1, 1)}
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """Reads and checks a data set's manifest; raises DataError naming the problem."""
+    root = Path(root)
+    hint = f"regenerate it with `jmandril data spriteworld --out {root}`"
+    path = root / "manifest.json"
+    if not path.is_file():
+        raise DataError(f"{root} is not a SpriteWorld data set (no manifest.json); {hint}.")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DataError(f"{path} is not a {FORMAT} manifest; {hint}.")
+    if manifest.get("version") != VERSION:
+        raise DataError(
+            f"{root} has format version {manifest.get('version')}, this jmandril reads "
+            f"version {VERSION}; {hint}."
+        )
+    return manifest
+
+
+def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True) -> Split:
+    """Loads one split, checking version, checksum, keys, shapes, dtypes and ranges."""
+    if split not in SPLITS:
+        raise DataError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}.")
+    root = Path(root)
+    manifest = read_manifest(root)
+    hint = f"regenerate it with `jmandril data spriteworld --out {root}`"
+    entry = manifest["splits"].get(split)
+    path = root / f"{split}.npz"
+    if entry is None or not path.is_file():
+        raise DataError(f"{path} is missing; {hint}.")
+    if verify_hash and _sha256(path) != entry["sha256"]:
+        raise DataError(f"{path} does not match its checksum (truncated or corrupt); {hint}.")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k[:-4] if k.endswith(".npy") else k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise DataError(f"{path} cannot be read ({err}); {hint}.") from err
+    layout = _expected_layout(entry["num_tasks"], manifest["num_demos"])
+    missing = sorted(set(layout) - set(arrays))
+    if missing:
+        raise DataError(f"{path} lacks arrays {missing}; {hint}.")
+    for name, (shape, dtype) in layout.items():
+        a = arrays[name]
+        if a.shape != shape or a.dtype != dtype:
+            raise DataError(
+                f"{path}: {name} has shape {a.shape} {a.dtype}, expected {shape} {dtype}; {hint}."
+            )
+    data = Split(**{k: arrays[k] for k in layout})
+    _check_ranges(data, path, hint)
+    return data
+
+
+def _check_ranges(data: Split, path: Path, hint: str) -> None:
+    allowed_costs = np.array([task_lib.GOAL_COST, 1.0, 2.0, task_lib.OBSTACLE_COST])
+    problems = []
+    if not np.isin(data.cost, allowed_costs).all():
+        problems.append("cost holds values other than 0, 1, 2, 8")
+    if not np.allclose(data.init.sum(-1), 1.0, atol=1e-4) or (data.init < 0).any():
+        problems.append("init rows are not probability vectors")
+    if data.demo_states.min() < 0 or data.demo_states.max() >= _S:
+        problems.append("demo_states out of [0, 400)")
+    if data.demo_actions.min() < 0 or data.demo_actions.max() >= _A:
+        problems.append("demo_actions out of [0, 8)")
+    if not np.isfinite(data.expert_values).all():
+        problems.append("expert_values not finite")
+    if problems:
+        raise DataError(f"{path}: {'; '.join(problems)}; {hint}.")
+
+
+def expert_log_policy(split: Split, task: int, env: int) -> jax.Array:
+    """Reconstructs the cached expert's log-policy [T, S, A] from its soft values."""
+    mdp = task_lib.spriteworld_mdp()
+    values = jnp.asarray(split.expert_values[task, env])
+    q = -jnp.asarray(split.cost[task, env])[:, None] + values[1:, mdp.next_state]
+    return q - values[:-1, :, None]

@@ -1,0 +1,87 @@
+"""Pictures of SpriteWorld: the sprite sheet and example tasks."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril.envs.spriteworld import sprites as sprites_lib
+from jmandril.io import atomic_path
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, out: str | os.PathLike) -> None:
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+
+
+def show_sprites(out: str | os.PathLike) -> None:
+    """Draws every unit and pose on a checker background, held-out units in red."""
+    plt = _pyplot()
+    lib = sprites_lib.build_library()
+    cols = 12
+    rows = -(-len(lib.names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.3, rows * 0.75))
+    checker = (np.indices((16, 48)).sum(0) // 2 % 2)[..., None] * 40 + 180
+    for ax in axes.ravel():
+        ax.axis("off")
+    for u, name in enumerate(lib.names):
+        ax = axes.ravel()[u]
+        strip = np.concatenate(list(lib.rgba[u]), axis=1).astype(float)
+        alpha = strip[..., 3:] / 255
+        ax.imshow((alpha * strip[..., :3] + (1 - alpha) * checker).astype(np.uint8))
+        colour = "red" if name in sprites_lib.HELD_OUT else "black"
+        kind = "B" if lib.is_building[u] else "C"
+        ax.set_title(f"{name} ({kind})", fontsize=6, color=colour)
+    fig.suptitle(f"{len(lib.names)} units (B: building, 1 pose; C: character, "
+                 f"{sprites_lib.POSES_PER_CHARACTER} poses); red: held out", fontsize=9)
+    fig.tight_layout()
+    _save(fig, out)
+    plt.close(fig)
+
+
+def show_dataset(
+    root: str | os.PathLike, out: str | os.PathLike, *, split: str = "meta_val",
+    tasks: int = 4, demos: int = 3,
+) -> None:
+    """Draws, for a few tasks, the image, the true cost, expert visitations and demos."""
+    plt = _pyplot()
+    data = dataset_lib.load_split(root, split)
+    tasks = min(tasks, data.num_tasks)
+    fig, axes = plt.subplots(tasks, 4, figsize=(11, 2.8 * tasks), squeeze=False)
+    for row in range(tasks):
+        img = data.image[row, 0]
+        cost = data.cost[row, 0].reshape(20, 20)
+        visits = data.expert_visitations[row, 0].sum(0).reshape(20, 20)
+        panels = [
+            (img, "image (training env.)", None),
+            (cost, "true cost (goal 0, obstacles 8)", "magma_r"),
+            (visits, "expert visitations", "viridis"),
+            (img, f"{demos} demos", None),
+        ]
+        for ax, (pic, title, cmap) in zip(axes[row], panels, strict=True):
+            extent = (-0.5, 19.5, 19.5, -0.5)
+            ax.imshow(pic, cmap=cmap, extent=extent, interpolation="nearest")
+            ax.set_title(title, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        for k in range(min(demos, data.num_demos)):
+            ys, xs = np.divmod(data.demo_states[row, 0, k].astype(int), 20)
+            axes[row, 3].plot(xs, ys, "-o", ms=2.5, lw=1.2)
+        goal = data.unit_cells[row, 0, 0].reshape(20, 20)
+        gy, gx = np.nonzero(goal)
+        axes[row, 1].scatter(gx, gy, marker="*", s=12, c="cyan")
+    fig.suptitle(f"SpriteWorld {split}: goal cells starred on the cost map", fontsize=10)
+    fig.tight_layout()
+    _save(fig, out)
+    plt.close(fig)
