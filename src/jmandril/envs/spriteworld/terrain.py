@@ -3,9 +3,9 @@
 Each tile is a 4x4 px texture with a category (grass or dirt; no water here) and, for
 each of its 4 sides, the set of tiles allowed next to it. A breadth-first traversal
 from a random cell places tiles: each new cell samples from the tiles allowed by all
-its already-placed neighbours, favouring its parent's category so terrain forms
-patches (see `generate_terrain`). The "verge" grass tile is allowed next to every tile, so the allowed set is
-never empty and no backtracking is needed.
+its already-placed neighbours, weighted so that the terrain forms patches (see
+`generate_terrain`). The "verge" grass tile is allowed next to every tile, so the
+allowed set is never empty and no backtracking is needed.
 """
 
 from __future__ import annotations
