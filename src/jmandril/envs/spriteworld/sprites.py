@@ -152,15 +152,19 @@ def _footprint(mask: np.ndarray) -> np.ndarray:
     return cover >= 4
 
 
-def _pose(base: np.ndarray, rng: np.random.Generator, frame: int) -> np.ndarray:
-    """Animation frame `frame` of a character: a small shift of limbs (rows)."""
+def _pose(base: np.ndarray, frame: int) -> np.ndarray:
+    """Animation frame `frame` of a character: legs and head swing left or right."""
     if frame == 0:
         return base
+    rows = np.flatnonzero(base.any(1))
+    top, bottom = rows.min(), rows.max() + 1
+    quarter = max(1, (bottom - top) // 3)
+    shift = 1 if frame == 1 else -1
     out = base.copy()
-    h = base.shape[0]
-    rows = slice(0, h // 2) if frame == 1 else slice(h // 2, h)
-    shift = 1 if rng.uniform() < 0.5 else -1
-    out[rows] = np.roll(base[rows], shift * frame, axis=1) | base[rows][:, ::-1]
+    out[bottom - quarter : bottom] = np.roll(base[bottom - quarter : bottom], shift, axis=1)
+    out[top : top + quarter] = np.roll(base[top : top + quarter], -shift, axis=1)
+    if np.array_equal(out, base):  # a shape the swing leaves unchanged: crouch instead
+        out[bottom - frame : bottom] = False
     return out
 
 
@@ -177,7 +181,7 @@ def draw_unit(name: str, building: bool) -> tuple[np.ndarray, np.ndarray]:
     rgba = np.zeros((POSES_PER_CHARACTER, 16, 16, 4), np.uint8)
     foot = np.zeros((POSES_PER_CHARACTER, 4, 4), bool)
     for p in range(num):
-        mask = _pose(base, rng, p)
+        mask = _pose(base, p)
         colour = np.where(pattern[..., None], trim, body)
         colour = np.where(_outline(mask)[..., None], edge, colour)
         img = np.concatenate([colour, mask[..., None].astype(float)], -1)
