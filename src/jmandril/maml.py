@@ -1,0 +1,161 @@
+"""MandRIL: MAML on the MaxEnt IRL loss (Xu et al. 2019, Eqs. 10-12, appendix E).
+
+Inner loop: k steps of plain SGD, phi = theta - beta * grad L_IRL(theta; D_tr).
+Outer loop: L_IRL(phi; D_test), averaged over a batch of tasks, minimised over theta.
+The meta-gradient is second order by default: `jax.grad` differentiates through the
+inner gradient, and so through the planner's visitations, whose derivative in the
+reward is the visitation covariance (appendix E). `first_order=True` stops the
+gradient at the inner gradient (FOMAML), for comparison.
+
+The MaxEnt loss of one environment is written as E_{s_0 ~ start}[V_0(s_0)] - <r, mu_D>
+(`irl.maxent_nll_from_visitations`), with two sources of (start, mu_D):
+  * demos: the empirical start distribution and visitation counts of demos; this is
+    exactly the demos' mean negative log-likelihood (deterministic grid, gamma = 1);
+  * expert: the task's start distribution and the cached expert's exact counts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jmandril import irl
+from jmandril.mdp import TabularMDP
+
+
+@struct.dataclass
+class IRLTarget:
+    """What one environment's MaxEnt loss is fitted to.
+
+    Attributes:
+      inputs: the reward net's inputs for this environment (e.g. image [80, 80, C]);
+        any pytree the `reward_fn` accepts.
+      start: [S] start distribution the expected value is taken over.
+      counts: [S] visitation counts mu_D over t = 0..T-1.
+    """
+
+    inputs: chex.ArrayTree
+    start: jax.Array  # [S]
+    counts: jax.Array  # [S]
+
+
+@struct.dataclass
+class MetaTask:
+    """One meta-learning task: the inner loss on `train`, the outer on `test`."""
+
+    train: IRLTarget
+    test: IRLTarget
+
+
+RewardFn = Callable[[chex.ArrayTree, chex.ArrayTree], jax.Array]  # (params, inputs) -> [S]
+
+
+def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array) -> IRLTarget:
+    """Builds the target of demos [N, T+1]: their start distribution and counts."""
+    chex.assert_rank(states, 2)
+    start = jax.nn.one_hot(states[:, 0], mdp.num_states, dtype=mdp.init.dtype).mean(0)
+    return IRLTarget(inputs=inputs, start=start, counts=irl.demo_visitation_counts(mdp, states))
+
+
+def irl_loss(
+    params: chex.ArrayTree, mdp: TabularMDP, reward_fn: RewardFn, target: IRLTarget
+) -> jax.Array:
+    """Returns the MaxEnt loss of one environment at `params`, a scalar."""
+    reward = reward_fn(params, target.inputs)
+    chex.assert_shape(reward, (mdp.num_states,))
+    # replace() skips validation: start is traced here; it is a distribution by build.
+    return irl.maxent_nll_from_visitations(mdp.replace(init=target.start), reward, target.counts)
+
+
+def adapt(
+    params: chex.ArrayTree,
+    mdp: TabularMDP,
+    reward_fn: RewardFn,
+    target: IRLTarget,
+    *,
+    inner_steps: int,
+    inner_lr: float,
+    first_order: bool = False,
+) -> chex.ArrayTree:
+    """Runs `inner_steps` of plain SGD on the MaxEnt loss of `target` (Eq. 10).
+
+    With `first_order`, the inner gradients are treated as constants, so a
+    meta-gradient through this function is FOMAML's.
+    """
+    grad_fn = jax.grad(irl_loss)
+    for _ in range(inner_steps):  # k is small and static: unrolled
+        grads = grad_fn(params, mdp, reward_fn, target)
+        if first_order:
+            grads = jax.lax.stop_gradient(grads)
+        params = jax.tree_util.tree_map(lambda p, g: p - inner_lr * g, params, grads)
+    return params
+
+
+def meta_loss(
+    params: chex.ArrayTree,
+    mdp: TabularMDP,
+    reward_fn: RewardFn,
+    task: MetaTask,
+    *,
+    inner_steps: int,
+    inner_lr: float,
+    first_order: bool = False,
+) -> jax.Array:
+    """Returns L_IRL(phi; D_test) with phi adapted on D_tr (Eq. 11), for one task."""
+    phi = adapt(params, mdp, reward_fn, task.train, inner_steps=inner_steps,
+                inner_lr=inner_lr, first_order=first_order)
+    return irl_loss(phi, mdp, reward_fn, task.test)
+
+
+def batch_meta_loss(
+    params: chex.ArrayTree,
+    mdp: TabularMDP,
+    reward_fn: RewardFn,
+    tasks: MetaTask,
+    *,
+    inner_steps: int,
+    inner_lr: float,
+    first_order: bool = False,
+    task_map: str = "unroll",
+) -> jax.Array:
+    """Returns the mean meta-loss over a batch of tasks (leading axis B of `tasks`).
+
+    `task_map` chooses how tasks are batched, which matters for speed only:
+      * "vmap": one vmapped computation. The adapted parameters differ per task, so
+        their convolutions become grouped convolutions, which XLA:CPU runs slowly.
+      * "unroll": a Python loop over the B tasks inside the traced function: every
+        task's convolutions are ordinary ones. Fastest on the CPU; compiles B copies.
+      * "map": `lax.map`, one task at a time inside one compiled loop. Compiles once,
+        but XLA:CPU runs convolutions inside loops far slower.
+    """
+    def fn(params, task):
+        return meta_loss(params, mdp, reward_fn, task, inner_steps=inner_steps,
+                         inner_lr=inner_lr, first_order=first_order)
+
+    if task_map == "vmap":
+        losses = jax.vmap(fn, in_axes=(None, 0))(params, tasks)
+    elif task_map == "map":
+        losses = jax.lax.map(lambda t: fn(params, t), tasks)
+    elif task_map == "unroll":
+        size = jax.tree_util.tree_leaves(tasks)[0].shape[0]
+        losses = jnp.stack([
+            fn(params, jax.tree_util.tree_map(lambda x, i=i: x[i], tasks)) for i in range(size)
+        ])
+    else:
+        raise ValueError(f"task_map must be 'unroll', 'vmap' or 'map', got {task_map!r}.")
+    return jnp.mean(losses)
+
+
+__all__ = [
+    "IRLTarget",
+    "MetaTask",
+    "demo_target",
+    "irl_loss",
+    "adapt",
+    "meta_loss",
+    "batch_meta_loss",
+]

@@ -1,0 +1,195 @@
+"""Reward nets (Flax Linen, Glorot init): the SpriteWorld CNN of Table 2 and the two
+demo-conditional baselines.
+
+Every net maps one task's inputs to a reward per state, [S] with S = 400 for the
+80x80 SpriteWorld image on the 20x20 grid. Batch over tasks with `jax.vmap` of
+`model.apply` at the call site.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+GLOROT = nn.initializers.glorot_uniform()
+_DN = ("NHWC", "HWIO", "NHWC")
+
+
+# Convolution with hand-closed derivatives of every order.
+#
+# MAML differentiates through the inner gradient, so it needs derivatives of the
+# convolution's own backward passes. JAX's transpose rules express those as
+# convolutions with permuted dimensions and dilations that XLA:CPU runs through a
+# slow generic path (a second-order meta-step was ~4x slower than PyTorch). The
+# three linear maps below -- forward, input-gradient and kernel-gradient -- are each
+# other's transposes, so each one's VJP is written with the other two, and every
+# derivative of any order stays on the three fast, standard forms.
+
+
+def _conv(x, w, stride, pad):
+    return lax.conv_general_dilated(
+        x, w, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=_DN
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv2d(x: jax.Array, w: jax.Array, stride: int, pad: int) -> jax.Array:
+    """Returns the convolution of x [N, H, W, C] with w [kh, kw, C, F] (NHWC, HWIO)."""
+    return _conv(x, w, stride, pad)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_dx(dy, w, stride, pad, x_shape):
+    like = jax.ShapeDtypeStruct(x_shape, dy.dtype)
+    return jax.linear_transpose(lambda x: _conv(x, w, stride, pad), like)(dy)[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_dw(x, dy, stride, pad, w_shape):
+    like = jax.ShapeDtypeStruct(w_shape, dy.dtype)
+    return jax.linear_transpose(lambda w: _conv(x, w, stride, pad), like)(dy)[0]
+
+
+def _conv2d_fwd(x, w, stride, pad):
+    return _conv(x, w, stride, pad), (x, w)
+
+
+def _conv2d_bwd(stride, pad, res, g):
+    x, w = res
+    return _conv_dx(g, w, stride, pad, x.shape), _conv_dw(x, g, stride, pad, w.shape)
+
+
+def _conv_dx_fwd(dy, w, stride, pad, x_shape):
+    return _conv_dx(dy, w, stride, pad, x_shape), (dy, w)
+
+
+def _conv_dx_bwd(stride, pad, x_shape, res, u):
+    dy, w = res
+    return conv2d(u, w, stride, pad), _conv_dw(u, dy, stride, pad, w.shape)
+
+
+def _conv_dw_fwd(x, dy, stride, pad, w_shape):
+    return _conv_dw(x, dy, stride, pad, w_shape), (x, dy)
+
+
+def _conv_dw_bwd(stride, pad, w_shape, res, v):
+    x, dy = res
+    return _conv_dx(dy, v, stride, pad, x.shape), conv2d(x, v, stride, pad)
+
+
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+_conv_dx.defvjp(_conv_dx_fwd, _conv_dx_bwd)
+_conv_dw.defvjp(_conv_dw_fwd, _conv_dw_bwd)
+
+
+class Conv(nn.Module):
+    """A 2-D convolution layer with `conv2d`; the same parameters as `nn.Conv`.
+
+    Attributes:
+      features: output channels F.
+      kernel_size: k (square kernels).
+      stride: stride in both directions.
+      padding: zero padding on each side.
+    """
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    padding: int = 0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k = self.kernel_size
+        kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return conv2d(x, kernel.astype(x.dtype), self.stride, self.padding) + bias
+
+
+class RewardCNN(nn.Module):
+    """Table 2: Conv(256-8x8-2) Conv(128-4x4-2) Conv(64-3x3-1) Conv(64-3x3-1) Conv(1-1x1-1).
+
+    Paddings 3 and 1 on the strided convs take 80x80 to 40x40 to 20x20, one output per
+    grid cell (the same as the PyTorch reference in shared/peers).
+
+    Attributes:
+      widths: channels of the four hidden convs.
+    """
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+
+    @nn.compact
+    def __call__(self, image: jax.Array) -> jax.Array:
+        """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400]."""
+        chex.assert_rank(image, 3)
+        w1, w2, w3, w4 = self.widths
+        x = image[None]
+        x = nn.relu(Conv(w1, 8, stride=2, padding=3)(x))
+        x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
+        x = nn.relu(Conv(w3, 3, padding=1)(x))
+        x = nn.relu(Conv(w4, 3, padding=1)(x))
+        x = Conv(1, 1)(x)
+        return x.reshape(-1)
+
+
+def visitation_channel(demo_states: jax.Array, *, grid: int = 20, image_px: int = 80):
+    """Returns the demos' state-visitation map upsampled bilinearly, [80, 80, 1].
+
+    Args:
+      demo_states: [N, T+1] int states of N demos (all T+1 states are counted).
+    """
+    chex.assert_rank(demo_states, 2)
+    counts = jax.nn.one_hot(demo_states, grid * grid).sum((0, 1)) / demo_states.shape[0]
+    counts = counts.reshape(grid, grid, 1)
+    return jax.image.resize(counts, (image_px, image_px, 1), method="bilinear")
+
+
+class DemoConditionalCNN(nn.Module):
+    """The demo-conditional baseline: the visitation map is an extra input channel."""
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+
+    @nn.compact
+    def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
+        """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
+        x = jnp.concatenate([image, visitation_channel(demo_states)], axis=-1)
+        return RewardCNN(self.widths)(x)
+
+
+class LSTMConditionalCNN(nn.Module):
+    """The LSTM-conditional baseline (appendix A.1, after Zaremba et al. 2014).
+
+    An LSTM reads the embedded (x, y) of each demo's states; its final hidden state,
+    averaged over demos, predicts a 20x20 spatial map that is upsampled and fed to the
+    base CNN as an extra channel.
+    """
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+    hidden: int = 128
+    embedding: int = 64
+    grid: int = 20
+
+    @nn.compact
+    def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
+        """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
+        chex.assert_rank(demo_states, 2)
+        ys, xs = jnp.divmod(demo_states, self.grid)
+        coords = jnp.stack([ys, xs], -1).astype(image.dtype) / (self.grid - 1)  # [N, T+1, 2]
+        embedded = nn.Dense(self.embedding, kernel_init=GLOROT)(coords)
+        cell = nn.OptimizedLSTMCell(self.hidden, kernel_init=GLOROT)
+        final, _ = nn.RNN(cell, return_carry=True)(embedded)
+        summary = final[1].mean(0)  # hidden state h, averaged over demos
+        spatial = nn.Dense(self.grid * self.grid, kernel_init=GLOROT)(summary)
+        spatial = spatial.reshape(self.grid, self.grid, 1)
+        channel = jax.image.resize(spatial, image.shape[:2] + (1,), method="bilinear")
+        return RewardCNN(self.widths)(jnp.concatenate([image, channel], axis=-1))
+
+
+def image_to_input(image: jax.Array) -> jax.Array:
+    """Maps a uint8 image [..., 80, 80, 3] to float32 in [0, 1]."""
+    return image.astype(jnp.float32) / 255.0
