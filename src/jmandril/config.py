@@ -1,0 +1,105 @@
+"""Training configs: JSON files in experiments/configs/, validated before anything runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+METHODS = ("mandril", "pretrain", "democond", "lstm")
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Hyper-parameters of a SpriteWorld training run (Table 2 names in brackets).
+
+    d_tr: "demos" (sampled demos of the training environment) or "expert" (its
+      cached exact expert visitations).
+    d_test: "same_env" (20 other demos of the training environment, disjoint from
+      D_tr) or "other_env" (the cached expert visitations of the task's second
+      environment: the same units at new positions, as meta-test is scored).
+    task_map: how a meta-batch is batched, see `maml.batch_meta_loss`.
+    """
+
+    description: str = ""
+    widths: tuple[int, int, int, int] = (256, 128, 64, 64)
+    batch_size: int = 16
+    meta_steps: int = 1000
+    outer_lr: float = 1e-4  # alpha
+    inner_lr: float = 1e-3  # beta
+    inner_steps: int = 1
+    l2: float = 0.0
+    first_order: bool = False
+    train_demos: int = 1
+    d_tr: str = "demos"
+    d_test: str = "other_env"
+    adapt_steps: int = 20
+    scratch_lr: float = 1e-3
+    scratch_steps: int = 20
+    eval_every: int = 100
+    val_tasks: int = 32
+    checkpoint_every: int = 100
+    task_map: str = "unroll"
+    lstm_hidden: int = 128
+    lstm_embedding: int = 64
+    seed: int = 0
+
+    def __post_init__(self):
+        problems = []
+        if len(self.widths) != 4 or any(int(w) < 1 for w in self.widths):
+            problems.append(f"widths must be 4 positive ints, got {self.widths}")
+        for name in ("batch_size", "meta_steps", "inner_steps", "train_demos", "eval_every",
+                     "val_tasks", "checkpoint_every", "adapt_steps", "scratch_steps",
+                     "lstm_hidden", "lstm_embedding"):
+            if int(getattr(self, name)) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("outer_lr", "inner_lr", "scratch_lr"):
+            if not float(getattr(self, name)) > 0:
+                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if float(self.l2) < 0:
+            problems.append(f"l2 must be >= 0, got {self.l2}")
+        if self.d_tr not in ("demos", "expert"):
+            problems.append(f"d_tr must be 'demos' or 'expert', got {self.d_tr!r}")
+        if self.d_test not in ("same_env", "other_env"):
+            problems.append(f"d_test must be 'same_env' or 'other_env', got {self.d_test!r}")
+        if self.task_map not in ("unroll", "vmap", "map"):
+            problems.append(f"task_map must be 'unroll', 'vmap' or 'map', got {self.task_map!r}")
+        if problems:
+            raise ValueError("bad config: " + "; ".join(problems) + ".")
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def from_dict(raw: dict, *, source: str = "config") -> Config:
+    """Builds a Config, rejecting unknown keys by name."""
+    known = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"{source}: unknown keys {unknown}; valid keys are {sorted(known)}.")
+    raw = dict(raw)
+    if "widths" in raw:
+        raw["widths"] = tuple(int(w) for w in raw["widths"])
+    return Config(**raw)
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+
+
+def load(name_or_path: str, **overrides) -> Config:
+    """Loads experiments/configs/NAME.json (or a path to a JSON file)."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = CONFIG_DIR / f"{name_or_path}.json"
+    if not path.is_file():
+        raise ValueError(
+            f"unknown config {name_or_path!r}; choose one of {available()} or give a JSON path."
+        )
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON: {err}.") from err
+    raw.update({k: v for k, v in overrides.items() if v is not None})
+    return from_dict(raw, source=str(path))

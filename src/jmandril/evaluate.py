@@ -1,0 +1,137 @@
+"""Meta-test adaptation and scoring: adapt a reward net on a task's few demos, then
+measure the expected value difference (EVD) of the learned reward's policy.
+
+EVD is reported in the training environment (where the demos come from, the paper's
+Fig. 7) and in the test environment (the same units at new positions, Figs. 4/5), for
+the hard-optimal policy (the paper's metric) and for the soft (MaxEnt) policy.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jmandril import irl, maml, methods
+from jmandril.config import Config
+from jmandril.envs.spriteworld import task as task_lib
+
+METRICS = ("evd_train_hard", "evd_test_hard", "evd_train_soft", "evd_test_soft")
+
+
+def _score(fn, params, data: methods.DeviceSplit, i, inputs_for):
+    """EVDs of one task's learned rewards in both environments, dict of scalars."""
+    mdp = task_lib.spriteworld_mdp()
+    out = {}
+    for env, name in ((0, "train"), (1, "test")):
+        task_mdp = mdp.replace(init=data.init[i, env])
+        reward = fn(params, inputs_for(env))
+        true = -data.cost[i, env]
+        out[f"evd_{name}_hard"] = irl.evd_of_reward(task_mdp, true, reward)
+        out[f"evd_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward, soft=True)
+    return out
+
+
+def adapt_and_score(
+    method: str,
+    cfg: Config,
+    params,
+    data: methods.DeviceSplit,
+    *,
+    num_demos: int,
+    steps: int,
+    lr: float,
+    optimizer: str = "sgd",
+    key: jax.Array | None = None,
+) -> dict[str, np.ndarray]:
+    """Adapts on each task's first `num_demos` training-environment demos.
+
+    Args:
+      method: one of config.METHODS; conditional methods are scored without
+        adaptation (their demos are an input).
+      cfg: the run's config (net widths).
+      params: the initial parameters (a meta-learned prior, pre-trained net, ...);
+        None with `key` for learning from scratch (fresh Glorot init per task).
+      data: the split on the device.
+      num_demos: demos to adapt on (<= half the demos stored per environment).
+      steps: gradient steps; metrics are recorded before the first and after each.
+      lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
+
+    Returns:
+      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]).
+    """
+    half = data.num_demos // 2
+    if not 1 <= num_demos <= half:
+        raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
+    mdp = task_lib.spriteworld_mdp()
+    fn = methods.reward_fn(method, cfg)
+    n = data.num_tasks
+    demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
+
+    if methods.is_conditional(method):
+        score = jax.jit(jax.vmap(lambda i: _score(
+            fn, params, data, i, lambda e: (data.image[i, e], demos[i]))))
+        out = score(jnp.arange(n))
+        return {k: np.asarray(v)[:, None] for k, v in out.items()}
+
+    if params is None:
+        params = jax.vmap(lambda k: methods.init_params(method, cfg, k))(jax.random.split(key, n))
+    else:
+        params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
+    tx = optax.sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    targets = jax.vmap(lambda i: maml.demo_target(mdp, data.image[i, 0], demos[i]))(jnp.arange(n))
+
+    @jax.jit
+    def step(params, opt_state):
+        def one(p, s, t):
+            g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
+            upd, s = tx.update(g, s, p)
+            return optax.apply_updates(p, upd), s
+        return jax.vmap(one)(params, opt_state, targets)
+
+    score = jax.jit(jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e])))
+    opt_state = jax.vmap(tx.init)(params)
+    history = {k: [] for k in METRICS}
+    for t in range(steps + 1):
+        if t:
+            params, opt_state = step(params, opt_state)
+        for k, v in score(params, jnp.arange(n)).items():
+            history[k].append(np.asarray(v))
+    return {k: np.stack(v, axis=1) for k, v in history.items()}
+
+
+def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[str, np.ndarray]:
+    """EVDs of the reference rewards, [N] each, in the test environment (hard policy).
+
+      zero: the zero reward (a uniformly random policy).
+      goal_unknown_oracle: the true costs with every unit, the goal included, treated
+        as an obstacle: the best a perfect visual prior can do without the demos.
+      true: the true reward (0 by definition; a check of the planner).
+
+    Args:
+      data: the split on the device.
+      unit_cells: [N, E, 3, S] bool unit footprints (from the loaded split).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    cells = jnp.asarray(unit_cells[: data.num_tasks])
+
+    def one(i):
+        out = {}
+        for env, name in ((0, "train"), (1, "test")):
+            task_mdp = mdp.replace(init=data.init[i, env])
+            true = -data.cost[i, env]
+            oracle = jnp.where(cells[i, env].any(0), -task_lib.OBSTACLE_COST, true)
+            for label, reward in (("zero", jnp.zeros_like(true)), ("goal_unknown_oracle", oracle),
+                                  ("true", true)):
+                out[f"{label}_{name}"] = irl.evd_of_reward(task_mdp, true, reward)
+        return out
+
+    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks)).items()}
+
+
+def mean_ci(x: np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its 95% confidence interval (normal, 1.96 s.e.)."""
+    x = np.asarray(x, np.float64)
+    half = 1.96 * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
+    return float(x.mean()), float(half)

@@ -1,0 +1,217 @@
+"""The training driver: one jitted step function, a loop that logs, validates,
+checkpoints (orbax: latest and best) and resumes.
+
+A run directory holds:
+  run.json         method, config and data set it was started with
+  metrics.jsonl    one JSON object per logged step (train loss, validation EVD)
+  tb/              TensorBoard event files
+  checkpoints/latest, checkpoints/best   orbax checkpoints
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+import orbax.checkpoint as ocp
+from tqdm.auto import tqdm
+
+from jmandril import evaluate, methods
+from jmandril.config import METHODS, Config
+from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril.io import write_json
+
+
+class TrainingError(RuntimeError):
+    """A run stopped: NaN loss or gradients, or an inconsistent run directory."""
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    """Adam at alpha with optional l2 weight decay on the initial parameters."""
+    parts = [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
+    return optax.chain(*parts, optax.adam(cfg.outer_lr))
+
+
+def _check_run_dir(out: Path, meta: dict, resume: bool) -> None:
+    run_file = out / "run.json"
+    if run_file.exists():
+        try:
+            existing = json.loads(run_file.read_text())
+        except json.JSONDecodeError as err:
+            raise TrainingError(f"{run_file} is corrupt ({err}); use another --out.") from err
+        if existing != meta:
+            raise TrainingError(
+                f"{out} already holds another run (method {existing.get('method')!r}); "
+                "choose another --out or remove it."
+            )
+        if not resume:
+            raise TrainingError(f"{out} already holds this run; pass --resume to continue it.")
+    elif out.exists() and any(out.iterdir()):
+        raise TrainingError(f"{out} exists and is not a jmandril run directory.")
+
+
+def _validation(method, cfg, params, val) -> float:
+    scores = evaluate.adapt_and_score(
+        method, cfg, params, val, num_demos=cfg.train_demos, steps=cfg.inner_steps,
+        lr=cfg.inner_lr,
+    )
+    return float(scores["evd_test_hard"][:, -1].mean())
+
+
+def train(
+    method: str,
+    cfg: Config,
+    *,
+    data_dir: str,
+    out: str,
+    resume: bool = False,
+    progress: bool = True,
+    config_name: str = "",
+    stop_after: int | None = None,
+) -> dict:
+    """Trains `method` on SpriteWorld's meta-train split; returns the final summary.
+
+    Args:
+      stop_after: stop (as if killed) after this many steps; for tests of resume.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}.")
+    if methods.is_conditional(method) and cfg.d_tr != "demos":
+        raise ValueError(f"{method} conditions on demos: it needs d_tr='demos'.")
+    manifest = dataset_lib.read_manifest(data_dir)  # clear error before anything compiles
+    train_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_train"))
+    val_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
+    if cfg.batch_size > train_data.num_tasks:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {train_data.num_tasks} "
+                         "meta-train tasks.")
+    out = Path(out)
+    meta = {"method": method, "config": cfg.to_json(), "config_name": config_name,
+            "data": str(Path(data_dir).resolve()), "data_seed": manifest["seed"]}
+    _check_run_dir(out, meta, resume)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "run.json", meta)
+
+    key = jax.random.key(cfg.seed)
+    params = methods.init_params(method, cfg, jax.random.fold_in(key, 0))
+    tx = make_optimizer(cfg)
+    opt_state = tx.init(params)
+    loss_fn = methods.objective(method, cfg)
+
+    @jax.jit
+    def train_step(params, opt_state, step):
+        step_key = jax.random.fold_in(jax.random.fold_in(key, 1), step)
+        loss, grads = jax.value_and_grad(loss_fn)(params, step_key, train_data)
+        grad_norm = optax.global_norm(grads)
+        updates, new_opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), new_opt_state, loss, grad_norm
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
+    latest = ocp.CheckpointManager((out / "checkpoints" / "latest").resolve(), options=options)
+    best = ocp.CheckpointManager((out / "checkpoints" / "best").resolve(), options=options)
+    start, best_evd = 0, math.inf
+    state = {"params": params, "opt_state": opt_state,
+             "best_evd": jnp.asarray(math.inf, jnp.float32)}
+    if resume and latest.latest_step() is not None:
+        start = latest.latest_step()
+        state = latest.restore(start, args=ocp.args.StandardRestore(state))
+        params, opt_state = state["params"], state["opt_state"]
+        best_evd = float(state["best_evd"])
+    _truncate_metrics(out / "metrics.jsonl", start)
+
+    from tensorboardX import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
+    summary = {"method": method, "steps": cfg.meta_steps}
+    end = cfg.meta_steps if stop_after is None else min(cfg.meta_steps, start + stop_after)
+    bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps, disable=not progress,
+               desc=method, dynamic_ncols=True)
+    val_evd = float("nan")
+    t0 = time.perf_counter()
+    for step in bar:
+        new_params, new_opt_state, loss, grad_norm = train_step(params, opt_state, step)
+        loss, grad_norm = float(loss), float(grad_norm)
+        if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+            raise TrainingError(
+                f"non-finite {'loss' if not math.isfinite(loss) else 'gradient'} at step "
+                f"{step + 1}; the last good checkpoint (step {latest.latest_step()}) is intact."
+            )
+        params, opt_state = new_params, new_opt_state
+        done = step + 1
+        row = {"step": done, "loss": loss, "grad_norm": grad_norm}
+        if done % cfg.eval_every == 0 or done == cfg.meta_steps:
+            val_evd = _validation(method, cfg, params, val_data)
+            row["val_evd_test_hard"] = val_evd
+            if val_evd < best_evd:
+                best_evd = val_evd
+                best.save(done, args=ocp.args.StandardSave(
+                    {"params": params, "opt_state": opt_state,
+                     "best_evd": jnp.asarray(best_evd, jnp.float32)}), force=True)
+        if done % cfg.checkpoint_every == 0 or done == end:
+            latest.save(done, args=ocp.args.StandardSave(
+                {"params": params, "opt_state": opt_state,
+                 "best_evd": jnp.asarray(best_evd, jnp.float32)}), force=True)
+        _append_metrics(out / "metrics.jsonl", row)
+        for k, v in row.items():
+            if k != "step":
+                writer.add_scalar(k, v, done)
+        bar.set_postfix(loss=f"{loss:.3f}", val_evd=f"{val_evd:.2f}")
+    latest.wait_until_finished()
+    best.wait_until_finished()
+    writer.close()
+    summary.update({"finished_step": end, "best_val_evd_test_hard": best_evd,
+                    "seconds": time.perf_counter() - t0})
+    if end == cfg.meta_steps:
+        write_json(out / "summary.json", summary)
+    return summary
+
+
+def _append_metrics(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drops logged rows after `step` (a killed run may have logged past its checkpoint)."""
+    if not path.exists():
+        return
+    rows = [line for line in path.read_text().splitlines()
+            if line.strip() and _row_step(line) is not None and _row_step(line) <= step]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(r + "\n" for r in rows))
+    tmp.replace(path)
+
+
+def _row_step(line: str):
+    try:
+        return json.loads(line)["step"]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return None  # a line cut short by a kill
+
+
+def load_params(run_dir: str, which: str = "best"):
+    """Restores a run's parameters ('best' or 'latest') with its method and config."""
+    from jmandril import config as config_lib
+
+    run_dir = Path(run_dir)
+    run_file = run_dir / "run.json"
+    if not run_file.is_file():
+        raise ValueError(f"{run_dir} is not a jmandril run directory (no run.json).")
+    meta = json.loads(run_file.read_text())
+    cfg = config_lib.from_dict(meta["config"], source=str(run_file))
+    manager = ocp.CheckpointManager((run_dir / "checkpoints" / which).resolve())
+    step = manager.latest_step()
+    if step is None:
+        raise ValueError(f"{run_dir} has no {which} checkpoint yet.")
+    template = methods.init_params(meta["method"], cfg, jax.random.key(0))
+    tx = make_optimizer(cfg)
+    target = {"params": template, "opt_state": tx.init(template),
+              "best_evd": jnp.asarray(0.0, jnp.float32)}
+    state = manager.restore(step, args=ocp.args.StandardRestore(target))
+    return meta["method"], cfg, state["params"]
+
+
