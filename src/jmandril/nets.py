@@ -106,9 +106,9 @@ class Conv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k = self.kernel_size
-        kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        return conv2d(x, kernel.astype(x.dtype), self.stride, self.padding) + bias
+        kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        return conv2d(x, kernel.astype(x.dtype), self.stride, self.padding) + bias.astype(x.dtype)
 
 
 class RewardCNN(nn.Module):
@@ -179,12 +179,13 @@ class LSTMConditionalCNN(nn.Module):
         """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
         chex.assert_rank(demo_states, 2)
         ys, xs = jnp.divmod(demo_states, self.grid)
-        coords = jnp.stack([ys, xs], -1).astype(image.dtype) / (self.grid - 1)  # [N, T+1, 2]
-        embedded = nn.Dense(self.embedding, kernel_init=GLOROT)(coords)
-        cell = nn.OptimizedLSTMCell(self.hidden, kernel_init=GLOROT)
+        coords = jnp.stack([ys, xs], -1).astype(jnp.float32) / (self.grid - 1)  # [N, T+1, 2]
+        embedded = nn.Dense(self.embedding, kernel_init=GLOROT, param_dtype=jnp.float32)(coords)
+        cell = nn.OptimizedLSTMCell(self.hidden, kernel_init=GLOROT, param_dtype=jnp.float32)
         final, _ = nn.RNN(cell, return_carry=True)(embedded)
         summary = final[1].mean(0)  # hidden state h, averaged over demos
-        spatial = nn.Dense(self.grid * self.grid, kernel_init=GLOROT)(summary)
+        to_map = nn.Dense(self.grid * self.grid, kernel_init=GLOROT, param_dtype=jnp.float32)
+        spatial = to_map(summary)
         spatial = spatial.reshape(self.grid, self.grid, 1)
         channel = jax.image.resize(spatial, image.shape[:2] + (1,), method="bilinear")
         return RewardCNN(self.widths)(jnp.concatenate([image, channel], axis=-1))

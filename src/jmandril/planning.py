@@ -180,7 +180,7 @@ def policy_evaluation(mdp: TabularMDP, reward: jax.Array, log_policy: jax.Array)
     """
     _check_policy(mdp, log_policy)
     r = _as_state_action(mdp, reward)
-    v_end = jnp.zeros(mdp.num_states, r.dtype)
+    v_end = jnp.zeros(mdp.num_states, jnp.result_type(r, log_policy))
 
     def _backup(v_next, log_pi_t):
         q = r + mdp.discount * expected_next(mdp, v_next)

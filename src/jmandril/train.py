@@ -44,7 +44,7 @@ def _check_run_dir(out: Path, meta: dict, resume: bool) -> None:
             existing = json.loads(run_file.read_text())
         except json.JSONDecodeError as err:
             raise TrainingError(f"{run_file} is corrupt ({err}); use another --out.") from err
-        if existing != meta:
+        if existing != json.loads(json.dumps(meta)):  # compare as stored (tuples -> lists)
             raise TrainingError(
                 f"{out} already holds another run (method {existing.get('method')!r}); "
                 "choose another --out or remove it."
@@ -106,7 +106,7 @@ def train(
     def train_step(params, opt_state, step):
         step_key = jax.random.fold_in(jax.random.fold_in(key, 1), step)
         loss, grads = jax.value_and_grad(loss_fn)(params, step_key, train_data)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, new_opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), new_opt_state, loss, grad_norm
 

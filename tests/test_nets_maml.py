@@ -1,0 +1,162 @@
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from jmandril import maml, nets, planning
+from jmandril.mdp import grid_mdp
+
+
+@pytest.mark.parametrize("stride, pad, k", [(2, 3, 8), (2, 1, 4), (1, 1, 3), (1, 0, 1)])
+def test_conv2d_matches_lax_conv_to_second_order(stride, pad, k):
+    kx, kw, kv = jax.random.split(jax.random.key(0), 3)
+    x = jax.random.normal(kx, (1, 12, 12, 3))
+    w = 0.3 * jax.random.normal(kw, (k, k, 3, 4))
+
+    def ref(x, w):
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), ((pad, pad), (pad, pad)),
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def loss(conv):
+        # A nonlinear scalar, so that second derivatives in x and w are not trivial.
+        return lambda x, w: jnp.sum(jnp.tanh(conv(x, w)) ** 2)
+
+    ours = loss(lambda x, w: nets.conv2d(x, w, stride, pad))
+    theirs = loss(ref)
+    np.testing.assert_allclose(ours(x, w), theirs(x, w), rtol=1e-5)
+    for a, b in zip(jax.grad(ours, (0, 1))(x, w), jax.grad(theirs, (0, 1))(x, w), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    v = jax.random.normal(kv, w.shape)
+
+    def hvp(f):  # second order: d/dw of <grad_w f, v>, and d/dx of the same
+        return jax.grad(lambda x, w: jnp.vdot(jax.grad(f, 1)(x, w), v), (0, 1))(x, w)
+
+    for a, b in zip(hvp(ours), hvp(theirs), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_reward_cnn_maps_an_image_to_400_rewards_and_matches_flax_conv():
+    net = nets.RewardCNN((8, 8, 4, 4))
+    image = jax.random.uniform(jax.random.key(0), (80, 80, 3))
+    params = net.init(jax.random.key(1), image)
+    reward = net.apply(params, image)
+    chex.assert_shape(reward, (400,))
+
+    class Reference(nn.Module):  # the same architecture with flax's own Conv
+        @nn.compact
+        def __call__(self, x):
+            x = x[None]
+            x = nn.relu(nn.Conv(8, (8, 8), (2, 2), padding=3)(x))
+            x = nn.relu(nn.Conv(8, (4, 4), (2, 2), padding=1)(x))
+            x = nn.relu(nn.Conv(4, (3, 3), padding=1)(x))
+            x = nn.relu(nn.Conv(4, (3, 3), padding=1)(x))
+            return nn.Conv(1, (1, 1))(x).reshape(-1)
+
+    renamed = {"params": {k: v for k, v in params["params"].items()}}
+    np.testing.assert_allclose(Reference().apply(renamed, image), reward, rtol=1e-5, atol=1e-6)
+    with pytest.raises(AssertionError):
+        net.apply(params, image[None])
+
+
+def test_conditional_nets_take_demos_and_return_rewards():
+    image = jnp.zeros((80, 80, 3), jnp.float32)
+    demos = jnp.array([[0, 21, 42, 63] + [63] * 12, [399] * 16])
+    vis = nets.visitation_channel(demos)
+    chex.assert_shape(vis, (80, 80, 1))
+    assert float(vis[0:4, 0:4].mean()) > float(vis[40:44, 40:44].mean())
+    for net in (nets.DemoConditionalCNN((4, 4, 4, 4)),
+                nets.LSTMConditionalCNN((4, 4, 4, 4), hidden=8, embedding=4)):
+        params = net.init(jax.random.key(0), image, demos)
+        out = net.apply(params, image, demos)
+        chex.assert_shape(out, (400,))
+        other = net.apply(params, image, demos[:1])
+        assert not np.allclose(out, other)  # the demos matter
+
+
+def _tiny_problem():
+    mdp = grid_mdp(3, 3, moves=8, horizon=4)
+    feats = jax.random.normal(jax.random.key(0), (9, 3))
+
+    def reward_fn(theta, inputs):
+        return jnp.tanh(inputs @ theta["w1"]) @ theta["w2"]
+
+    k1, k2 = jax.random.split(jax.random.key(1))
+    theta = {"w1": 0.5 * jax.random.normal(k1, (3, 4)), "w2": jax.random.normal(k2, (4,))}
+    _, lp = planning.soft_value_iteration(mdp, -jnp.abs(feats[:, 0]) * 3)
+    s_tr, _ = planning.sample_trajectories(jax.random.key(2), mdp, lp, 2)
+    s_te, _ = planning.sample_trajectories(jax.random.key(3), mdp, lp, 3)
+    task = maml.MetaTask(train=maml.demo_target(mdp, feats, s_tr),
+                         test=maml.demo_target(mdp, feats * 0.9, s_te))
+    return mdp, reward_fn, theta, task
+
+
+@pytest.mark.parametrize("inner_steps", [1, 3])
+def test_meta_gradient_matches_finite_differences(inner_steps):
+    mdp, reward_fn, theta, task = _tiny_problem()
+
+    def f(th):
+        return maml.meta_loss(th, mdp, reward_fn, task, inner_steps=inner_steps, inner_lr=0.2)
+
+    grad = ravel_pytree(jax.grad(f)(theta))[0]
+    flat, unravel = ravel_pytree(theta)
+    eps = 1e-6
+    fd = np.array([(f(unravel(flat + eps * e)) - f(unravel(flat - eps * e))) / (2 * eps)
+                   for e in np.eye(flat.size)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_first_and_second_order_meta_gradients_differ():
+    mdp, reward_fn, theta, task = _tiny_problem()
+    grads = [ravel_pytree(jax.grad(lambda th, fo=fo: maml.meta_loss(
+        th, mdp, reward_fn, task, inner_steps=1, inner_lr=0.2, first_order=fo))(theta))[0]
+        for fo in (False, True)]
+    assert float(jnp.abs(grads[0] - grads[1]).max()) > 1e-3
+    # With no inner step size, both reduce to the plain gradient of the test loss.
+    plain = ravel_pytree(jax.grad(lambda th: maml.irl_loss(th, mdp, reward_fn, task.test))(
+        theta))[0]
+    zero = ravel_pytree(jax.grad(lambda th: maml.meta_loss(
+        th, mdp, reward_fn, task, inner_steps=1, inner_lr=0.0))(theta))[0]
+    np.testing.assert_allclose(zero, plain, rtol=1e-10)
+
+
+def test_adaptation_lowers_the_training_loss():
+    mdp, reward_fn, theta, task = _tiny_problem()
+    before = maml.irl_loss(theta, mdp, reward_fn, task.train)
+    phi = maml.adapt(theta, mdp, reward_fn, task.train, inner_steps=5, inner_lr=0.1)
+    assert float(maml.irl_loss(phi, mdp, reward_fn, task.train)) < float(before)
+
+
+@pytest.mark.parametrize("task_map", ["unroll", "vmap", "map"])
+def test_batched_meta_loss_modes_agree_and_compile_once(task_map):
+    chex.clear_trace_counter()  # parametrized lambdas may reuse an id
+    mdp, reward_fn, theta, task = _tiny_problem()
+    tasks = jax.tree_util.tree_map(lambda x: jnp.stack([x, x * 1.0, x]), task)
+    counted = chex.assert_max_traces(lambda th, ts: maml.batch_meta_loss(
+        th, mdp, reward_fn, ts, inner_steps=1, inner_lr=0.2, task_map=task_map), n=1)
+    f = jax.jit(jax.grad(counted))
+    g = f(theta, tasks)
+    f(jax.tree_util.tree_map(lambda x: x + 0.01, theta), tasks)  # new values: no retrace
+    single = jax.grad(lambda th: maml.meta_loss(th, mdp, reward_fn, task, inner_steps=1,
+                                                 inner_lr=0.2))(theta)
+    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(single),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9)
+    with pytest.raises(ValueError, match="task_map"):
+        maml.batch_meta_loss(theta, mdp, reward_fn, tasks, inner_steps=1, inner_lr=0.1,
+                             task_map="pmap")
+
+
+def test_demo_target_is_the_nll_of_the_demos():
+    mdp, reward_fn, theta, task = _tiny_problem()
+    from jmandril import irl
+
+    _, lp = planning.soft_value_iteration(mdp, jnp.zeros(9))
+    states, actions = planning.sample_trajectories(jax.random.key(9), mdp, lp, 4)
+    target = maml.demo_target(mdp, None, states)
+    reward = jax.random.normal(jax.random.key(4), (9,))
+    np.testing.assert_allclose(
+        maml.irl_loss(reward, mdp, lambda p, _: p, target),
+        irl.maxent_nll(mdp, reward, states, actions), rtol=1e-10)

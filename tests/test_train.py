@@ -1,0 +1,131 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jmandril import config, evaluate, methods, train
+from jmandril.envs import spriteworld as sw
+
+TINY = dict(widths=(4, 4, 4, 4), batch_size=4, meta_steps=6, eval_every=3,
+            checkpoint_every=2, val_tasks=4, inner_lr=0.05, outer_lr=0.01)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny") / "data"
+    sizes = {"meta_train": 12, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
+    sw.generate(root, seed=11, sizes=sizes, num_demos=4, progress=False)
+    return root
+
+
+def _cfg(**kw):
+    return config.from_dict({**TINY, **kw})
+
+
+def _leaves(params):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(params)]
+
+
+def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
+    assert {"cpu", "paper"} <= set(config.available())
+    assert config.load("paper").widths == (256, 128, 64, 64)
+    assert config.load("cpu", meta_steps=5).meta_steps == 5
+    with pytest.raises(ValueError, match="unknown config"):
+        config.load("nope")
+    with pytest.raises(ValueError, match="unknown keys"):
+        config.from_dict({"inner_lr": 0.1, "innr_steps": 2})
+    with pytest.raises(ValueError, match="d_tr must be"):
+        config.from_dict({"d_tr": "videos"})
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        config.load(str(bad))
+
+
+@pytest.mark.parametrize("method", ["mandril", "pretrain", "democond", "lstm"])
+def test_every_method_trains_checkpoints_and_logs(method, data_dir, tmp_path):
+    out = tmp_path / method
+    summary = train.train(method, _cfg(meta_steps=3), data_dir=str(data_dir), out=str(out),
+                          progress=False)
+    assert summary["finished_step"] == 3
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert "val_evd_test_hard" in rows[-1] and np.isfinite(rows[-1]["val_evd_test_hard"])
+    assert list((out / "tb").iterdir())
+    m, cfg, params = train.load_params(str(out), "best")
+    assert m == method and cfg.widths == (4, 4, 4, 4)
+    assert all(np.isfinite(x).all() for x in _leaves(params))
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(data_dir, tmp_path):
+    cfg = _cfg()
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "a"), progress=False)
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "b"), progress=False,
+                stop_after=3)
+    # A kill can cut the metrics file mid-line and log steps past the checkpoint.
+    with open(tmp_path / "b" / "metrics.jsonl", "a") as f:
+        f.write('{"step": 4, "loss": 1.0}\n{"step": 5, "lo')
+    with pytest.raises(train.TrainingError, match="--resume"):
+        train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "b"),
+                    progress=False)
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "b"), progress=False,
+                resume=True)
+    for which in ("latest", "best"):
+        _, _, pa = train.load_params(str(tmp_path / "a"), which)
+        _, _, pb = train.load_params(str(tmp_path / "b"), which)
+        for x, y in zip(_leaves(pa), _leaves(pb), strict=True):
+            np.testing.assert_array_equal(x, y)
+    rows = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    rows_a = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
+    la = [json.loads(r)["loss"] for r in rows_a]
+    lb = [json.loads(r)["loss"] for r in rows]
+    np.testing.assert_allclose(la, lb, rtol=0, atol=0)
+
+
+def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path):
+    with pytest.raises(ValueError, match="unknown method"):
+        train.train("bc", _cfg(), data_dir=str(data_dir), out=str(tmp_path / "x"))
+    with pytest.raises(sw.DataError, match="no manifest"):
+        train.train("mandril", _cfg(), data_dir=str(tmp_path), out=str(tmp_path / "y"))
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir), out=str(tmp_path / "z"),
+                progress=False)
+    with pytest.raises(train.TrainingError, match="another run"):
+        train.train("mandril", _cfg(meta_steps=1), data_dir=str(data_dir),
+                    out=str(tmp_path / "z"), resume=True)
+    with pytest.raises(ValueError, match="batch_size"):
+        train.train("mandril", _cfg(batch_size=64), data_dir=str(data_dir),
+                    out=str(tmp_path / "w"))
+
+
+def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_checkpoint(data_dir, tmp_path):
+    with pytest.raises(train.TrainingError, match="non-finite .* at step 1"):
+        train.train("mandril", _cfg(inner_lr=1e30, outer_lr=1e30), data_dir=str(data_dir),
+                    out=str(tmp_path / "nan"), progress=False)
+    assert not (tmp_path / "nan" / "checkpoints" / "latest").exists() or not list(
+        (tmp_path / "nan" / "checkpoints" / "latest").iterdir())
+
+
+def test_a_short_run_under_debug_nans_stays_finite(data_dir, tmp_path):
+    with jax.debug_nans(True):
+        summary = train.train("mandril", _cfg(meta_steps=2, eval_every=2), data_dir=str(data_dir),
+                              out=str(tmp_path / "dn"), progress=False)
+    assert np.isfinite(summary["best_val_evd_test_hard"])
+
+
+def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
+    split = sw.load_split(data_dir, "meta_val")
+    data = methods.to_device(split)
+    cfg = _cfg()
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    out = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3, lr=0.05)
+    assert set(out) == set(evaluate.METRICS)
+    assert out["evd_test_hard"].shape == (4, 4)
+    assert (out["evd_test_hard"] >= -1e-3).all()
+    ref = evaluate.reference_evds(data, split.unit_cells)
+    np.testing.assert_allclose(ref["true_test"], 0.0, atol=1e-3)
+    assert ref["goal_unknown_oracle_test"].mean() < ref["zero_test"].mean()
+    with pytest.raises(ValueError, match="num_demos"):
+        evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
