@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint train bench clean
+.PHONY: install test lint train demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,8 +20,11 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/pytest
 
-# Until meta-training lands this runs the planner demo on the built-in grid.
+# Data (if missing) -> MandRIL on the cpu config -> meta-test EVD beside scratch.
 train: $(STAMP)
+	$(BIN)/python experiments/spriteworld/quickstart.py
+
+demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo
 
 bench: $(STAMP)

@@ -94,3 +94,39 @@ def print_result(result: dict, as_json: bool) -> None:
     else:
         for k, v in result.items():
             print(f"{k:>32}: {v:.4g}" if isinstance(v, float) else f"{k:>32}: {v}")
+
+
+def bench_meta_step(
+    *, tasks: int = 16, inner_steps: int = 1, demos: int = 1, repeats: int = 5,
+    task_map: str = "unroll", widths=(256, 128, 64, 64), first_order: bool = False,
+) -> dict:
+    """Times one full MandRIL meta-gradient with the paper CNN on RGB 80x80 input.
+
+    The same computation as shared/peers/torch_mandril_step.py: random images and
+    demo states, beta = 1e-3, the second-order gradient of the mean outer loss.
+    """
+    from jmandril import maml, nets
+    from jmandril.envs.spriteworld import task as task_lib
+
+    mdp = task_lib.spriteworld_mdp()
+    net = nets.RewardCNN(tuple(widths))
+    params = net.init(jax.random.key(0), jnp.zeros((80, 80, 3)))
+    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
+    images = jax.random.uniform(k1, (tasks, 80, 80, 3))
+    s_tr = jax.random.randint(k2, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
+    s_te = jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
+    batch = jax.vmap(lambda im, a, b: maml.MetaTask(
+        maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
+    grad = jax.jit(jax.grad(lambda p, b: maml.batch_meta_loss(
+        p, mdp, net.apply, b, inner_steps=inner_steps, inner_lr=1e-3,
+        first_order=first_order, task_map=task_map)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(grad(params, batch))
+    compile_s = time.perf_counter() - t0
+    return {
+        "impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
+        "demos": demos, "task_map": task_map, "first_order": first_order,
+        "compile_s": compile_s,
+        "median_s": median_seconds(lambda: grad(params, batch), repeats=repeats, warmup=0),
+    }

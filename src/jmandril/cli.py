@@ -52,6 +52,36 @@ def _show_sprites(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _bench_meta_step(args: argparse.Namespace) -> None:
+    from jmandril import bench
+
+    for k in args.inner_steps:
+        result = bench.bench_meta_step(tasks=args.tasks, inner_steps=k, demos=args.demos,
+                                       repeats=args.repeats, task_map=args.task_map)
+        bench.print_result(result, args.json)
+
+
+def _train(args: argparse.Namespace) -> None:
+    from jmandril import config, train
+
+    cfg = config.load(args.config, meta_steps=args.meta_steps)
+    summary = train.train(args.method, cfg, data_dir=args.data, out=args.out,
+                          resume=args.resume, config_name=args.config)
+    print(summary)
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from jmandril import config, report
+
+    demos = [int(n) for n in args.demos.split(",")]
+    scratch_cfg = config.load(args.scratch_config) if args.scratch_config else None
+    results = report.evaluate_runs(args.runs, data_dir=args.data, demos=demos, out=args.out,
+                                   scratch=not args.no_scratch, scratch_config=scratch_cfg)
+    print(report.table(results))
+    print(report.table(results, "evd_train_hard"))
+    print(f"wrote {args.out}/results.json and results.csv")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jmandril", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -95,6 +125,35 @@ def build_parser() -> argparse.ArgumentParser:
     show_sprites.add_argument("--out", required=True, help="PNG to write")
     show_sprites.set_defaults(func=_show_sprites)
 
+    meta = bench_cases.add_parser("meta-step", help="one second-order MandRIL meta-gradient")
+    meta.add_argument("--tasks", type=int, default=16)
+    meta.add_argument("--inner-steps", type=int, nargs="+", default=[1])
+    meta.add_argument("--demos", type=int, default=1)
+    meta.add_argument("--repeats", type=int, default=5)
+    meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"])
+    meta.add_argument("--json", action="store_true")
+    meta.set_defaults(func=_bench_meta_step)
+
+    from jmandril.config import METHODS
+
+    tr = commands.add_parser("train", help="train a method on SpriteWorld")
+    tr.add_argument("--method", required=True, choices=METHODS)
+    tr.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
+    tr.add_argument("--out", required=True, help="run directory")
+    tr.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
+    tr.add_argument("--resume", action="store_true", help="continue a killed run")
+    tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
+    tr.set_defaults(func=_train)
+
+    ev = commands.add_parser("evaluate", help="adapt and score runs on the meta-test splits")
+    ev.add_argument("runs", nargs="*", help="run directories")
+    ev.add_argument("--data", default="data/spriteworld")
+    ev.add_argument("--demos", default="1,2,3,5,10,20")
+    ev.add_argument("--out", required=True)
+    ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")
+    ev.add_argument("--scratch-config", default=None, help="config for the scratch baseline")
+    ev.set_defaults(func=_evaluate)
+
     demo = commands.add_parser("demo", help="small self-contained demonstrations")
     demo_cases = demo.add_subparsers(dest="case", required=True)
     demo_planner = demo_cases.add_parser("planner", help="plan on a toy grid, draw a PNG")
@@ -109,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.func(args)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as err:
+        # Bad input and stopped runs end with one clear line, not a traceback.
         print(f"jmandril {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

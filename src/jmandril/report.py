@@ -1,0 +1,137 @@
+"""Evaluation over runs: adapt every method on the meta-test splits for each number
+of demos, pick the adaptation step count on meta-val, and write results.json / .csv.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jmandril import __version__, evaluate, methods
+from jmandril import train as train_lib
+from jmandril.config import Config
+from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril.io import atomic_path, write_json
+
+TEST_SPLITS = ("test_new_positions", "test_new_sprites")
+
+
+def _code_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
+        return f"{__version__}+{rev}"
+    except (OSError, subprocess.CalledProcessError):
+        return __version__
+
+
+def _adapt(name, method, cfg: Config, params, data, n, seed):
+    if name == "scratch":
+        return evaluate.adapt_and_score(method, cfg, None, data, num_demos=n,
+                                        steps=cfg.scratch_steps, lr=cfg.scratch_lr,
+                                        optimizer="adam", key=jax.random.key(seed))
+    return evaluate.adapt_and_score(method, cfg, params, data, num_demos=n,
+                                    steps=cfg.adapt_steps, lr=cfg.inner_lr)
+
+
+def evaluate_runs(
+    run_dirs: list[str],
+    *,
+    data_dir: str,
+    demos: list[int],
+    out: str,
+    scratch: bool = True,
+    scratch_config: Config | None = None,
+    progress: bool = True,
+) -> dict:
+    """Evaluates runs (and learning from scratch) on both test splits; writes results."""
+    t0 = time.perf_counter()
+    manifest = dataset_lib.read_manifest(data_dir)
+    entries = []
+    for run in run_dirs:
+        method, cfg, params = train_lib.load_params(run, "best")
+        entries.append((f"{method}", method, cfg, params, run))
+    if scratch:
+        cfg = scratch_config or (entries[0][2] if entries else Config())
+        entries.append(("scratch", "mandril", cfg, None, None))
+    if not entries:
+        raise ValueError("nothing to evaluate: give run directories or keep --scratch.")
+    splits = {s: dataset_lib.load_split(data_dir, s) for s in ("meta_val",) + TEST_SPLITS}
+    device = {s: methods.to_device(v) for s, v in splits.items()}
+    results = {"methods": {}, "references": {}, "demos": demos, "data": str(data_dir),
+               "data_seed": manifest["seed"], "code_version": _code_version()}
+    for split in TEST_SPLITS:
+        ref = evaluate.reference_evds(device[split], splits[split].unit_cells)
+        results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
+    for name, method, cfg, params, run in entries:
+        per = {"run": run, "config": cfg.to_json(), "splits": {}, "chosen_steps": {}}
+        for n in demos:
+            val = _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed)
+            curve = val["evd_test_hard"].mean(0)
+            step = int(np.argmin(curve))  # the step count picked on meta-val
+            per["chosen_steps"][str(n)] = step
+            for split in TEST_SPLITS:
+                scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1)
+                cell = per["splits"].setdefault(split, {})
+                cell[str(n)] = {k: evaluate.mean_ci(v[:, step]) for k, v in scores.items()}
+                cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
+                    scores["evd_test_hard"][:, 0])
+                cell[str(n)]["curve_evd_test_hard"] = scores["evd_test_hard"].mean(0).tolist()
+            if progress:
+                print(f"  {name:>9} demos={n:<3} step={step:<3} " + "  ".join(
+                    f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
+                    for s in TEST_SPLITS), flush=True)
+        results["methods"][name] = per
+    results["seconds"] = time.perf_counter() - t0
+    out = Path(out)
+    write_json(out / "results.json", results)
+    with atomic_path(out / "results.csv") as tmp:
+        tmp.write_text(to_csv(results))
+    return results
+
+
+def to_csv(results: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "split", "demos", "metric", "mean", "ci95"])
+    for name, per in results["methods"].items():
+        for split, cells in per["splits"].items():
+            for n, metrics in cells.items():
+                for metric in evaluate.METRICS:
+                    mean, ci = metrics[metric]
+                    w.writerow([name, split, n, metric, f"{mean:.4f}", f"{ci:.4f}"])
+    for split, refs in results["references"].items():
+        for k, (mean, ci) in refs.items():
+            w.writerow([f"reference:{k}", split, "", "evd_hard", f"{mean:.4f}", f"{ci:.4f}"])
+    return buf.getvalue()
+
+
+def table(results: dict, metric: str = "evd_test_hard") -> str:
+    """A plain-text table: mean +- 95% CI of `metric` per method, split and demos."""
+    demos = [str(n) for n in results["demos"]]
+    header = f"{'method':>22} | " + " | ".join(
+        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
+    sub = f"{'':>22} | " + " | ".join(
+        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
+    lines = [f"{metric} (lower is better; mean +- 95% CI)", header, sub, "-" * len(sub)]
+    for name, per in results["methods"].items():
+        cells = []
+        for split in TEST_SPLITS:
+            cells.append("  ".join(
+                f"{per['splits'][split][n][metric][0]:6.2f}+-{per['splits'][split][n][metric][1]:4.2f}"
+                for n in demos))
+        lines.append(f"{name:>22} | " + " | ".join(cells))
+    suffix = "test" if "test" in metric else "train"
+    for ref in ("zero", "goal_unknown_oracle", "true"):
+        cells = []
+        for split in TEST_SPLITS:
+            mean, ci = results["references"][split][f"{ref}_{suffix}"]
+            cells.append("  ".join(f"{mean:6.2f}+-{ci:4.2f}" for _ in demos))
+        lines.append(f"{'ref: ' + ref:>22} | " + " | ".join(cells))
+    return "\n".join(lines)
