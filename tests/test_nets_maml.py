@@ -160,3 +160,21 @@ def test_demo_target_is_the_nll_of_the_demos():
     np.testing.assert_allclose(
         maml.irl_loss(reward, mdp, lambda p, _: p, target),
         irl.maxent_nll(mdp, reward, states, actions), rtol=1e-10)
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 3])
+def test_chunked_meta_value_and_grad_equals_value_and_grad_of_the_batch_loss(chunk):
+    mdp, reward_fn, theta, task = _tiny_problem()
+    tasks = jax.tree_util.tree_map(lambda x: jnp.stack([x, x * 0.5, x * 2.0]), task)
+    kwargs = dict(inner_steps=2, inner_lr=0.2)
+    f = maml.make_meta_value_and_grad(mdp, reward_fn, chunk=chunk, **kwargs)
+    loss, grads = f(theta, tasks)
+    ref_loss, ref_grads = jax.value_and_grad(maml.batch_meta_loss)(
+        theta, mdp, reward_fn, tasks, **kwargs)
+    np.testing.assert_allclose(loss, ref_loss, rtol=1e-10)
+    for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref_grads),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9)
+    if chunk == 3:
+        with pytest.raises(ValueError, match="must divide"):
+            f(theta, jax.tree_util.tree_map(lambda x: x[:2], tasks))

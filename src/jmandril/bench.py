@@ -99,6 +99,7 @@ def print_result(result: dict, as_json: bool) -> None:
 def bench_meta_step(
     *, tasks: int = 16, inner_steps: int = 1, demos: int = 1, repeats: int = 5,
     task_map: str = "unroll", widths=(256, 128, 64, 64), first_order: bool = False,
+    chunk: int | None = 4,
 ) -> dict:
     """Times one full MandRIL meta-gradient with the paper CNN on RGB 80x80 input.
 
@@ -117,16 +118,16 @@ def bench_meta_step(
     s_te = jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
     batch = jax.vmap(lambda im, a, b: maml.MetaTask(
         maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
-    grad = jax.jit(jax.grad(lambda p, b: maml.batch_meta_loss(
-        p, mdp, net.apply, b, inner_steps=inner_steps, inner_lr=1e-3,
-        first_order=first_order, task_map=task_map)))
+    grad = maml.make_meta_value_and_grad(
+        mdp, net.apply, inner_steps=inner_steps, inner_lr=1e-3, first_order=first_order,
+        task_map=task_map, chunk=chunk)
     t0 = time.perf_counter()
     jax.block_until_ready(grad(params, batch))
     compile_s = time.perf_counter() - t0
     return {
         "impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
         "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
-        "demos": demos, "task_map": task_map, "first_order": first_order,
+        "demos": demos, "task_map": task_map, "chunk": chunk, "first_order": first_order,
         "compile_s": compile_s,
         "median_s": median_seconds(lambda: grad(params, batch), repeats=repeats, warmup=0),
     }

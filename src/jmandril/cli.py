@@ -57,7 +57,8 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
 
     for k in args.inner_steps:
         result = bench.bench_meta_step(tasks=args.tasks, inner_steps=k, demos=args.demos,
-                                       repeats=args.repeats, task_map=args.task_map)
+                                       repeats=args.repeats, task_map=args.task_map,
+                                       chunk=args.chunk or None)
         bench.print_result(result, args.json)
 
 
@@ -131,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     meta.add_argument("--demos", type=int, default=1)
     meta.add_argument("--repeats", type=int, default=5)
     meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"])
+    meta.add_argument("--chunk", type=int, default=4,
+                      help="tasks per compiled call (0: the whole batch in one call)")
     meta.add_argument("--json", action="store_true")
     meta.set_defaults(func=_bench_meta_step)
 

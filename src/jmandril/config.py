@@ -41,6 +41,7 @@ class Config:
     val_tasks: int = 32
     checkpoint_every: int = 100
     task_map: str = "unroll"
+    task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
     seed: int = 0
@@ -63,6 +64,9 @@ class Config:
             problems.append(f"d_tr must be 'demos' or 'expert', got {self.d_tr!r}")
         if self.d_test not in ("same_env", "other_env"):
             problems.append(f"d_test must be 'same_env' or 'other_env', got {self.d_test!r}")
+        if int(self.task_chunk) < 0 or (self.task_chunk and self.batch_size % self.task_chunk):
+            problems.append(f"task_chunk ({self.task_chunk}) must divide batch_size "
+                            f"({self.batch_size}), or be 0")
         if self.task_map not in ("unroll", "vmap", "map"):
             problems.append(f"task_map must be 'unroll', 'vmap' or 'map', got {self.task_map!r}")
         if problems:

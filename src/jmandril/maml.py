@@ -150,7 +150,54 @@ def batch_meta_loss(
     return jnp.mean(losses)
 
 
+def make_meta_value_and_grad(
+    mdp: TabularMDP,
+    reward_fn: RewardFn,
+    *,
+    inner_steps: int,
+    inner_lr: float,
+    first_order: bool = False,
+    task_map: str = "unroll",
+    chunk: int | None = None,
+):
+    """Returns f(params, tasks) -> (mean meta-loss, meta-gradient) over a batch.
+
+    f equals `jax.value_and_grad(batch_meta_loss)`. With `chunk`, the batch of B
+    tasks is processed `chunk` tasks per compiled call in a host loop, and the
+    gradients are summed on the device (no transfer to the host). On the CPU this
+    bounds memory to `chunk` tasks' second-order residuals, and compiles a graph
+    B / chunk times smaller than one call over the batch; `chunk=None` is one call.
+    """
+    kwargs = dict(inner_steps=inner_steps, inner_lr=inner_lr, first_order=first_order,
+                  task_map=task_map)
+
+    def chunk_sum(params, tasks):
+        n = jax.tree_util.tree_leaves(tasks)[0].shape[0]
+        return n * batch_meta_loss(params, mdp, reward_fn, tasks, **kwargs)
+
+    @jax.jit
+    def accumulate(acc, params, tasks, start):
+        size = chunk or jax.tree_util.tree_leaves(tasks)[0].shape[0]
+        part = jax.tree_util.tree_map(
+            lambda x: jax.lax.dynamic_slice_in_dim(x, start, size), tasks)
+        loss, grads = jax.value_and_grad(chunk_sum)(params, part)
+        return jax.tree_util.tree_map(jnp.add, acc, (loss, grads))
+
+    def value_and_grad(params, tasks):
+        size = jax.tree_util.tree_leaves(tasks)[0].shape[0]
+        step = chunk or size
+        if size % step:
+            raise ValueError(f"chunk {step} must divide the batch of {size} tasks.")
+        acc = (jnp.zeros((), jnp.float32), jax.tree_util.tree_map(jnp.zeros_like, params))
+        for start in range(0, size, step):
+            acc = accumulate(acc, params, tasks, start)
+        return jax.tree_util.tree_map(lambda x: x / size, acc)
+
+    return value_and_grad
+
+
 __all__ = [
+    "make_meta_value_and_grad",
     "IRLTarget",
     "MetaTask",
     "demo_target",

@@ -149,3 +149,21 @@ def objective(method: str, cfg: Config):
         return per_target(params, tasks.test.replace(inputs=(tasks.test.inputs, train_states)))
 
     return loss
+
+
+def value_and_grad_fn(method: str, cfg: Config, data: DeviceSplit):
+    """Returns f(params, key) -> (loss, grads) of the method's objective on `data`.
+
+    MandRIL's runs `maml.make_meta_value_and_grad` over cfg.task_chunk tasks per
+    compiled call (bounded memory on the CPU); the others are one jitted call.
+    """
+    if method != "mandril":
+        loss = objective(method, cfg)
+        return jax.jit(lambda params, key: jax.value_and_grad(loss)(params, key, data))
+    mdp = task_lib.spriteworld_mdp()
+    sample = jax.jit(lambda key: sample_meta_batch(key, data, cfg)[0])
+    meta = maml.make_meta_value_and_grad(
+        mdp, reward_fn(method, cfg), inner_steps=cfg.inner_steps, inner_lr=cfg.inner_lr,
+        first_order=cfg.first_order, task_map=cfg.task_map, chunk=cfg.task_chunk or None,
+    )
+    return lambda params, key: meta(params, sample(key))

@@ -100,15 +100,18 @@ def train(
     params = methods.init_params(method, cfg, jax.random.fold_in(key, 0))
     tx = make_optimizer(cfg)
     opt_state = tx.init(params)
-    loss_fn = methods.objective(method, cfg)
+    value_and_grad = methods.value_and_grad_fn(method, cfg, train_data)
 
     @jax.jit
+    def apply_update(params, opt_state, grads):
+        updates, new_opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), new_opt_state, optax.tree.norm(grads)
+
     def train_step(params, opt_state, step):
         step_key = jax.random.fold_in(jax.random.fold_in(key, 1), step)
-        loss, grads = jax.value_and_grad(loss_fn)(params, step_key, train_data)
-        grad_norm = optax.tree.norm(grads)
-        updates, new_opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), new_opt_state, loss, grad_norm
+        loss, grads = value_and_grad(params, step_key)
+        new_params, new_opt_state, grad_norm = apply_update(params, opt_state, grads)
+        return new_params, new_opt_state, loss, grad_norm
 
     options = ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
     latest = ocp.CheckpointManager((out / "checkpoints" / "latest").resolve(), options=options)
