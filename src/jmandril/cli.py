@@ -80,7 +80,9 @@ def _evaluate(args: argparse.Namespace) -> None:
                                    scratch=not args.no_scratch, scratch_config=scratch_cfg)
     print(report.table(results))
     print(report.table(results, "evd_train_hard"))
-    print(f"wrote {args.out}/results.json and results.csv")
+    for env in ("test", "train"):
+        report.plot(results, f"{args.out}/evd_{env}_env.png", metric_env=env)
+    print(f"wrote {args.out}/results.json, results.csv, evd_test_env.png, evd_train_env.png")
 
 
 def build_parser() -> argparse.ArgumentParser:

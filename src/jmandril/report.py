@@ -135,3 +135,39 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
             cells.append("  ".join(f"{mean:6.2f}+-{ci:4.2f}" for _ in demos))
         lines.append(f"{'ref: ' + ref:>22} | " + " | ".join(cells))
     return "\n".join(lines)
+
+
+def plot(results: dict, out: str, metric_env: str = "test") -> None:
+    """Draws EVD against the number of demos, one line per method with its 95% CI
+    band, one panel per split, with the reference lines (the paper's Figs. 4/5/7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metric = f"evd_{metric_env}_hard"
+    demos = results["demos"]
+    fig, axes = plt.subplots(1, len(TEST_SPLITS), figsize=(5 * len(TEST_SPLITS), 3.8),
+                             sharey=True)
+    for ax, split in zip(axes, TEST_SPLITS, strict=True):
+        for name, per in results["methods"].items():
+            cells = per["splits"][split]
+            mean = np.array([cells[str(n)][metric][0] for n in demos])
+            ci = np.array([cells[str(n)][metric][1] for n in demos])
+            (line,) = ax.plot(demos, mean, "-o", label=name, ms=4)
+            ax.fill_between(demos, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+        refs = results["references"][split]
+        for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
+            ax.axhline(refs[f"{ref}_{metric_env}"][0], color="gray", ls=style, lw=1,
+                       label=f"ref: {ref.replace('_', ' ')}")
+        ax.set_title(f"{split.replace('test_', '').replace('_', ' ')} ({metric_env} env.)")
+        ax.set_xlabel("demonstrations")
+        ax.set_xscale("log")
+        ax.minorticks_off()
+        ax.set_xticks(demos, [str(n) for n in demos])
+    axes[0].set_ylabel("expected value difference (hard policy)")
+    axes[-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
