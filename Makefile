@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint train demo bench clean
+.PHONY: install test lint train reproduce demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ test: $(STAMP) lint
 # Data (if missing) -> MandRIL on the cpu config -> meta-test EVD beside scratch.
 train: $(STAMP)
 	$(BIN)/python experiments/spriteworld/quickstart.py
+
+# The whole SpriteWorld experiment: every method, every demo count, plots.
+reproduce: $(STAMP)
+	$(BIN)/python experiments/spriteworld/reproduce.py
 
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo

@@ -132,7 +132,7 @@ def train(
     summary = {"method": method, "steps": cfg.meta_steps}
     end = cfg.meta_steps if stop_after is None else min(cfg.meta_steps, start + stop_after)
     bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps, disable=not progress,
-               desc=method, dynamic_ncols=True)
+               desc=method, dynamic_ncols=True, mininterval=1.0)
     val_evd = float("nan")
     t0 = time.perf_counter()
     for step in bar:

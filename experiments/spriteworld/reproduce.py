@@ -1,0 +1,52 @@
+"""`make reproduce`: the whole SpriteWorld experiment on one config.
+
+data (if missing) -> train mandril, pretrain, democond, lstm (finished runs are
+skipped, interrupted ones resumed) -> evaluate every method and learning from scratch
+on both meta-test splits for each number of demos -> results.json/csv, EVD plots.
+Prints the time it took. The `paper` config runs unchanged on a GPU.
+"""
+
+import argparse
+import time
+from pathlib import Path
+
+from jmandril import config, report, train
+from jmandril.config import METHODS
+from jmandril.envs.spriteworld import dataset
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--data", default="data/spriteworld")
+    parser.add_argument("--out", default="runs/spriteworld-cpu")
+    parser.add_argument("--config", default="cpu")
+    parser.add_argument("--demos", default="1,2,3,5,10,20")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    t0 = time.perf_counter()
+    if not Path(args.data).exists():
+        dataset.generate(args.data, seed=args.seed)
+    cfg = config.load(args.config)
+    runs = []
+    for method in args.methods.split(","):
+        run = Path(args.out) / method
+        runs.append(str(run))
+        if (run / "summary.json").exists():
+            print(f"{run} is finished; skipping")
+            continue
+        print(f"training {method} into {run}")
+        train.train(method, cfg, data_dir=args.data, out=str(run),
+                    resume=(run / "run.json").exists(), config_name=args.config)
+    demos = [int(n) for n in args.demos.split(",")]
+    out = Path(args.out) / "eval-all"
+    results = report.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out))
+    for env in ("test", "train"):
+        report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
+    print(report.table(results))
+    print(report.table(results, "evd_train_hard"))
+    print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
+
+
+if __name__ == "__main__":
+    main()
