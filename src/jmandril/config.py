@@ -14,8 +14,9 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 class Config:
     """Hyper-parameters of a SpriteWorld training run (Table 2 names in brackets).
 
-    d_tr: "demos" (sampled demos of the training environment) or "expert" (its
-      cached exact expert visitations).
+    d_tr: MandRIL's inner loss: "demos" (sampled demos of the training environment)
+      or "expert" (its cached exact expert visitations). The conditional models
+      always take `train_demos` sampled demos as their input.
     d_test: "same_env" (20 other demos of the training environment, disjoint from
       D_tr) or "other_env" (the cached expert visitations of the task's second
       environment: the same units at new positions, as meta-test is scored).

@@ -81,8 +81,6 @@ def train(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}.")
-    if methods.is_conditional(method) and cfg.d_tr != "demos":
-        raise ValueError(f"{method} conditions on demos: it needs d_tr='demos'.")
     manifest = dataset_lib.read_manifest(data_dir)  # clear error before anything compiles
     train_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_train"))
     val_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
