@@ -82,7 +82,9 @@ def evaluate_runs(
                 cell[str(n)] = {k: evaluate.mean_ci(v[:, step]) for k, v in scores.items()}
                 cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
                     scores["evd_test_hard"][:, 0])
-                cell[str(n)]["curve_evd_test_hard"] = scores["evd_test_hard"].mean(0).tolist()
+                for env in ("test", "train"):
+                    cell[str(n)][f"curve_evd_{env}_hard"] = (
+                        scores[f"evd_{env}_hard"].mean(0).tolist())
             if progress:
                 print(f"  {name:>9} demos={n:<3} step={step:<3} " + "  ".join(
                     f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
@@ -128,6 +130,12 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
                 for n in demos))
         lines.append(f"{name:>22} | " + " | ".join(cells))
     suffix = "test" if "test" in metric else "train"
+    if _prior(results, TEST_SPLITS[0], suffix) is not None:
+        cells = []
+        for split in TEST_SPLITS:
+            cells.append("  ".join(f"{_prior(results, split, suffix):6.2f}      "
+                                   for _ in demos))
+        lines.append(f"{'ref: MandRIL prior':>22} | " + " | ".join(cells))
     for ref in ("zero", "goal_unknown_oracle", "true"):
         cells = []
         for split in TEST_SPLITS:
@@ -135,6 +143,16 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
             cells.append("  ".join(f"{mean:6.2f}+-{ci:4.2f}" for _ in demos))
         lines.append(f"{'ref: ' + ref:>22} | " + " | ".join(cells))
     return "\n".join(lines)
+
+
+def _prior(results: dict, split: str, env: str) -> float | None:
+    """MandRIL's EVD before adaptation (step 0), averaged over the demo counts."""
+    per = results["methods"].get("mandril")
+    if per is None:
+        return None
+    key = f"curve_evd_{env}_hard"
+    curves = [cell[key][0] for cell in per["splits"][split].values() if key in cell]
+    return float(np.mean(curves)) if curves else None
 
 
 def plot(results: dict, out: str, metric_env: str = "test") -> None:
@@ -160,6 +178,9 @@ def plot(results: dict, out: str, metric_env: str = "test") -> None:
         for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
             ax.axhline(refs[f"{ref}_{metric_env}"][0], color="gray", ls=style, lw=1,
                        label=f"ref: {ref.replace('_', ' ')}")
+        prior = _prior(results, split, metric_env)
+        if prior is not None:
+            ax.axhline(prior, color="tab:blue", ls="-.", lw=1, label="ref: MandRIL prior")
         ax.set_title(f"{split.replace('test_', '').replace('_', ' ')} ({metric_env} env.)")
         ax.set_xlabel("demonstrations")
         ax.set_xscale("log")
