@@ -180,7 +180,7 @@ def plot(results: dict, out: str, metric_env: str = "test") -> None:
                        label=f"ref: {ref.replace('_', ' ')}")
         prior = _prior(results, split, metric_env)
         if prior is not None:
-            ax.axhline(prior, color="tab:blue", ls="-.", lw=1, label="ref: MandRIL prior")
+            ax.axhline(prior, color="black", ls="-.", lw=1, label="ref: MandRIL prior")
         ax.set_title(f"{split.replace('test_', '').replace('_', ' ')} ({metric_env} env.)")
         ax.set_xlabel("demonstrations")
         ax.set_xscale("log")
