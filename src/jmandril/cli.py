@@ -45,6 +45,14 @@ def _show_spriteworld(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _show_rewards(args: argparse.Namespace) -> None:
+    from jmandril.envs.spriteworld import show
+
+    show.show_rewards(args.run, args.data, args.out, split=args.split, tasks=args.tasks,
+                      demos=args.demos)
+    print(f"wrote {args.out}")
+
+
 def _show_sprites(args: argparse.Namespace) -> None:
     from jmandril.envs.spriteworld import show
 
@@ -124,6 +132,14 @@ def build_parser() -> argparse.ArgumentParser:
     show_sw.add_argument("--split", default="meta_val")
     show_sw.add_argument("--tasks", type=int, default=4)
     show_sw.set_defaults(func=_show_spriteworld)
+    show_rw = show_what.add_parser("rewards", help="true cost vs learned rewards of a run")
+    show_rw.add_argument("run", help="run directory")
+    show_rw.add_argument("--data", default="data/spriteworld")
+    show_rw.add_argument("--out", required=True, help="PNG to write")
+    show_rw.add_argument("--split", default="test_new_positions")
+    show_rw.add_argument("--tasks", type=int, default=3)
+    show_rw.add_argument("--demos", type=int, default=5)
+    show_rw.set_defaults(func=_show_rewards)
     show_sprites = show_what.add_parser("sprites", help="the sprite sheet")
     show_sprites.add_argument("--out", required=True, help="PNG to write")
     show_sprites.set_defaults(func=_show_sprites)

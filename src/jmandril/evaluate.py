@@ -135,3 +135,31 @@ def mean_ci(x: np.ndarray) -> tuple[float, float]:
     x = np.asarray(x, np.float64)
     half = 1.96 * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
     return float(x.mean()), float(half)
+
+
+def adapted_rewards(
+    method: str, cfg: Config, params, data: methods.DeviceSplit, task: int, *,
+    num_demos: int, steps: int, lr: float, optimizer: str = "sgd", key=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Returns one task's test-environment reward [S] before and after adaptation.
+
+    Uses the same rule as `adapt_and_score` (`params=None` with `key`: from scratch).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    fn = methods.reward_fn(method, cfg)
+    if params is None:
+        params = methods.init_params(method, cfg, key)
+    target = maml.demo_target(mdp, data.image[task, 0], data.demo_states[task, 0, :num_demos])
+    tx = optax.sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    state = tx.init(params)
+    step = jax.jit(lambda p, s: _sgd_step(tx, p, s, mdp, fn, target))
+    before = np.asarray(fn(params, data.image[task, 1]))
+    for _ in range(steps):
+        params, state = step(params, state)
+    return before, np.asarray(fn(params, data.image[task, 1]))
+
+
+def _sgd_step(tx, params, state, mdp, fn, target):
+    grads = jax.grad(maml.irl_loss)(params, mdp, fn, target)
+    updates, state = tx.update(grads, state, params)
+    return optax.apply_updates(params, updates), state

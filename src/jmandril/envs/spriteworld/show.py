@@ -85,3 +85,50 @@ def show_dataset(
     fig.tight_layout()
     _save(fig, out)
     plt.close(fig)
+
+
+def show_rewards(
+    run_dir: str, root: str | os.PathLike, out: str | os.PathLike, *,
+    split: str = "test_new_positions", tasks: int = 3, demos: int = 5,
+) -> None:
+    """Draws, per task, the true cost beside the learned reward (test environment)
+    before and after adaptation on `demos` demos, for a run and for learning from
+    scratch. Rewards are drawn negated, as costs, so that all panels read alike."""
+    import jax
+
+    from jmandril import evaluate, methods
+    from jmandril import train as train_lib
+
+    plt = _pyplot()
+    method, cfg, params = train_lib.load_params(run_dir, "best")
+    data = methods.to_device(dataset_lib.load_split(root, split))
+    tasks = min(tasks, data.num_tasks)
+    fig, axes = plt.subplots(tasks, 5, figsize=(13, 2.8 * tasks), squeeze=False)
+    for row in range(tasks):
+        prior, adapted = evaluate.adapted_rewards(
+            method, cfg, params, data, row, num_demos=demos, steps=cfg.adapt_steps,
+            lr=cfg.inner_lr)
+        init, scratch = evaluate.adapted_rewards(
+            method, cfg, None, data, row, num_demos=demos, steps=cfg.scratch_steps,
+            lr=cfg.scratch_lr, optimizer="adam", key=jax.random.key(row))
+        del init
+        panels = [
+            (np.asarray(data.image[row, 1]), "test env. image"),
+            (np.asarray(data.cost[row, 1]), "true cost"),
+            (-prior, f"{method} prior (-reward)"),
+            (-adapted, f"{method} after {cfg.adapt_steps} steps"),
+            (-scratch, f"scratch after {cfg.scratch_steps} steps"),
+        ]
+        for ax, (pic, title) in zip(axes[row], panels, strict=True):
+            if pic.ndim == 1:
+                ax.imshow(pic.reshape(20, 20), cmap="magma_r")
+            else:
+                ax.imshow(pic)
+            ax.set_title(title, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle(f"{split}: rewards learned from {demos} demos of the training environment, "
+                 "shown in the test environment", fontsize=10)
+    fig.tight_layout()
+    _save(fig, out)
+    plt.close(fig)
