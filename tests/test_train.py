@@ -129,3 +129,25 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
     assert ref["goal_unknown_oracle_test"].mean() < ref["zero_test"].mean()
     with pytest.raises(ValueError, match="num_demos"):
         evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
+
+
+def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
+    from jmandril import report
+
+    cfg = _cfg(meta_steps=1, adapt_steps=2, scratch_steps=2)
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "m"), progress=False)
+    results = report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
+                                   out=str(tmp_path / "eval"), progress=False)
+    assert set(results["methods"]) == {"mandril", "scratch"}
+    cell = results["methods"]["mandril"]["splits"]["test_new_sprites"]["2"]
+    assert len(cell["curve_evd_test_hard"]) == 3  # before and after each of 2 steps
+    mean, ci = cell["evd_test_hard"]
+    assert mean >= -1e-3 and ci >= 0
+    saved = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert saved["data_seed"] == 11 and saved["demos"] == [2]
+    rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
+    assert rows[0] == "method,split,demos,metric,mean,ci95" and len(rows) > 2 * 2 * 4
+    text = report.table(results)
+    assert "mandril" in text and "ref: goal_unknown_oracle" in text and "MandRIL prior" in text
+    report.plot(results, str(tmp_path / "eval" / "plot.png"))
+    assert (tmp_path / "eval" / "plot.png").read_bytes()[:4] == b"\x89PNG"
