@@ -8,6 +8,9 @@ the hard-optimal policy (the paper's metric) and for the soft (MaxEnt) policy.
 
 from __future__ import annotations
 
+import functools
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,41 +67,66 @@ def adapt_and_score(
     half = data.num_demos // 2
     if not 1 <= num_demos <= half:
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
-    mdp = task_lib.spriteworld_mdp()
-    fn = methods.reward_fn(method, cfg)
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
+    compiled = _compiled(method, cfg, float(lr), optimizer)
 
     if methods.is_conditional(method):
-        score = jax.jit(jax.vmap(lambda i: _score(
-            fn, params, data, i, lambda e: (data.image[i, e], demos[i]))))
-        out = score(jnp.arange(n))
+        out = compiled.score_conditional(params, data, demos)
         return {k: np.asarray(v)[:, None] for k, v in out.items()}
 
     if params is None:
         params = jax.vmap(lambda k: methods.init_params(method, cfg, k))(jax.random.split(key, n))
     else:
         params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
+    targets = compiled.targets(data, demos)
+    opt_state = jax.vmap(compiled.tx.init)(params)
+    history = {k: [] for k in METRICS}
+    for t in range(steps + 1):
+        if t:
+            params, opt_state = compiled.step(params, opt_state, targets)
+        for k, v in compiled.score(params, data).items():
+            history[k].append(np.asarray(v))
+    return {k: np.stack(v, axis=1) for k, v in history.items()}
+
+
+@functools.cache
+def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.SimpleNamespace:
+    """Jitted adaptation and scoring functions, built once per (method, config, rule).
+
+    Data, demos and targets are arguments, not closed-over constants, so evaluating
+    more splits and demo counts reuses the compiled code (same shapes: no retrace).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    fn = methods.reward_fn(method, cfg)
     tx = optax.sgd(lr) if optimizer == "sgd" else optax.adam(lr)
-    targets = jax.vmap(lambda i: maml.demo_target(mdp, data.image[i, 0], demos[i]))(jnp.arange(n))
 
     @jax.jit
-    def step(params, opt_state):
+    def step(params, opt_state, targets):
         def one(p, s, t):
             g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
             upd, s = tx.update(g, s, p)
             return optax.apply_updates(p, upd), s
         return jax.vmap(one)(params, opt_state, targets)
 
-    score = jax.jit(jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e])))
-    opt_state = jax.vmap(tx.init)(params)
-    history = {k: [] for k in METRICS}
-    for t in range(steps + 1):
-        if t:
-            params, opt_state = step(params, opt_state)
-        for k, v in score(params, jnp.arange(n)).items():
-            history[k].append(np.asarray(v))
-    return {k: np.stack(v, axis=1) for k, v in history.items()}
+    @jax.jit
+    def score(params, data):
+        return jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e]))(
+            params, jnp.arange(data.num_tasks))
+
+    @jax.jit
+    def score_conditional(params, data, demos):
+        return jax.vmap(lambda i: _score(
+            fn, params, data, i, lambda e: (data.image[i, e], demos[i])))(
+            jnp.arange(data.num_tasks))
+
+    @jax.jit
+    def targets(data, demos):
+        return jax.vmap(lambda i: maml.demo_target(mdp, data.image[i, 0], demos[i]))(
+            jnp.arange(data.num_tasks))
+
+    return types.SimpleNamespace(tx=tx, step=step, score=score,
+                                 score_conditional=score_conditional, targets=targets)
 
 
 def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[str, np.ndarray]:
