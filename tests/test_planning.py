@@ -244,6 +244,82 @@ def test_batched_equals_looped_and_compiles_once():
         np.testing.assert_allclose(out, looped, rtol=1e-12)
 
 
+def _vmapped_values_and_visitations(mdp, rewards):
+    def one(r):
+        values, lp = planning.soft_value_iteration(mdp, r)
+        return values, planning.state_visitations(mdp, lp)
+
+    return jax.vmap(one)(rewards)
+
+
+def _batched_case(name, tiny_stochastic):
+    P, init, _ = tiny_stochastic
+    key = jax.random.key(5)
+    if name == "masked grid, state rewards":
+        return _masked_mdp(jnp.float64), jax.random.normal(key, (4, 9))
+    if name == "clipped grid, state-action rewards":
+        return grid_mdp(3, 4, horizon=5, discount=0.9), jax.random.normal(key, (3, 12, 8))
+    return TabularMDP.from_transitions(P, init, horizon=4, discount=0.95), (
+        jax.random.normal(key, (5, 3)))
+
+
+@pytest.mark.parametrize(
+    "name", ["masked grid, state rewards", "clipped grid, state-action rewards", "stochastic"]
+)
+def test_soft_visitations_batched_equals_vmap_in_values_and_derivatives(name, tiny_stochastic):
+    m, rewards = _batched_case(name, tiny_stochastic)
+    batch, num_states = rewards.shape[0], m.num_states
+    values, visits = planning.soft_visitations_batched(m, rewards)
+    chex.assert_shape([values, visits], (batch, m.horizon + 1, num_states))
+    ref_values, ref_visits = _vmapped_values_and_visitations(m, rewards)
+    np.testing.assert_allclose(values, ref_values, atol=1e-12)
+    np.testing.assert_allclose(visits, ref_visits, atol=1e-12)
+
+    # A scalar that mixes both outputs nonlinearly; first and second order.
+    weights = jax.random.normal(jax.random.key(6), (m.horizon + 1, num_states))
+
+    def scalar(fn, r):
+        v, d = fn(m, r)
+        return jnp.sum(v[:, 0] * m.init) + jnp.sum(jnp.sin(d) * weights)
+
+    def fast(r):
+        return scalar(planning.soft_visitations_batched, r)
+
+    def slow(r):
+        return scalar(_vmapped_values_and_visitations, r)
+
+    np.testing.assert_allclose(jax.grad(fast)(rewards), jax.grad(slow)(rewards), atol=1e-10)
+    tangent = jax.random.normal(jax.random.key(7), rewards.shape)
+    hvp_fast = jax.jvp(jax.grad(fast), (rewards,), (tangent,))[1]
+    hvp_slow = jax.jvp(jax.grad(slow), (rewards,), (tangent,))[1]
+    np.testing.assert_allclose(hvp_fast, hvp_slow, atol=1e-9)
+
+
+def test_soft_visitations_batched_is_finite_and_precise_in_float32():
+    m = _masked_mdp(jnp.float32)
+    rewards = jnp.stack([
+        -1e30 * jnp.abs(jax.random.normal(jax.random.key(0), (9,), jnp.float32)),
+        1e4 * jax.random.normal(jax.random.key(1), (9,), jnp.float32),
+        jax.random.normal(jax.random.key(2), (9,), jnp.float32),
+    ])
+    values, visits = planning.soft_visitations_batched(m, rewards)
+    chex.assert_type([values, visits], jnp.float32)
+    assert bool(jnp.all(jnp.isfinite(values))) and bool(jnp.all(jnp.isfinite(visits)))
+    _, ref = _vmapped_values_and_visitations(m, rewards)
+    np.testing.assert_allclose(visits, ref, atol=1e-6)
+    np.testing.assert_allclose(visits.sum(-1), 1.0, rtol=1e-5)
+    g = jax.grad(lambda r: jnp.sum(planning.soft_visitations_batched(m, r)[1] ** 2))(rewards)
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_soft_visitations_batched_rejects_wrong_shapes():
+    m = grid_mdp(3, 3, horizon=4)
+    with pytest.raises(AssertionError):
+        planning.soft_visitations_batched(m, jnp.ones((2, 8)))
+    with pytest.raises(AssertionError):
+        planning.soft_visitations_batched(m, jnp.ones((2, 9, 7)))
+
+
 def test_vmap_over_a_batch_of_stochastic_mdps(tiny_stochastic):
     P, init, r = tiny_stochastic
     rng = np.random.default_rng(1)

@@ -53,8 +53,12 @@ def bench_planner(
 ) -> dict:
     """Times soft value iteration + state visitations, single and batched.
 
+    `median_ms_per_task_batched` is `planning.soft_visitations_batched` on `tasks`
+    rewards sharing the reference dynamics; `median_ms_per_task_vmap` is the plain
+    `jax.vmap` of the one-task functions, for comparison.
+
     Args:
-      tasks: batch size of the vmapped call (one shared dynamics, one reward each).
+      tasks: batch size (one shared dynamics, one reward each).
       repeats: timed repetitions (median reported).
       imitation_occupancy: optional .npy of imitation's D [T+1, S] on the reference
         MDP (`imitation_solver.py --save-occupancy`), to report the max difference.
@@ -62,10 +66,12 @@ def bench_planner(
     mdp, reward_np = imitation_reference_mdp()
     reward = jnp.asarray(reward_np, jnp.float32)
     single = jax.jit(_solve)
-    batched = jax.jit(jax.vmap(_solve, in_axes=(None, 0)))
+    vmapped = jax.jit(jax.vmap(_solve, in_axes=(None, 0)))
+    batched = jax.jit(lambda m, r: planning.soft_visitations_batched(m, r)[1])
     rewards = jax.random.normal(jax.random.key(0), (tasks, mdp.num_states))
     t_single = median_seconds(lambda: single(mdp, reward), repeats=repeats * 5)
     t_batched = median_seconds(lambda: batched(mdp, rewards), repeats=repeats)
+    t_vmap = median_seconds(lambda: vmapped(mdp, rewards), repeats=repeats)
     out = {
         "impl": "jmandril",
         "jax": jax.__version__,
@@ -78,6 +84,10 @@ def bench_planner(
         "tasks_batched": tasks,
         "median_ms_per_task_single": 1e3 * t_single,
         "median_ms_per_task_batched": 1e3 * t_batched / tasks,
+        "median_ms_per_task_vmap": 1e3 * t_vmap / tasks,
+        "max_abs_diff_batched_vs_vmap": float(
+            jnp.abs(batched(mdp, rewards) - vmapped(mdp, rewards)).max()
+        ),
     }
     if imitation_occupancy:
         ref = np.load(imitation_occupancy)
@@ -85,6 +95,8 @@ def bench_planner(
         if ref.shape != ours.shape:
             raise ValueError(f"{imitation_occupancy}: shape {ref.shape}, expected {ours.shape}.")
         out["max_abs_diff_vs_imitation"] = float(np.abs(ref - ours).max())
+        ours_b = np.asarray(batched(mdp, reward[None]), np.float64)[0]
+        out["max_abs_diff_batched_vs_imitation"] = float(np.abs(ref - ours_b).max())
     return out
 
 

@@ -102,7 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     planner = bench_cases.add_parser(
         "planner", help="soft value iteration + visitations, 400 states, 8 actions, T=15"
     )
-    planner.add_argument("--tasks", type=int, default=1000, help="batch size of the vmap")
+    planner.add_argument(
+        "--tasks", type=int, default=1000, help="number of tasks sharing the dynamics"
+    )
     planner.add_argument("--repeats", type=int, default=20)
     planner.add_argument(
         "--imitation-occupancy",

@@ -232,6 +232,87 @@ def sample_trajectories(
     return jax.vmap(sample_trajectory, in_axes=(0, None, None))(keys, mdp, log_policy)
 
 
+# --- Many rewards on one shared dynamics -----------------------------------------
+#
+# `jax.vmap` of the functions above puts the batch first, so the gather V[next_state]
+# and the visitation scatter touch B strided elements per index on XLA:CPU, which is
+# what dominates their cost. The function below is the same computation written with
+# the batch as the trailing, contiguous axis, so each index moves one contiguous row
+# of B floats. It is plain jnp (differentiable to any order) and is tested equal to
+# the vmapped composition. It also never materialises the [B, T, S, A] policy: it
+# keeps each step's row max and log-normaliser and recomputes the policy in the
+# forward pass, which is exact to rounding (the same as `log_softmax`).
+
+
+def _expected_next_batch_last(mdp: TabularMDP, values: jax.Array) -> jax.Array:
+    """E[V(s')] as [S, A, B] for values [S, B]."""
+    if mdp.next_state is not None:
+        return values[mdp.next_state]
+    return jnp.einsum("sap,pb->sab", mdp.transition, values)
+
+
+def _push_forward_batch_last(mdp: TabularMDP, state_action: jax.Array) -> jax.Array:
+    """Next-state measure [S, B] of a state-action measure [S, A, B]."""
+    if mdp.next_state is not None:
+        flat = state_action.reshape(-1, state_action.shape[-1])
+        zeros = jnp.zeros((mdp.num_states, flat.shape[-1]), flat.dtype)
+        return zeros.at[mdp.next_state.reshape(-1)].add(flat)
+    return jnp.einsum("sab,sap->pb", state_action, mdp.transition)
+
+
+def soft_visitations_batched(mdp: TabularMDP, rewards: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Soft value iteration and state visitations for many rewards on one MDP.
+
+    Equal (to rounding) to `jax.vmap` of `soft_value_iteration` followed by
+    `state_visitations`, but several times faster on CPU; see the note above.
+
+    Args:
+      mdp: the MDP shared by every task (not batched).
+      rewards: [B, S] or [B, S, A] float.
+
+    Returns:
+      values: [B, T+1, S], with values[:, T] = 0.
+      visitations: [B, T+1, S], row 0 the initial distribution.
+    """
+    num_states, num_actions = mdp.num_states, mdp.num_actions
+    if rewards.ndim == 2:
+        chex.assert_shape(rewards, (None, num_states))
+        r = rewards.T[:, None, :]  # [S, 1, B]
+    else:
+        chex.assert_shape(rewards, (None, num_states, num_actions))
+        r = rewards.transpose(1, 2, 0)  # [S, A, B]
+    batch = rewards.shape[0]
+    mask = None if mdp.action_mask is None else mdp.action_mask[:, :, None]
+
+    def _q(v_next):
+        q = r + mdp.discount * _expected_next_batch_last(mdp, v_next)  # [S, A, B]
+        return q if mask is None else jnp.where(mask, q, -jnp.inf)
+
+    def _backup(v_next, _):
+        q = _q(v_next)
+        top = jax.lax.stop_gradient(jnp.max(q, axis=1))  # [S, B]
+        log_norm = jnp.log(jnp.sum(jnp.exp(q - top[:, None]), axis=1))  # [S, B]
+        v = top + log_norm
+        return v, (v, top, log_norm)
+
+    v_end = jnp.zeros((num_states, batch), r.dtype)
+    _, (values, tops, log_norms) = jax.lax.scan(
+        _backup, v_end, None, length=mdp.horizon, reverse=True
+    )
+    values = jnp.concatenate([values, v_end[None]])  # [T+1, S, B]
+
+    def _push(d, inputs):
+        v_next, top, log_norm = inputs
+        log_pi = _q(v_next) - top[:, None] - log_norm[:, None]
+        d_next = _push_forward_batch_last(mdp, d[:, None] * jnp.exp(log_pi))
+        return d_next, d_next
+
+    d0 = jnp.broadcast_to(mdp.init.astype(r.dtype)[:, None], (num_states, batch))
+    _, rows = jax.lax.scan(_push, d0, (values[1:], tops, log_norms))
+    visitations = jnp.concatenate([d0[None], rows])
+    return values.transpose(2, 0, 1), visitations.transpose(2, 0, 1)
+
+
 __all__ = [
     "LOG_ZERO",
     "soft_value_iteration",
@@ -245,4 +326,5 @@ __all__ = [
     "push_forward",
     "sample_trajectory",
     "sample_trajectories",
+    "soft_visitations_batched",
 ]

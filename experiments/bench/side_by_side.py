@@ -1,0 +1,89 @@
+"""Runs jmandril's benchmarks beside the peers in ../shared/peers, in alternating
+rounds on one machine, and prints the ratios (the only figures that survive noise).
+
+    python3 -m venv /tmp/imitref && /tmp/imitref/bin/pip install torch==2.13.0 imitation==1.0.1
+    .venv/bin/python experiments/bench/side_by_side.py --peer-python /tmp/imitref/bin/python
+
+Each round runs the peer in its own process, then jmandril in its own process (so
+neither warms the other's caches), and reports peer_time / jmandril_time per round
+and the median over rounds. Use --cases to pick planner, meta-step-1, meta-step-3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+PEERS = ROOT.parent / "shared" / "peers"
+JMANDRIL = [sys.executable, "-m", "jmandril.cli"]
+
+
+def _run_json(cmd: list[str]) -> dict:
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _planner_round(peer_python: str, tmp: str) -> dict:
+    occ = f"{tmp}/imitation_D.npy"
+    peer = _run_json([peer_python, str(PEERS / "imitation_solver.py"), "--json",
+                      "--save-occupancy", occ])
+    ours = _run_json(JMANDRIL + ["bench", "planner", "--json", "--imitation-occupancy", occ])
+    peer_ms = peer["median_ms_per_task"]
+    return {
+        "imitation_ms": peer_ms,
+        "single_ms": ours["median_ms_per_task_single"],
+        "batched_ms": ours["median_ms_per_task_batched"],
+        "vmap_ms": ours["median_ms_per_task_vmap"],
+        "speedup_single": peer_ms / ours["median_ms_per_task_single"],
+        "speedup_batched": peer_ms / ours["median_ms_per_task_batched"],
+        "speedup_vmap": peer_ms / ours["median_ms_per_task_vmap"],
+        "max_abs_diff_vs_imitation": max(ours["max_abs_diff_vs_imitation"],
+                                         ours["max_abs_diff_batched_vs_imitation"]),
+    }
+
+
+def _meta_step_round(peer_python: str, inner_steps: int, tasks: int) -> dict:
+    args = ["--tasks", str(tasks), "--inner-steps", str(inner_steps), "--json"]
+    peer = _run_json([peer_python, str(PEERS / "torch_mandril_step.py")] + args)
+    ours = _run_json(JMANDRIL + ["bench", "meta-step"] + args)
+    peer_s = peer.get("median_s", peer.get("median_seconds"))
+    return {"torch_s": peer_s, "jmandril_s": ours["median_s"],
+            "time_ratio_jmandril_over_torch": ours["median_s"] / peer_s}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--peer-python", required=True,
+                        help="python of a venv with torch==2.13.0 imitation==1.0.1")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--cases", default="planner,meta-step-1,meta-step-3")
+    parser.add_argument("--tasks", type=int, default=16, help="tasks per meta-step")
+    args = parser.parse_args(argv)
+    if not (PEERS / "imitation_solver.py").exists():
+        sys.exit(f"peers not found at {PEERS}")
+    summary = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in args.cases.split(","):
+            rounds = []
+            for i in range(args.rounds):
+                if case == "planner":
+                    r = _planner_round(args.peer_python, tmp)
+                elif case.startswith("meta-step-"):
+                    r = _meta_step_round(args.peer_python, int(case.rsplit("-", 1)[1]),
+                                         args.tasks)
+                else:
+                    sys.exit(f"unknown case {case!r}: use planner, meta-step-1, meta-step-3")
+                print(json.dumps({"case": case, "round": i, **r}), flush=True)
+                rounds.append(r)
+            summary[case] = {k: statistics.median(r[k] for r in rounds) for k in rounds[0]}
+    print(json.dumps({"median_over_rounds": summary}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
