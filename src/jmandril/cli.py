@@ -73,7 +73,8 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
 def _train(args: argparse.Namespace) -> None:
     from jmandril import config, train
 
-    cfg = config.load(args.config, meta_steps=args.meta_steps)
+    overrides = config.parse_overrides(args.set)
+    cfg = config.load(args.config, meta_steps=args.meta_steps, **overrides)
     summary = train.train(args.method, cfg, data_dir=args.data, out=args.out,
                           resume=args.resume, config_name=args.config)
     print(summary)
@@ -166,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     tr.add_argument("--resume", action="store_true", help="continue a killed run")
     tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
+    tr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config key (VALUE is JSON), e.g. --set d_test=same_env")
     tr.set_defaults(func=_train)
 
     ev = commands.add_parser("evaluate", help="adapt and score runs on the meta-test splits")

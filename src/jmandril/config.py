@@ -89,6 +89,20 @@ def from_dict(raw: dict, *, source: str = "config") -> Config:
     return Config(**raw)
 
 
+def parse_overrides(items: list[str] | None) -> dict:
+    """Parses ["KEY=VALUE", ...] (VALUE as JSON, else a string) into overrides."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}.")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def available() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
 
