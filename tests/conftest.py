@@ -76,3 +76,14 @@ def tiny_deterministic():
     init[1] = 1.0
     r = rng.normal(size=S)
     return nxt, init, r
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory):
+    """A tiny SpriteWorld data set shared by the training tests."""
+    from jmandril.envs import spriteworld as sw
+
+    root = tmp_path_factory.mktemp("tiny") / "data"
+    sizes = {"meta_train": 12, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
+    sw.generate(root, seed=11, sizes=sizes, num_demos=4, progress=False)
+    return root

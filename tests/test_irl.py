@@ -147,8 +147,9 @@ def test_second_order_derivative_through_one_inner_step_matches_finite_differenc
     grad = jax.grad(meta_loss)(theta)
     flat, unravel = ravel_pytree(theta)
     eps = 1e-6
+    loss = jax.jit(meta_loss)  # one compile for the 2 x 15 evaluations
     fd = np.array([
-        (meta_loss(unravel(flat + eps * e)) - meta_loss(unravel(flat - eps * e))) / (2 * eps)
+        (loss(unravel(flat + eps * e)) - loss(unravel(flat - eps * e))) / (2 * eps)
         for e in np.eye(flat.size)
     ])
     np.testing.assert_allclose(ravel_pytree(grad)[0], fd, rtol=1e-6, atol=1e-8)

@@ -53,7 +53,7 @@ def test_reward_cnn_maps_an_image_to_400_rewards_and_matches_flax_conv():
             x = nn.relu(nn.Conv(8, (4, 4), (2, 2), padding=1)(x))
             x = nn.relu(nn.Conv(4, (3, 3), padding=1)(x))
             x = nn.relu(nn.Conv(4, (3, 3), padding=1)(x))
-            return nn.Conv(1, (1, 1))(x).reshape(-1)
+            return nn.Conv(1, (1, 1), use_bias=False)(x).reshape(-1)
 
     renamed = {"params": {k: v for k, v in params["params"].items()}}
     np.testing.assert_allclose(Reference().apply(renamed, image), reward, rtol=1e-5, atol=1e-6)
@@ -97,6 +97,7 @@ def _tiny_problem():
 def test_meta_gradient_matches_finite_differences(inner_steps):
     mdp, reward_fn, theta, task = _tiny_problem()
 
+    @jax.jit  # one compile for the 2 x P evaluations below
     def f(th):
         return maml.meta_loss(th, mdp, reward_fn, task, inner_steps=inner_steps, inner_lr=0.2)
 

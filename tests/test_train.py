@@ -11,14 +11,6 @@ TINY = dict(widths=(4, 4, 4, 4), batch_size=4, meta_steps=6, eval_every=3,
             checkpoint_every=2, val_tasks=4, inner_lr=0.05, outer_lr=0.01)
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny") / "data"
-    sizes = {"meta_train": 12, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
-    sw.generate(root, seed=11, sizes=sizes, num_demos=4, progress=False)
-    return root
-
-
 def _cfg(**kw):
     return config.from_dict({**TINY, **kw})
 

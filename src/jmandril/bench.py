@@ -143,3 +143,55 @@ def bench_meta_step(
         "compile_s": compile_s,
         "median_s": median_seconds(lambda: grad(params, batch), repeats=repeats, warmup=0),
     }
+
+
+def bench_meta_step_devices(
+    counts: list[int], *, tasks: int = 16, inner_steps: int = 1, demos: int = 1,
+    repeats: int = 5, task_map: str = "unroll", widths=(256, 128, 64, 64), chunk: int = 4,
+) -> dict:
+    """Times the data-parallel meta-gradient (`parallel.make_value_and_grad`) on each
+    device count: the same tasks as `bench_meta_step`, split over the devices.
+
+    On a CPU the "devices" are forced host devices sharing the same cores, so the
+    ideal speed-up is 1.0: this measures the overhead of sharding, not a gain.
+    """
+    from jmandril import maml, nets, parallel
+    from jmandril.envs.spriteworld import task as task_lib
+
+    mdp = task_lib.spriteworld_mdp()
+    net = nets.RewardCNN(tuple(widths))
+    params0 = net.init(jax.random.key(0), jnp.zeros((80, 80, 3)))
+    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
+    images = np.asarray(jax.random.uniform(k1, (tasks, 80, 80, 3)))
+    s_tr = np.asarray(jax.random.randint(k2, (tasks, demos, mdp.horizon + 1), 0, 400))
+    s_te = np.asarray(jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, 400))
+    batch = jax.vmap(lambda im, a, b: maml.MetaTask(
+        maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
+    batch = jax.tree_util.tree_map(np.asarray, batch)
+
+    def slot_loss(params, key, task, slot):
+        return maml.meta_loss(params, mdp, net.apply, task, inner_steps=inner_steps,
+                              inner_lr=1e-3)
+
+    rows = []
+    for n in counts:
+        mesh = parallel.make_mesh(n, tasks)
+        grad = parallel.make_value_and_grad(slot_loss, mesh, batch_size=tasks, chunk=chunk,
+                                            task_map=task_map)
+        params = parallel.replicate(params0, mesh)
+        data = parallel.shard_slots(batch, mesh, tasks)
+        key = jax.random.key(0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(grad(params, key, data))
+        compile_s = time.perf_counter() - t0
+        median = median_seconds(lambda g=grad, p=params, d=data, k=key: g(p, k, d),
+                                repeats=repeats, warmup=0)
+        rows.append({"devices": n, "compile_s": compile_s, "median_s": median,
+                     "tasks_per_s": tasks / median})
+    base = rows[0]["median_s"] * rows[0]["devices"]
+    for row in rows:
+        row["speedup_vs_first"] = rows[0]["median_s"] / row["median_s"]
+        row["scaling_efficiency"] = base / (row["median_s"] * row["devices"])
+    return {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
+            "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
+            "demos": demos, "task_map": task_map, "chunk": chunk, "by_devices": rows}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -61,6 +62,22 @@ def _show_sprites(args: argparse.Namespace) -> None:
 
 
 def _bench_meta_step(args: argparse.Namespace) -> None:
+    if args.devices:
+        counts = [int(n) for n in args.devices.split(",")]
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags:
+            # Only the CPU platform reads this, and only before JAX starts: on a CPU
+            # machine it makes max(counts) "devices" that share the cores.
+            os.environ["XLA_FLAGS"] = (
+                f"{flags} --xla_force_host_platform_device_count={max(counts)}").strip()
+        from jmandril import bench
+
+        for k in args.inner_steps:
+            result = bench.bench_meta_step_devices(
+                counts, tasks=args.tasks, inner_steps=k, demos=args.demos,
+                repeats=args.repeats, task_map=args.task_map, chunk=args.chunk)
+            bench.print_result(result, args.json)
+        return
     from jmandril import bench
 
     for k in args.inner_steps:
@@ -71,13 +88,28 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> None:
-    from jmandril import config, train
+    from jmandril import config, parallel
+
+    if args.coordinator or args.num_processes > 1:
+        # Before anything else touches JAX: the run then spans every process's devices.
+        if not args.coordinator or args.process_id is None:
+            raise ValueError("several processes need --coordinator HOST:PORT, "
+                             "--num-processes N and --process-id I.")
+        parallel.initialize(args.coordinator, args.num_processes, args.process_id)
+    from jmandril import train
 
     overrides = config.parse_overrides(args.set)
     cfg = config.load(args.config, meta_steps=args.meta_steps, **overrides)
     summary = train.train(args.method, cfg, data_dir=args.data, out=args.out,
-                          resume=args.resume, config_name=args.config)
-    print(summary)
+                          resume=args.resume, config_name=args.config, devices=args.devices)
+    if jax_process_index() == 0:
+        print(summary)
+
+
+def jax_process_index() -> int:
+    import jax
+
+    return jax.process_index()
 
 
 def _evaluate(args: argparse.Namespace) -> None:
@@ -155,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"])
     meta.add_argument("--chunk", type=int, default=4,
                       help="tasks per compiled call (0: the whole batch in one call)")
+    meta.add_argument("--devices", default=None, metavar="N,N,...",
+                      help="time the data-parallel step on each device count, e.g. 1,2,4,8 "
+                           "(on a CPU, that many forced host devices sharing the cores)")
     meta.add_argument("--json", action="store_true")
     meta.set_defaults(func=_bench_meta_step)
 
@@ -167,6 +202,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     tr.add_argument("--resume", action="store_true", help="continue a killed run")
     tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
+    tr.add_argument("--devices", default="1",
+                    help="devices sharing each meta-batch: a count or 'auto' (all)")
+    tr.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                    help="multi-process run: the address of process 0")
+    tr.add_argument("--num-processes", type=int, default=1)
+    tr.add_argument("--process-id", type=int, default=None)
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config key (VALUE is JSON), e.g. --set d_test=same_env")
     tr.set_defaults(func=_train)

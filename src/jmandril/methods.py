@@ -1,7 +1,9 @@
 """The four SpriteWorld methods as (net, inputs, training objective) triples.
 
-A split of the data set lives on the device as `DeviceSplit`; batches are drawn from
-it inside `jit` with an explicit key, so no host round trip happens per step.
+A split of the data set lives on the device as `DeviceSplit`. For training, the
+meta-train split is laid out in strata [B, K, ...], one per batch slot, sharded over
+devices (`jmandril.parallel`); each slot draws its task inside `jit` with its own key,
+so no host round trip happens per step.
 
   mandril   Table 2 CNN on the image; MAML meta-objective (`maml.batch_meta_loss`).
   pretrain  the same CNN trained on every meta-train task's loss (averaged gradient),
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jmandril import maml, nets
+from jmandril import maml, nets, parallel
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import task as task_lib
@@ -50,15 +52,20 @@ class DeviceSplit:
         return self.demo_states.shape[2]
 
 
-def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit:
-    n = split.num_tasks if limit is None else min(limit, split.num_tasks)
-    return DeviceSplit(
-        image=jnp.asarray(split.image[:n]),
-        init=jnp.asarray(split.init[:n]),
-        cost=jnp.asarray(split.cost[:n]),
-        expert_counts=jnp.asarray(split.expert_visitations[:n, :, :-1].sum(2)),
-        demo_states=jnp.asarray(split.demo_states[:n].astype(np.int32)),
+def _device_fields(split: dataset_lib.Split) -> dict[str, np.ndarray]:
+    return dict(
+        image=split.image,
+        init=split.init,
+        cost=split.cost,
+        expert_counts=split.expert_visitations[:, :, :-1].sum(2),
+        demo_states=split.demo_states.astype(np.int32),
     )
+
+
+def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit:
+    """Puts a split (its first `limit` tasks) on the default device."""
+    n = split.num_tasks if limit is None else min(limit, split.num_tasks)
+    return DeviceSplit(**{k: jnp.asarray(v[:n]) for k, v in _device_fields(split).items()})
 
 
 def make_net(method: str, cfg: Config):
@@ -94,76 +101,99 @@ def init_params(method: str, cfg: Config, key: jax.Array):
     return net.init(key, image)
 
 
-def sample_meta_batch(
-    key: jax.Array, data: DeviceSplit, cfg: Config
+def sample_slot(
+    key: jax.Array, stratum: DeviceSplit, cfg: Config
 ) -> tuple[maml.MetaTask, jax.Array]:
-    """Draws a meta-batch of cfg.batch_size tasks (no host round trip; jittable).
+    """Draws one batch slot's task from its stratum (no host round trip; jittable).
+
+    Args:
+      key: the slot's key (`fold_in(step_key, slot)`).
+      stratum: the slot's candidate tasks, leaves [K, ...].
 
     Returns:
-      tasks: MetaTask with leading axis B; train targets per cfg.d_tr, test targets
-        per cfg.d_test.
-      train_states: [B, cfg.train_demos, T+1] the D_tr demos (the conditional
-        models' extra input).
+      task: MetaTask; train target per cfg.d_tr, test target per cfg.d_test.
+      train_states: [cfg.train_demos, T+1] the D_tr demos (the conditional models'
+        extra input).
     """
     mdp = task_lib.spriteworld_mdp()
-    key_tasks, key_demos = jax.random.split(key)
-    idx = jax.random.choice(key_tasks, data.num_tasks, (cfg.batch_size,), replace=False)
-    half = data.num_demos // 2  # demos [0, half) adapt; [half, K) are disjoint, for D_test
-
-    def one(i, key):
-        pick = jax.random.choice(key, half, (cfg.train_demos,), replace=False)
-        states = data.demo_states[i, 0, pick]
-        if cfg.d_tr == "demos":
-            train = maml.demo_target(mdp, data.image[i, 0], states)
-        else:
-            train = maml.IRLTarget(data.image[i, 0], data.init[i, 0], data.expert_counts[i, 0])
-        if cfg.d_test == "same_env":
-            test = maml.demo_target(mdp, data.image[i, 0], data.demo_states[i, 0, half:])
-        else:
-            test = maml.IRLTarget(data.image[i, 1], data.init[i, 1], data.expert_counts[i, 1])
-        return maml.MetaTask(train=train, test=test), states
-
-    return jax.vmap(one)(idx, jax.random.split(key_demos, cfg.batch_size))
+    key_task, key_demos = jax.random.split(key)
+    i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
+    half = stratum.num_demos // 2  # demos [0, half) adapt; [half, K) are disjoint, for D_test
+    pick = jax.random.choice(key_demos, half, (cfg.train_demos,), replace=False)
+    states = stratum.demo_states[i, 0, pick]
+    if cfg.d_tr == "demos":
+        train = maml.demo_target(mdp, stratum.image[i, 0], states)
+    else:
+        train = maml.IRLTarget(stratum.image[i, 0], stratum.init[i, 0],
+                               stratum.expert_counts[i, 0])
+    if cfg.d_test == "same_env":
+        test = maml.demo_target(mdp, stratum.image[i, 0], stratum.demo_states[i, 0, half:])
+    else:
+        test = maml.IRLTarget(stratum.image[i, 1], stratum.init[i, 1],
+                              stratum.expert_counts[i, 1])
+    return maml.MetaTask(train=train, test=test), states
 
 
-def objective(method: str, cfg: Config):
-    """Returns loss(params, key, data) -> scalar: the method's training objective."""
+def task_loss(method: str, cfg: Config):
+    """Returns loss(params, task, train_states) -> scalar: one task's training loss."""
     mdp = task_lib.spriteworld_mdp()
     fn = reward_fn(method, cfg)
 
-    def per_target(params, targets):
-        return jnp.mean(jax.vmap(lambda t: maml.irl_loss(params, mdp, fn, t))(targets))
-
-    def loss(params, key, data: DeviceSplit):
-        tasks, train_states = sample_meta_batch(key, data, cfg)
+    def loss(params, task: maml.MetaTask, train_states: jax.Array) -> jax.Array:
         if method == "mandril":
-            return maml.batch_meta_loss(
-                params, mdp, fn, tasks, inner_steps=cfg.inner_steps, inner_lr=cfg.inner_lr,
-                first_order=cfg.first_order, task_map=cfg.task_map,
-            )
-        if method == "pretrain":  # one net fitted to every task's environments
-            both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]),
-                                          tasks.train, tasks.test)
-            return per_target(params, both)
+            return maml.meta_loss(params, mdp, fn, task, inner_steps=cfg.inner_steps,
+                                  inner_lr=cfg.inner_lr, first_order=cfg.first_order)
+        if method == "pretrain":  # one net fitted to both of every task's environments
+            return 0.5 * (maml.irl_loss(params, mdp, fn, task.train)
+                          + maml.irl_loss(params, mdp, fn, task.test))
         # Conditional models: D_tr's demos are an input; the loss is D_test's.
-        return per_target(params, tasks.test.replace(inputs=(tasks.test.inputs, train_states)))
+        inputs = (task.test.inputs, train_states)
+        return maml.irl_loss(params, mdp, fn, task.test.replace(inputs=inputs))
 
     return loss
 
 
-def value_and_grad_fn(method: str, cfg: Config, data: DeviceSplit):
-    """Returns f(params, key) -> (loss, grads) of the method's objective on `data`.
+def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
+    """The loss of one meta-batch slot: sample its task, then `task_loss`."""
+    loss = task_loss(method, cfg)
 
-    MandRIL's runs `maml.make_meta_value_and_grad` over cfg.task_chunk tasks per
-    compiled call (bounded memory on the CPU); the others are one jitted call.
+    def fn(params, key, stratum: DeviceSplit, slot):
+        task, train_states = sample_slot(jax.random.fold_in(key, slot), stratum, cfg)
+        return loss(params, task, train_states)
+
+    return fn
+
+
+def load_train_strata(data_dir: str, cfg: Config, mesh) -> DeviceSplit:
+    """Loads this process's strata of meta-train as global [B, K, ...] arrays.
+
+    Only the rows of the slots on this process's devices are read from disk.
     """
-    if method != "mandril":
-        loss = objective(method, cfg)
-        return jax.jit(lambda params, key: jax.value_and_grad(loss)(params, key, data))
-    mdp = task_lib.spriteworld_mdp()
-    sample = jax.jit(lambda key: sample_meta_batch(key, data, cfg)[0])
-    meta = maml.make_meta_value_and_grad(
-        mdp, reward_fn(method, cfg), inner_steps=cfg.inner_steps, inner_lr=cfg.inner_lr,
-        first_order=cfg.first_order, task_map=cfg.task_map, chunk=cfg.task_chunk or None,
-    )
-    return lambda params, key: meta(params, sample(key))
+    manifest = dataset_lib.read_manifest(data_dir)
+    num_tasks = manifest["splits"]["meta_train"]["num_tasks"]
+    if cfg.batch_size > num_tasks:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {num_tasks} meta-train "
+                         "tasks.")
+    rows = parallel.strata_rows(num_tasks, cfg.batch_size)
+    start, stop = parallel.local_slot_range(mesh, cfg.batch_size)
+    local = rows[start:stop]  # [B_local, K]
+    wanted = np.unique(local)
+    split = dataset_lib.load_split(data_dir, "meta_train", rows=wanted)
+    where = np.searchsorted(wanted, local)  # position of each row in `wanted`
+    fields = _device_fields(split)
+    return DeviceSplit(**parallel.shard_slots(
+        {k: v[where] for k, v in fields.items()}, mesh, cfg.batch_size))
+
+
+def value_and_grad_fn(method: str, cfg: Config, mesh):
+    """Returns f(params, key, strata) -> (loss, grads) of the method's objective.
+
+    The B slots are split over the mesh's devices (`parallel.make_value_and_grad`).
+    MandRIL runs cfg.task_chunk slots per device per compiled call (bounded memory on
+    the CPU) in a Python loop (`task_map`); the other methods, whose parameters are
+    shared by every slot, vmap their slots in one call.
+    """
+    mandril = method == "mandril"
+    return parallel.make_value_and_grad(
+        slot_loss(method, cfg), mesh, batch_size=cfg.batch_size,
+        chunk=cfg.task_chunk if mandril else 0, task_map=cfg.task_map if mandril else "vmap")

@@ -96,23 +96,29 @@ class Conv(nn.Module):
       kernel_size: k (square kernels).
       stride: stride in both directions.
       padding: zero padding on each side.
+      use_bias: whether to add a learned bias.
     """
 
     features: int
     kernel_size: int
     stride: int = 1
     padding: int = 0
+    use_bias: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k = self.kernel_size
         kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features), jnp.float32)
+        y = conv2d(x, kernel.astype(x.dtype), self.stride, self.padding)
+        if not self.use_bias:
+            return y
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
-        return conv2d(x, kernel.astype(x.dtype), self.stride, self.padding) + bias.astype(x.dtype)
+        return y + bias.astype(x.dtype)
 
 
 class RewardCNN(nn.Module):
-    """Table 2: Conv(256-8x8-2) Conv(128-4x4-2) Conv(64-3x3-1) Conv(64-3x3-1) Conv(1-1x1-1).
+    """Table 2: Conv(256-8x8-2) Conv(128-4x4-2) Conv(64-3x3-1) Conv(64-3x3-1) Conv(1-1x1-1),
+    the last without a bias (see below).
 
     Paddings 3 and 1 on the strided convs take 80x80 to 40x40 to 20x20, one output per
     grid cell (the same as the PyTorch reference in shared/peers).
@@ -133,7 +139,11 @@ class RewardCNN(nn.Module):
         x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
         x = nn.relu(Conv(w3, 3, padding=1)(x))
         x = nn.relu(Conv(w4, 3, padding=1)(x))
-        x = Conv(1, 1)(x)
+        # No bias on the reward: with a fixed horizon the MaxEnt loss is invariant to a
+        # constant shift of the reward, so that bias's gradient is exactly zero in
+        # theory and rounding noise in practice, which Adam's normalised steps would
+        # turn into a random walk (and runs on different device counts would differ).
+        x = Conv(1, 1, use_bias=False)(x)
         return x.reshape(-1)
 
 

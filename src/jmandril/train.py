@@ -17,11 +17,12 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
-from jmandril import evaluate, methods
+from jmandril import evaluate, methods, parallel
 from jmandril.config import METHODS, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.io import write_json
@@ -73,32 +74,41 @@ def train(
     progress: bool = True,
     config_name: str = "",
     stop_after: int | None = None,
+    devices: int | str = 1,
 ) -> dict:
     """Trains `method` on SpriteWorld's meta-train split; returns the final summary.
 
     Args:
       stop_after: stop (as if killed) after this many steps; for tests of resume.
+      devices: how many devices share each meta-batch, or "auto" for all of them
+        (every process's, after `parallel.initialize`). Not part of the run: a run
+        may be resumed on another device count.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}.")
     manifest = dataset_lib.read_manifest(data_dir)  # clear error before anything compiles
-    train_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_train"))
-    val_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
-    if cfg.batch_size > train_data.num_tasks:
-        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {train_data.num_tasks} "
-                         "meta-train tasks.")
+    mesh = parallel.make_mesh(devices, cfg.batch_size)
+    primary = jax.process_index() == 0  # the one process that writes logs
     out = Path(out)
     meta = {"method": method, "config": cfg.to_json(), "config_name": config_name,
             "data": str(Path(data_dir).resolve()), "data_seed": manifest["seed"]}
-    _check_run_dir(out, meta, resume)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "run.json", meta)
+    if primary:
+        _check_run_dir(out, meta, resume)
+    train_data = methods.load_train_strata(data_dir, cfg, mesh)
+    val_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
+    if primary:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "run.json", meta)
 
     key = jax.random.key(cfg.seed)
     params = methods.init_params(method, cfg, jax.random.fold_in(key, 0))
     tx = make_optimizer(cfg)
-    opt_state = tx.init(params)
-    value_and_grad = methods.value_and_grad_fn(method, cfg, train_data)
+    params = parallel.replicate(params, mesh)
+    opt_state = jax.jit(tx.init, out_shardings=parallel.replicated(mesh))(params)
+    meta_grad = methods.value_and_grad_fn(method, cfg, mesh)
+
+    def value_and_grad(params, key):
+        return meta_grad(params, key, train_data)
 
     @jax.jit
     def apply_update(params, opt_state, grads):
@@ -111,31 +121,44 @@ def train(
         new_params, new_opt_state, grad_norm = apply_update(params, opt_state, grads)
         return new_params, new_opt_state, loss, grad_norm
 
-    options = ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
-    latest = ocp.CheckpointManager((out / "checkpoints" / "latest").resolve(), options=options)
-    best = ocp.CheckpointManager((out / "checkpoints" / "best").resolve(), options=options)
+    def manager(which):
+        # Each manager's own barrier names: with several processes, two managers
+        # saving the same step would otherwise meet at one barrier.
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=1, create=True,
+            multiprocessing_options=ocp.options.MultiprocessingOptions(
+                barrier_sync_key_prefix=which))
+        return ocp.CheckpointManager((out / "checkpoints" / which).resolve(), options=options)
+
+    latest, best = manager("latest"), manager("best")
     start, best_evd = 0, math.inf
     state = {"params": params, "opt_state": opt_state,
-             "best_evd": jnp.asarray(math.inf, jnp.float32)}
+             "best_evd": parallel.replicate(np.float32(math.inf), mesh)}
     if resume and latest.latest_step() is not None:
         start = latest.latest_step()
+        # The target's shardings (this run's mesh) say where to restore: a run saved
+        # on any number of devices resumes on any other.
         state = latest.restore(start, args=ocp.args.StandardRestore(state))
         params, opt_state = state["params"], state["opt_state"]
-        best_evd = float(state["best_evd"])
-    _truncate_metrics(out / "metrics.jsonl", start)
+        best_evd = float(parallel.to_host(state["best_evd"]))
+    if primary:
+        _truncate_metrics(out / "metrics.jsonl", start)
 
     from tensorboardX import SummaryWriter
 
-    writer = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
-    summary = {"method": method, "steps": cfg.meta_steps}
+    writer = SummaryWriter(str(out / "tb"), purge_step=start if start else None) if primary \
+        else None
+    summary = {"method": method, "steps": cfg.meta_steps, "devices": mesh.size,
+               "processes": jax.process_count()}
     end = cfg.meta_steps if stop_after is None else min(cfg.meta_steps, start + stop_after)
-    bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps, disable=not progress,
-               desc=method, dynamic_ncols=True, mininterval=1.0)
+    bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps,
+               disable=not (progress and primary), desc=method, dynamic_ncols=True,
+               mininterval=1.0)
     val_evd = float("nan")
     t0 = time.perf_counter()
     for step in bar:
         new_params, new_opt_state, loss, grad_norm = train_step(params, opt_state, step)
-        loss, grad_norm = float(loss), float(grad_norm)
+        loss, grad_norm = (float(x) for x in parallel.to_host((loss, grad_norm)))
         if not (math.isfinite(loss) and math.isfinite(grad_norm)):
             raise TrainingError(
                 f"non-finite {'loss' if not math.isfinite(loss) else 'gradient'} at step "
@@ -145,30 +168,39 @@ def train(
         done = step + 1
         row = {"step": done, "loss": loss, "grad_norm": grad_norm}
         if done % cfg.eval_every == 0 or done == cfg.meta_steps:
-            val_evd = _validation(method, cfg, params, val_data)
+            # Every process validates (on its own first device) and gets the same EVD,
+            # so all of them agree on when to save the best checkpoint.
+            val_evd = _validation(method, cfg, parallel.to_host(params), val_data)
             row["val_evd_test_hard"] = val_evd
             if val_evd < best_evd:
                 best_evd = val_evd
                 best.save(done, args=ocp.args.StandardSave(
-                    {"params": params, "opt_state": opt_state,
-                     "best_evd": jnp.asarray(best_evd, jnp.float32)}), force=True)
+                    _state(params, opt_state, best_evd, mesh)), force=True)
         if done % cfg.checkpoint_every == 0 or done == end:
             latest.save(done, args=ocp.args.StandardSave(
-                {"params": params, "opt_state": opt_state,
-                 "best_evd": jnp.asarray(best_evd, jnp.float32)}), force=True)
-        _append_metrics(out / "metrics.jsonl", row)
-        for k, v in row.items():
-            if k != "step":
-                writer.add_scalar(k, v, done)
+                _state(params, opt_state, best_evd, mesh)), force=True)
+        if primary:
+            _append_metrics(out / "metrics.jsonl", row)
+            for k, v in row.items():
+                if k != "step":
+                    writer.add_scalar(k, v, done)
         bar.set_postfix(loss=f"{loss:.3f}", val_evd=f"{val_evd:.2f}")
     latest.wait_until_finished()
     best.wait_until_finished()
-    writer.close()
     summary.update({"finished_step": end, "best_val_evd_test_hard": best_evd,
                     "seconds": time.perf_counter() - t0})
-    if end == cfg.meta_steps:
-        write_json(out / "summary.json", summary)
+    if primary:
+        writer.close()
+        if end == cfg.meta_steps:
+            write_json(out / "summary.json", summary)
     return summary
+
+
+def _state(params, opt_state, best_evd: float, mesh) -> dict:
+    # Orbax saves from every process (it coordinates them); a replicated array's bytes
+    # are written once, by the primary process.
+    return {"params": params, "opt_state": opt_state,
+            "best_evd": parallel.replicate(np.float32(best_evd), mesh)}
 
 
 def _append_metrics(path: Path, row: dict) -> None:
@@ -194,8 +226,12 @@ def _row_step(line: str):
         return None  # a line cut short by a kill
 
 
-def load_params(run_dir: str, which: str = "best"):
-    """Restores a run's parameters ('best' or 'latest') with its method and config."""
+def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
+    """Restores a run's checkpoint ('best' or 'latest') on the default device.
+
+    Returns:
+      method, config, and the state dict {"params", "opt_state", "best_evd"}.
+    """
     from jmandril import config as config_lib
 
     run_dir = Path(run_dir)
@@ -212,7 +248,10 @@ def load_params(run_dir: str, which: str = "best"):
     tx = make_optimizer(cfg)
     target = {"params": template, "opt_state": tx.init(template),
               "best_evd": jnp.asarray(0.0, jnp.float32)}
-    state = manager.restore(step, args=ocp.args.StandardRestore(target))
-    return meta["method"], cfg, state["params"]
+    return meta["method"], cfg, manager.restore(step, args=ocp.args.StandardRestore(target))
 
 
+def load_params(run_dir: str, which: str = "best"):
+    """Restores a run's parameters ('best' or 'latest') with its method and config."""
+    method, cfg, state = load_state(run_dir, which)
+    return method, cfg, state["params"]

@@ -257,8 +257,44 @@ def read_manifest(root: str | os.PathLike) -> dict:
     return manifest
 
 
-def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True) -> Split:
-    """Loads one split, checking version, checksum, keys, shapes, dtypes and ranges."""
+def _read_npz_rows(path: Path, rows: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Reads every array of an uncompressed npz, or only `rows` of its leading axis.
+
+    With `rows`, each member is memory-mapped in place (the archive is stored, not
+    deflated), so only those rows are read from disk.
+    """
+    if rows is None:
+        with np.load(path, allow_pickle=False) as z:
+            return {k[:-4] if k.endswith(".npy") else k: z[k] for k in z.files}
+    out = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise ValueError(f"member {info.filename} is compressed")
+            f.seek(info.header_offset + 26)
+            name_len, extra_len = np.frombuffer(f.read(4), "<u2")
+            f.seek(info.header_offset + 30 + int(name_len) + int(extra_len))
+            version = np.lib.format.read_magic(f)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(f)
+            if fortran or dtype.hasobject:
+                raise ValueError(f"member {info.filename} is not a C-ordered plain array")
+            mapped = np.memmap(path, dtype, "r", offset=f.tell(), shape=shape)
+            out[info.filename.removesuffix(".npy")] = np.asarray(mapped[rows])
+            del mapped
+    return out
+
+
+def load_split(
+    root: str | os.PathLike, split: str, *, verify_hash: bool = True,
+    rows: np.ndarray | None = None,
+) -> Split:
+    """Loads one split, checking version, checksum, keys, shapes, dtypes and ranges.
+
+    Args:
+      rows: optional sorted task indices; only these tasks are read (in this order).
+    """
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}.")
     root = Path(root)
@@ -270,12 +306,17 @@ def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True)
         raise DataError(f"{path} is missing; {hint}.")
     if verify_hash and _sha256(path) != entry["sha256"]:
         raise DataError(f"{path} does not match its checksum (truncated or corrupt); {hint}.")
+    num_tasks = entry["num_tasks"]
+    if rows is not None:
+        rows = np.asarray(rows, np.int64)
+        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= num_tasks)):
+            raise ValueError(f"rows must be task indices in [0, {num_tasks}) of {split}.")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k[:-4] if k.endswith(".npy") else k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        arrays = _read_npz_rows(path, rows)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise DataError(f"{path} cannot be read ({err}); {hint}.") from err
-    layout = _expected_layout(entry["num_tasks"], manifest["num_demos"])
+    n = num_tasks if rows is None else rows.size
+    layout = _expected_layout(n, manifest["num_demos"])
     missing = sorted(set(layout) - set(arrays))
     if missing:
         raise DataError(f"{path} lacks arrays {missing}; {hint}.")

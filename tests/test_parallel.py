@@ -1,0 +1,115 @@
+"""Data-parallel training: 8 devices equal 1, checkpoints move between device counts,
+and two processes equal one (`jmandril.parallel`). The runs happen in subprocesses,
+because the forced device count must be set before JAX starts."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jmandril import config, methods, parallel, train
+from jmandril.envs import spriteworld as sw
+
+HERE = Path(__file__).parent
+TOL = 1e-4  # float32 sums in another order, on values (gradients, Adam moments) of order 1-5
+
+
+def _env(devices: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env.pop("JAX_ENABLE_X64", None)
+    return env
+
+
+@pytest.fixture(scope="module")
+def eight_device_runs(data_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("parallel")
+    proc = subprocess.run(
+        [sys.executable, str(HERE / "multidevice_check.py"), str(data_dir), str(out)],
+        env=_env(8), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("method", ["mandril", "pretrain"])
+def test_eight_devices_equal_one_and_checkpoints_resume_across_device_counts(
+        eight_device_runs, method):
+    _, diffs = eight_device_runs
+    assert diffs[method]["moved"] > 100 * TOL  # training really changed the parameters
+    for name in ("eight", "eight_then_one", "one_then_eight"):
+        assert diffs[method][name] < TOL, (name, diffs[method])
+
+
+def test_two_processes_equal_one_process_with_eight_devices(eight_device_runs, data_dir,
+                                                            tmp_path):
+    out, _ = eight_device_runs
+    cfg_file = tmp_path / "tiny.json"
+    cfg_file.write_text(json.dumps({**json.loads(json.dumps(_multidevice_cfg())),
+                                    "description": "tiny"}))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run = tmp_path / "two-hosts"
+    procs = [subprocess.Popen(
+        [sys.executable, str(HERE / "multihost_check.py"), "train", "--method", "mandril",
+         "--config", str(cfg_file), "--data", str(data_dir), "--out", str(run),
+         "--devices", "auto", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+         "--process-id", str(i)],
+        env=_env(4), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    assert "'devices': 8" in outputs[0][0] and "'processes': 2" in outputs[0][0]
+    # Only the first process prints its summary (gloo's connection lines aside).
+    assert "'devices'" not in outputs[1][0]
+    rows = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4]
+    _, _, two = train.load_state(str(run), "latest")
+    _, _, one = train.load_state(str(out / "mandril-eight"), "latest")
+    for x, y in zip(jax.tree_util.tree_leaves(two), jax.tree_util.tree_leaves(one),
+                    strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=TOL, rtol=TOL)
+
+
+def _multidevice_cfg() -> dict:
+    sys.path.insert(0, str(HERE))
+    from multidevice_check import CFG
+
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in CFG.items()}
+
+
+def test_impossible_device_counts_are_rejected_before_compiling(eight_device_runs):
+    _, diffs = eight_device_runs
+    assert "does not divide across 3 devices" in diffs["three_devices_error"]
+    assert not diffs["three_devices_left_a_run_dir"]
+    with pytest.raises(ValueError, match="this run has 1 device"):
+        parallel.make_mesh(2, 16)
+    with pytest.raises(ValueError, match="positive int or 'auto'"):
+        parallel.make_mesh("two", 16)
+
+
+def test_strata_cover_every_task_and_slots_shard_contiguously():
+    rows = parallel.strata_rows(10, 4)
+    assert rows.shape == (4, 3)
+    assert set(rows.ravel()) == set(range(10))
+    np.testing.assert_array_equal(rows[1], [1, 5, 9])
+    mesh = parallel.make_mesh(1, 4)
+    assert parallel.local_slot_range(mesh, 4) == (0, 4)
+
+
+def test_training_strata_read_only_the_needed_rows(data_dir):
+    cfg = config.from_dict({"batch_size": 4, "widths": [4, 4, 4, 4]})
+    strata = methods.load_train_strata(str(data_dir), cfg, parallel.make_mesh(1, 4))
+    assert strata.image.shape[:2] == (4, 3)  # 12 tasks in 4 strata of 3
+    full = methods.to_device(sw.load_split(str(data_dir), "meta_train"))
+    rows = parallel.strata_rows(12, 4)
+    np.testing.assert_array_equal(np.asarray(strata.image), np.asarray(full.image)[rows])
+    np.testing.assert_array_equal(np.asarray(strata.expert_counts),
+                                  np.asarray(full.expert_counts)[rows])
