@@ -1,0 +1,105 @@
+import chex
+import jax
+import numpy as np
+import pytest
+
+from jmandril.envs.houses import classes as C
+from jmandril.envs.houses import layout, render, task
+
+
+def _corridor_house():
+    """A 7 x 7 house with walls around, a wall line at row 3 with a door at (3, 3)."""
+    cls = np.full((7, 7), C.WALL, np.uint8)
+    cls[1:3, 1:6] = C.VOID
+    cls[4:6, 1:6] = C.VOID
+    cls[3, 3] = C.DOOR
+    room = np.full((7, 7), -1, np.int8)
+    room[1:3, 1:6] = 0
+    room[4:6, 1:6] = 1
+    return layout.House(cls=cls, room=room, room_types=np.array([0, 1], np.int8))
+
+
+@pytest.fixture(scope="module")
+def house():
+    return layout.generate_house(np.random.default_rng(0), 12)
+
+
+def test_there_are_61_classes_in_one_table():
+    assert C.NUM_CLASSES == 61 and len(set(C.NAMES)) == 61
+    assert C.table().count("\n") == 61 + 1
+    assert C.class_of("door") == C.DOOR
+    with pytest.raises(ValueError, match="unknown Houses class"):
+        C.class_of("spaceship")
+
+
+def test_a_wall_straight_ahead_fills_the_middle_columns_of_the_forward_view():
+    h = _corridor_house()
+    views = render.render_views(h)
+    chex.assert_shape(views, (49, 4, render.ROWS, render.COLS))
+    assert views.dtype == np.uint8
+    north_at_1_1 = views[1 * 7 + 1, 0]  # facing N into the border wall, half a cell away
+    assert (north_at_1_1[:, 12:20] == C.WALL).all()
+
+
+def test_a_door_shows_as_a_door_and_floors_show_their_room():
+    h = _corridor_house()
+    views = render.render_views(h)
+    south_at_2_3 = views[2 * 7 + 3, 2]  # facing S at the door cell (3, 3)
+    assert (south_at_2_3[:, 12:20] == C.DOOR).all()
+    west_at_1_5 = views[1 * 7 + 5, 3]  # facing W down the room: floor of room type 0
+    assert (west_at_1_5[-1, 12:20] == C.ROOM_BASE + 0).all()
+    assert (west_at_1_5[0, 12:20] == C.CEILING).all()  # the far wall leaves ceiling above
+
+
+def test_turning_right_rotates_the_panorama_by_one_view(house):
+    pano = render.panoramas(render.render_views(house))
+    height, width = house.shape
+    chex.assert_shape(pano, (4 * height * width, 4, render.ROWS, render.COLS))
+    table = task.next_state_table(house)
+    for pose in np.flatnonzero(np.repeat(house.free.ravel(), 4))[:40]:
+        right = table[pose, task.RIGHT]
+        np.testing.assert_array_equal(pano[right], np.roll(pano[pose], -1, axis=0))
+
+
+def test_every_free_pose_is_reachable_and_picking_holds_the_category(house):
+    table = task.next_state_table(house)
+    chex.assert_shape(table, (task.num_states(house), 5))
+    free_poses = np.flatnonzero(np.repeat(house.free.ravel(), 4))
+    init = task.start_distribution(house, table, int(free_poses[0]))
+    np.testing.assert_allclose(init.sum(), 1.0)
+    reach = init > 0
+    for _ in range(4 * table.shape[0]):
+        new = reach.copy()
+        new[table[reach].ravel()] = True
+        if (new == reach).all():
+            break
+        reach = new
+    assert reach[free_poses].all()  # every free pose, empty-handed
+    present = [c for c in np.unique(house.cls) if c >= C.OBJECT_BASE
+               and (c - C.OBJECT_BASE) in C.PICKABLE]
+    poses = 4 * house.shape[0] * house.shape[1]
+    for c in present:  # and holding each pickable category in the house
+        layer = C.PICKABLE.index(c - C.OBJECT_BASE) + 1
+        assert reach[layer * poses + free_poses].any()
+    assert not reach[~np.concatenate([np.repeat(house.free.ravel(), 4)] * task.NUM_HELD)].any()
+
+
+def test_the_expert_succeeds_on_at_least_95_percent_of_tasks_and_demos_are_valid():
+    rng = np.random.default_rng(1)
+    rates = []
+    for _ in range(2):
+        h = layout.generate_house(rng, 12)
+        table = task.next_state_table(h)
+        for _ in range(4):
+            env = task.draw_environment(rng, h, table)
+            chex.assert_shape([env.init, env.success], [(table.shape[0],)] * 2)
+            rates.append(env.expert_success)
+    assert np.mean(rates) >= 0.95, rates
+    mdp = task.house_mdp(h, env.init)
+    states, actions = task.sample_demos(jax.random.key(0), mdp, env.log_policy, 5)
+    chex.assert_shape([states, actions], [(5, task.HORIZON + 1), (5, task.HORIZON)])
+    np.testing.assert_array_equal(np.asarray(states[:, 1:]),
+                                  table[np.asarray(states[:, :-1]), np.asarray(actions)])
+    # Success states are not absorbing: from them the moves still go elsewhere.
+    at_goal = np.flatnonzero(env.success)
+    assert (table[at_goal, task.FORWARD] != at_goal).any()
