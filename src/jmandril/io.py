@@ -1,13 +1,20 @@
-"""Atomic file writes: an interrupted run never leaves a half-written file."""
+"""Files: atomic writes (an interrupted run never leaves a half-written file) and
+deterministic, row-readable npz archives for data sets."""
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
 import json
 import os
+import shutil
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
+
+import numpy as np
 
 
 @contextlib.contextmanager
@@ -32,3 +39,74 @@ def write_json(path: str | os.PathLike, obj) -> None:
     """Writes `obj` as JSON atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields a temporary directory beside `path`; renames it onto `path` on success.
+
+    Raises FileExistsError if `path` exists: a data set is never overwritten.
+    """
+    path = Path(path)
+    if path.exists():
+        raise FileExistsError(f"{path} already exists; remove it or choose another --out.")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.tmp-"))
+    tmp.chmod(0o755)  # mkdtemp makes it private; a data set is meant to be shared
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
+    """Writes an uncompressed npz with fixed timestamps; returns its sha256."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]),
+                                      allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)),
+                        buf.getvalue())
+    return sha256(path)
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_npz_rows(path: Path, rows: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Reads every array of an uncompressed npz, or only `rows` of its leading axis.
+
+    With `rows`, each member is memory-mapped in place (the archive is stored, not
+    deflated), so only those rows are read from disk.
+    """
+    if rows is None:
+        with np.load(path, allow_pickle=False) as z:
+            return {k[:-4] if k.endswith(".npy") else k: z[k] for k in z.files}
+    out = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise ValueError(f"member {info.filename} is compressed")
+            f.seek(info.header_offset + 26)
+            name_len, extra_len = np.frombuffer(f.read(4), "<u2")
+            f.seek(info.header_offset + 30 + int(name_len) + int(extra_len))
+            version = np.lib.format.read_magic(f)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(f)
+            if fortran or dtype.hasobject:
+                raise ValueError(f"member {info.filename} is not a C-ordered plain array")
+            mapped = np.memmap(path, dtype, "r", offset=f.tell(), shape=shape)
+            out[info.filename.removesuffix(".npy")] = np.asarray(mapped[rows])
+            del mapped
+    return out
+
+

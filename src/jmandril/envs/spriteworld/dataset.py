@@ -32,11 +32,8 @@ renamed into place, so an interrupted run leaves nothing half-written.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
-import shutil
-import tempfile
 import time
 import zipfile
 from pathlib import Path
@@ -49,6 +46,10 @@ from flax import struct
 from jmandril import planning
 from jmandril.envs.spriteworld import sprites as sprites_lib
 from jmandril.envs.spriteworld import task as task_lib
+from jmandril.io import atomic_dir
+from jmandril.io import read_npz_rows as _read_npz_rows
+from jmandril.io import sha256 as _sha256
+from jmandril.io import write_npz as _write_npz
 
 FORMAT = "jmandril-spriteworld"
 VERSION = 1
@@ -155,26 +156,6 @@ def generate_split(
     )
 
 
-def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
-    """Writes an uncompressed npz with fixed timestamps; returns its sha256."""
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
-        for name in sorted(arrays):
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]),
-                                      allow_pickle=False)
-            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)),
-                        buf.getvalue())
-    return _sha256(path)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _library_digest(library: sprites_lib.SpriteLibrary) -> str:
     digest = hashlib.sha256(library.rgba.tobytes())
     digest.update(library.footprint.tobytes())
@@ -202,11 +183,8 @@ def generate(
     if any(n < 1 for n in sizes.values()) or num_demos < 1:
         raise ValueError(f"sizes and num_demos must be >= 1, got {sizes}, {num_demos}.")
     library = sprites_lib.build_library()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
-    tmp.chmod(0o755)  # mkdtemp makes it private; a data set is meant to be shared
     t0 = time.perf_counter()
-    try:
+    with atomic_dir(out) as tmp:
         manifest = {
             "format": FORMAT,
             "version": VERSION,
@@ -225,10 +203,6 @@ def generate(
                 print(f"  {split:>20}: {data.num_tasks} tasks "
                       f"({time.perf_counter() - t0:.1f} s)", flush=True)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return manifest
 
 
@@ -255,35 +229,6 @@ def read_manifest(root: str | os.PathLike) -> dict:
             f"version {VERSION}; {hint}."
         )
     return manifest
-
-
-def _read_npz_rows(path: Path, rows: np.ndarray | None) -> dict[str, np.ndarray]:
-    """Reads every array of an uncompressed npz, or only `rows` of its leading axis.
-
-    With `rows`, each member is memory-mapped in place (the archive is stored, not
-    deflated), so only those rows are read from disk.
-    """
-    if rows is None:
-        with np.load(path, allow_pickle=False) as z:
-            return {k[:-4] if k.endswith(".npy") else k: z[k] for k in z.files}
-    out = {}
-    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
-        for info in zf.infolist():
-            if info.compress_type != zipfile.ZIP_STORED:
-                raise ValueError(f"member {info.filename} is compressed")
-            f.seek(info.header_offset + 26)
-            name_len, extra_len = np.frombuffer(f.read(4), "<u2")
-            f.seek(info.header_offset + 30 + int(name_len) + int(extra_len))
-            version = np.lib.format.read_magic(f)
-            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0)
-            shape, fortran, dtype = read_header(f)
-            if fortran or dtype.hasobject:
-                raise ValueError(f"member {info.filename} is not a C-ordered plain array")
-            mapped = np.memmap(path, dtype, "r", offset=f.tell(), shape=shape)
-            out[info.filename.removesuffix(".npy")] = np.asarray(mapped[rows])
-            del mapped
-    return out
 
 
 def load_split(
