@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jmandril.envs.houses import classes as C
-from jmandril.envs.houses import layout, render, task
+from jmandril.envs.houses import dataset, layout, render, task
 
 
 def _corridor_house():
@@ -103,3 +103,70 @@ def test_the_expert_succeeds_on_at_least_95_percent_of_tasks_and_demos_are_valid
     # Success states are not absorbing: from them the moves still go elsewhere.
     at_goal = np.flatnonzero(env.success)
     assert (table[at_goal, task.FORWARD] != at_goal).any()
+
+
+@pytest.fixture(scope="module")
+def houses_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("houses") / "small"
+    dataset.generate(root, seed=3, preset="small", progress=False)
+    return root
+
+
+def test_the_same_seed_gives_identical_bytes(houses_data, tmp_path):
+    again = tmp_path / "again"
+    dataset.generate(again, seed=3, preset="small", progress=False)
+    for name in ("houses.npz", "train.npz", "test.npz", "unseen.npz"):
+        assert (houses_data / name).read_bytes() == (again / name).read_bytes(), name
+    with pytest.raises(FileExistsError):
+        dataset.generate(again, seed=3, preset="small", progress=False)
+
+
+def test_splits_have_the_preset_sizes_unseen_houses_stay_unseen_and_the_expert_succeeds(
+        houses_data):
+    houses = dataset.load_houses(houses_data)
+    chex.assert_shape(houses["panorama"], (8, 4 * 144, 4, render.ROWS, render.COLS))
+    sizes = dataset.PRESETS["small"]["sizes"]
+    picks = 0
+    for split in dataset.SPLITS:
+        data = dataset.load_split(houses_data, split)
+        assert data.num_envs == sizes[split]
+        unseen = houses["unseen"][data.house]
+        assert unseen.all() if split == "unseen" else not unseen.any()
+        assert data.expert_success.mean() >= 0.95, (split, data.expert_success)
+        picks += int((data.kind == task.PICK_TO_ROOM).sum())
+        # Demos follow the house's dynamics and start where the start distribution is.
+        for i in range(data.num_envs):
+            table = task.next_state_table(dataset.house_at(houses, int(data.house[i])))
+            s, a = data.demo_states[i].astype(np.int64), data.demo_actions[i].astype(np.int64)
+            np.testing.assert_array_equal(s[:, 1:], table[s[:, :-1], a])
+            assert (data.init[i][s[:, 0]] > 0).all()
+    assert picks == dataset.PRESETS["small"]["pick"]
+
+
+def test_bad_data_sets_get_clear_errors(houses_data, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(houses_data, bad)
+    with open(bad / "train.npz", "r+b") as f:
+        f.seek(1000)
+        f.write(b"garbage")
+    with pytest.raises(dataset.DataError, match="checksum"):
+        dataset.load_split(bad, "train")
+    (bad / "manifest.json").write_text('{"format": "jmandril-houses", "version": 0}')
+    with pytest.raises(dataset.DataError, match="version 0"):
+        dataset.load_houses(bad)
+    with pytest.raises(dataset.DataError, match="not a Houses data set"):
+        dataset.load_split(tmp_path, "train")
+    with pytest.raises(dataset.DataError, match="unknown split"):
+        dataset.load_split(houses_data, "validation")
+
+
+def test_show_draws_a_map_and_a_panorama(houses_data, tmp_path):
+    from jmandril.envs.houses import show
+
+    out = tmp_path / "env.png"
+    show.show_environment(houses_data, out, split="unseen", env=1)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="env 99"):
+        show.show_environment(houses_data, out, split="unseen", env=99)

@@ -39,6 +39,24 @@ def _data_spriteworld(args: argparse.Namespace) -> None:
     print(f"done in {time.perf_counter() - t0:.1f} s")
 
 
+def _data_houses(args: argparse.Namespace) -> None:
+    from jmandril.envs.houses import dataset
+
+    preset = "small" if args.small else "paper"
+    print(f"generating Houses ({preset} preset, seed {args.seed}) into {args.out}")
+    manifest = dataset.generate(args.out, seed=args.seed, preset=preset)
+    print(f"done in {manifest['seconds']:.1f} s: " + ", ".join(
+        f"{k} {v['num_envs']} ({v['pick']} PICK, expert success {100 * v['expert_success']:.1f}%)"
+        for k, v in manifest["splits"].items()))
+
+
+def _show_houses(args: argparse.Namespace) -> None:
+    from jmandril.envs.houses import show
+
+    show.show_environment(args.data, args.out, split=args.split, env=args.env,
+                          state=args.state)
+
+
 def _show_spriteworld(args: argparse.Namespace) -> None:
     from jmandril.envs.spriteworld import show
 
@@ -159,8 +177,23 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--demos", type=int, default=40, help="demos per environment")
     sw.set_defaults(func=_data_spriteworld)
 
+    hs = data_envs.add_parser("houses", help="Houses (the SUNCG stand-in) environments")
+    hs.add_argument("--out", required=True, help="directory to create (must not exist)")
+    hs.add_argument("--seed", type=int, default=0)
+    hs.add_argument("--small", action="store_true",
+                    help="the CPU/test preset (48/12/12) instead of the paper's 1004/236/173")
+    hs.set_defaults(func=_data_houses)
+
     show = commands.add_parser("show", help="draw pictures")
     show_what = show.add_subparsers(dest="what", required=True)
+    show_h = show_what.add_parser("houses", help="a Houses environment: map, demos, panorama")
+    show_h.add_argument("data", help="data set directory")
+    show_h.add_argument("--out", required=True, help="PNG to write")
+    show_h.add_argument("--split", default="train", choices=["train", "test", "unseen"])
+    show_h.add_argument("--env", type=int, default=0)
+    show_h.add_argument("--state", type=int, default=None,
+                        help="state whose panorama to draw (default: the first demo's start)")
+    show_h.set_defaults(func=_show_houses)
     show_sw = show_what.add_parser("spriteworld", help="example tasks of a data set")
     show_sw.add_argument("data", help="data set directory")
     show_sw.add_argument("--out", required=True, help="PNG to write")

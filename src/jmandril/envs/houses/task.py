@@ -128,11 +128,18 @@ def start_distribution(house: House, table: np.ndarray, start_pose: int) -> np.n
     return d
 
 
+@jax.jit
+def _expert(mdp, success):
+    reward = EXPERT_SCALE * success.astype(jnp.float32)
+    _, log_pi = planning.soft_value_iteration(mdp, reward)
+    d = planning.state_visitations(mdp, log_pi)
+    return log_pi, jnp.sum(d[-2] * reward) / EXPERT_SCALE
+
+
 def expert(mdp: mdp_lib.TabularMDP, success: np.ndarray):
     """The expert's log-policy [T, S, A] and its success rate (`success_rate`)."""
-    reward = EXPERT_SCALE * jnp.asarray(success, jnp.float32)
-    _, log_pi = planning.soft_value_iteration(mdp, reward)
-    return log_pi, success_rate(mdp, success, log_pi)
+    log_pi, rate = _expert(mdp, jnp.asarray(success))
+    return log_pi, float(rate)
 
 
 def success_rate(mdp: mdp_lib.TabularMDP, success: np.ndarray, log_policy) -> float:
@@ -145,12 +152,24 @@ def success_rate(mdp: mdp_lib.TabularMDP, success: np.ndarray, log_policy) -> fl
     return float(jnp.sum(d[-2] * jnp.asarray(success, d.dtype)))
 
 
-def sample_task(rng: np.random.Generator, house: House) -> TaskSpec:
-    """Draws a NAV or PICK task whose target exists in the house."""
+def pickable_in(house: House) -> list[int]:
+    """The classes of the pickable objects in the house."""
     objects = np.unique(house.cls[house.cls >= C.OBJECT_BASE])
-    pickable = [c for c in objects if (c - C.OBJECT_BASE) in C.PICKABLE]
-    kind = int(rng.integers(3))
-    if kind == PICK_TO_ROOM and pickable:
+    return [int(c) for c in objects if (c - C.OBJECT_BASE) in C.PICKABLE]
+
+
+def sample_task(rng: np.random.Generator, house: House, pick: bool | None = None) -> TaskSpec:
+    """Draws a task whose target exists in the house: PICK if `pick`, NAV (to a room
+    or an object, evenly) if not, any of the three kinds if None."""
+    objects = np.unique(house.cls[house.cls >= C.OBJECT_BASE])
+    pickable = pickable_in(house)
+    if pick is None:
+        kind = int(rng.integers(3))
+    else:
+        kind = PICK_TO_ROOM if pick else int(rng.integers(2))
+    if kind == PICK_TO_ROOM:
+        if not pickable:
+            raise ValueError("this house has no pickable object for a PICK task.")
         obj = int(rng.choice(pickable))
         home = {int(house.room[y, x]) for y, x in zip(*np.nonzero(house.cls == obj),
                                                        strict=True)}
@@ -174,7 +193,10 @@ def describe(house: House, spec: TaskSpec) -> str:
 
 def sample_demos(key: jax.Array, mdp, log_policy, num: int):
     """num expert demos: states [N, T+1], actions [N, T]."""
-    return planning.sample_trajectories(key, mdp, log_policy, num)
+    return _sample(key, mdp, log_policy, num)
+
+
+_sample = jax.jit(planning.sample_trajectories, static_argnums=3)
 
 
 MIN_EXPERT_SUCCESS = 0.9  # draws whose goal is too far for T = 40 are redrawn
@@ -202,11 +224,12 @@ class Environment:
 
 
 def draw_environment(rng: np.random.Generator, house: House, table: np.ndarray,
-                     tries: int = 50) -> Environment:
-    """Draws a task and a start until the expert succeeds with >= MIN_EXPERT_SUCCESS."""
+                     tries: int = 50, pick: bool | None = None) -> Environment:
+    """Draws a task (`sample_task`) and a start until the expert succeeds with
+    >= MIN_EXPERT_SUCCESS."""
     free_poses = np.flatnonzero(np.repeat(house.free.ravel(), 4))
     for _ in range(tries):
-        spec = sample_task(rng, house)
+        spec = sample_task(rng, house, pick)
         start = int(rng.choice(free_poses))
         init = start_distribution(house, table, start)
         mdp = house_mdp(house, init)

@@ -1,0 +1,249 @@
+"""Houses data sets: generation, the versioned on-disk format, and loading.
+
+A data set is a directory:
+
+  manifest.json  format name, version, seed, preset, sizes, per-file sha256
+  houses.npz     every house (NH of them, training and unseen):
+    cls          [NH, H, W] uint8    cell classes (layout.House.cls)
+    room         [NH, H, W] int8     room index per cell, -1 on walls and doors
+    room_types   [NH, R] int8        type of each room, -1 past the house's rooms
+    unseen       [NH] bool           held out: only the `unseen` split uses it
+    panorama     [NH, P, 4, 24, 32] uint8  class labels, P = 4 H W poses (render.py)
+  train.npz, test.npz, unseen.npz   environments (N of them), S = NUM_HELD * P:
+    house        [N] int16           index into houses.npz
+    kind         [N] int8            task.NAV_ROOM / NAV_OBJECT / PICK_TO_ROOM
+    room, obj    [N] int16           the task's room index / object class (-1 unused)
+    start_pose   [N] int32
+    init         [N, S] float32      start distribution (a 30-step random walk)
+    success      [N, S] bool         where the true reward is 1
+    expert_success [N] float32
+    demo_states  [N, 5, T+1] int16, demo_actions [N, 5, T] int8
+
+`train` and `test` use the training houses (`test` holds other tasks and starts in
+them); `unseen` uses only the held-out houses. Files are uncompressed npz with fixed
+timestamps (the same seed gives identical bytes), written under a temporary directory
+that is renamed into place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from jmandril.envs.houses import classes as C
+from jmandril.envs.houses import layout, render
+from jmandril.envs.houses import task as task_lib
+from jmandril.io import atomic_dir, read_npz_rows, sha256, write_npz
+
+FORMAT = "jmandril-houses"
+VERSION = 1
+SPLITS = ("train", "test", "unseen")
+NUM_DEMOS = 5
+PRESETS = {
+    # The paper's sizes (appendix B.2): 1004 / 236 / 173 environments, PICK/NAV 716/697.
+    "paper": dict(sizes={"train": 1004, "test": 236, "unseen": 173}, pick=716,
+                  houses=80, unseen_houses=16, house_size=12),
+    # For the CPU and the tests; the same PICK share.
+    "small": dict(sizes={"train": 48, "test": 12, "unseen": 12}, pick=36,
+                  houses=6, unseen_houses=2, house_size=12),
+}
+
+
+class DataError(ValueError):
+    """A data set on disk is missing, old, truncated, corrupt or foreign."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """One split's environments; fields as in the module docstring."""
+
+    house: np.ndarray
+    kind: np.ndarray
+    room: np.ndarray
+    obj: np.ndarray
+    start_pose: np.ndarray
+    init: np.ndarray
+    success: np.ndarray
+    expert_success: np.ndarray
+    demo_states: np.ndarray
+    demo_actions: np.ndarray
+
+    @property
+    def num_envs(self) -> int:
+        return self.house.shape[0]
+
+
+def _house_arrays(houses: list[layout.House], unseen: list[bool]) -> dict[str, np.ndarray]:
+    max_rooms = max(len(h.room_types) for h in houses)
+    types = np.full((len(houses), max_rooms), -1, np.int8)
+    for i, h in enumerate(houses):
+        types[i, :len(h.room_types)] = h.room_types
+    return {
+        "cls": np.stack([h.cls for h in houses]),
+        "room": np.stack([h.room for h in houses]),
+        "room_types": types,
+        "unseen": np.asarray(unseen, bool),
+        "panorama": np.stack([render.panoramas(render.render_views(h)) for h in houses]),
+    }
+
+
+def house_at(houses: dict[str, np.ndarray], i: int) -> layout.House:
+    """Rebuilds house i from houses.npz arrays."""
+    types = houses["room_types"][i]
+    return layout.House(cls=houses["cls"][i], room=houses["room"][i],
+                        room_types=types[types >= 0])
+
+
+def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
+             progress: bool = True) -> dict:
+    """Generates a Houses data set into `out` atomically; returns the manifest."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}.")
+    cfg = PRESETS[preset]
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    n_train, n_unseen = cfg["houses"], cfg["unseen_houses"]
+    houses = [layout.generate_house(rng, cfg["house_size"]) for _ in range(n_train + n_unseen)]
+    unseen = [i >= n_train for i in range(len(houses))]
+    tables = [task_lib.next_state_table(h) for h in houses]
+    # PICK/NAV over all environments, in a fixed shuffled order.
+    total = sum(cfg["sizes"].values())
+    is_pick = rng.permutation(np.arange(total) < cfg["pick"])
+    key = jax.random.key(seed)
+    with atomic_dir(out) as tmp:
+        manifest = {"format": FORMAT, "version": VERSION, "seed": seed, "preset": preset,
+                    "house_size": cfg["house_size"], "num_houses": len(houses),
+                    "num_unseen_houses": n_unseen, "horizon": task_lib.HORIZON,
+                    "discount": task_lib.DISCOUNT, "num_demos": NUM_DEMOS,
+                    "num_classes": C.NUM_CLASSES, "files": {}, "splits": {}}
+        manifest["files"]["houses.npz"] = write_npz(tmp / "houses.npz",
+                                                    _house_arrays(houses, unseen))
+        offset = 0
+        bar = tqdm(total=total, disable=not progress, desc="houses environments")
+        for split in SPLITS:
+            pool = [i for i in range(len(houses)) if unseen[i] == (split == "unseen")]
+            rows = []
+            for j in range(cfg["sizes"][split]):
+                pick = bool(is_pick[offset + j])
+                choices = [i for i in pool if not pick or task_lib.pickable_in(houses[i])]
+                hi = int(rng.choice(choices))
+                env = task_lib.draw_environment(rng, houses[hi], tables[hi], pick=pick)
+                mdp = task_lib.house_mdp(houses[hi], env.init)
+                states, actions = task_lib.sample_demos(
+                    jax.random.fold_in(key, offset + j), mdp, env.log_policy, NUM_DEMOS)
+                rows.append(dict(
+                    house=hi, kind=env.spec.kind, room=env.spec.room, obj=env.spec.obj,
+                    start_pose=env.start_pose, init=env.init.astype(np.float32),
+                    success=env.success, expert_success=np.float32(env.expert_success),
+                    demo_states=np.asarray(states, np.int16),
+                    demo_actions=np.asarray(actions, np.int8)))
+                bar.update()
+            offset += cfg["sizes"][split]
+            arrays = _stack(rows)
+            manifest["files"][f"{split}.npz"] = write_npz(tmp / f"{split}.npz", arrays)
+            manifest["splits"][split] = {
+                "num_envs": len(rows), "pick": int((arrays["kind"] == 2).sum()),
+                "expert_success": float(arrays["expert_success"].mean())}
+        bar.close()
+        manifest["seconds"] = round(time.perf_counter() - t0, 1)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
+
+
+_DTYPES = dict(house=np.int16, kind=np.int8, room=np.int16, obj=np.int16,
+               start_pose=np.int32, init=np.float32, success=bool, expert_success=np.float32,
+               demo_states=np.int16, demo_actions=np.int8)
+
+
+def _stack(rows: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.stack([np.asarray(r[k]) for r in rows]).astype(_DTYPES[k]) for k in _DTYPES}
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """Reads and checks a data set's manifest; raises DataError naming the problem."""
+    root = Path(root)
+    hint = f"regenerate it with `jmandril data houses --out {root}`"
+    path = root / "manifest.json"
+    if not path.is_file():
+        raise DataError(f"{root} is not a Houses data set (no manifest.json); {hint}.")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DataError(f"{path} is not a {FORMAT} manifest; {hint}.")
+    if manifest.get("version") != VERSION:
+        raise DataError(f"{root} has format version {manifest.get('version')}, this jmandril "
+                        f"reads version {VERSION}; {hint}.")
+    return manifest
+
+
+def _load(root: Path, name: str, manifest: dict, verify_hash: bool) -> dict[str, np.ndarray]:
+    hint = f"regenerate it with `jmandril data houses --out {root}`"
+    path = root / name
+    if name not in manifest["files"] or not path.is_file():
+        raise DataError(f"{path} is missing; {hint}.")
+    if verify_hash and sha256(path) != manifest["files"][name]:
+        raise DataError(f"{path} does not match its checksum (truncated or corrupt); {hint}.")
+    try:
+        return read_npz_rows(path, None)
+    except (OSError, ValueError, EOFError) as err:
+        raise DataError(f"{path} cannot be read ({err}); {hint}.") from err
+
+
+def load_houses(root: str | os.PathLike, *, verify_hash: bool = True) -> dict[str, np.ndarray]:
+    """Loads houses.npz, checking its checksum, arrays and shapes."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    arrays = _load(root, "houses.npz", manifest, verify_hash)
+    n, size = manifest["num_houses"], manifest["house_size"]
+    want = {"cls": (n, size, size), "room": (n, size, size), "unseen": (n,),
+            "panorama": (n, 4 * size * size, 4, render.ROWS, render.COLS)}
+    for name, shape in want.items():
+        if name not in arrays or arrays[name].shape != shape:
+            got = arrays[name].shape if name in arrays else "missing"
+            raise DataError(f"{root}/houses.npz: {name} is {got}, expected {shape}; "
+                            f"regenerate it with `jmandril data houses --out {root}`.")
+    if arrays["panorama"].max(initial=0) >= C.NUM_CLASSES:
+        raise DataError(f"{root}/houses.npz: panorama labels out of [0, {C.NUM_CLASSES}).")
+    return arrays
+
+
+def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True) -> Split:
+    """Loads one split's environments, checking checksum, shapes and ranges."""
+    if split not in SPLITS:
+        raise DataError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}.")
+    root = Path(root)
+    manifest = read_manifest(root)
+    arrays = _load(root, f"{split}.npz", manifest, verify_hash)
+    hint = f"regenerate it with `jmandril data houses --out {root}`"
+    n = manifest["splits"][split]["num_envs"]
+    states = task_lib.NUM_HELD * 4 * manifest["house_size"] ** 2
+    T = manifest["horizon"]
+    want = dict(house=(n,), kind=(n,), room=(n,), obj=(n,), start_pose=(n,), init=(n, states),
+                success=(n, states), expert_success=(n,),
+                demo_states=(n, NUM_DEMOS, T + 1), demo_actions=(n, NUM_DEMOS, T))
+    for name, shape in want.items():
+        a = arrays.get(name)
+        if a is None or a.shape != shape or a.dtype != np.dtype(_DTYPES[name]):
+            got = "missing" if a is None else f"{a.shape} {a.dtype}"
+            raise DataError(f"{root}/{split}.npz: {name} is {got}, expected {shape} "
+                            f"{np.dtype(_DTYPES[name])}; {hint}.")
+    data = Split(**{k: arrays[k] for k in want})
+    problems = []
+    if not np.allclose(data.init.sum(-1), 1.0, atol=1e-4):
+        problems.append("init rows are not probability vectors")
+    if data.demo_states.min() < 0 or data.demo_states.max() >= states:
+        problems.append(f"demo_states out of [0, {states})")
+    if data.house.min() < 0 or data.house.max() >= manifest["num_houses"]:
+        problems.append("house indices out of range")
+    if problems:
+        raise DataError(f"{root}/{split}.npz: {'; '.join(problems)}; {hint}.")
+    return data
