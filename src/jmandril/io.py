@@ -110,3 +110,33 @@ def read_npz_rows(path: Path, rows: np.ndarray | None) -> dict[str, np.ndarray]:
     return out
 
 
+
+
+class DataError(ValueError):
+    """A data set on disk is missing, old, truncated, corrupt or foreign."""
+
+
+def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
+                  command: str) -> dict:
+    """Reads and checks a data set's manifest.json; raises DataError naming the problem.
+
+    Args:
+      fmt, version: the format name and the version this code reads.
+      name: the data set's name in messages ("SpriteWorld").
+      command: the CLI that regenerates it ("jmandril data spriteworld").
+    """
+    root = Path(root)
+    hint = f"regenerate it with `{command} --out {root}`"
+    path = root / "manifest.json"
+    if not path.is_file():
+        raise DataError(f"{root} is not a {name} data set (no manifest.json); {hint}.")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        raise DataError(f"{path} is not a {fmt} manifest; {hint}.")
+    if manifest.get("version") != version:
+        raise DataError(f"{root} has format version {manifest.get('version')}, this jmandril "
+                        f"reads version {version}; {hint}.")
+    return manifest

@@ -37,6 +37,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from jmandril import io as io_lib
 from jmandril.envs.houses import classes as C
 from jmandril.envs.houses import layout, render
 from jmandril.envs.houses import task as task_lib
@@ -56,8 +57,7 @@ PRESETS = {
 }
 
 
-class DataError(ValueError):
-    """A data set on disk is missing, old, truncated, corrupt or foreign."""
+DataError = io_lib.DataError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,21 +168,8 @@ def _stack(rows: list[dict]) -> dict[str, np.ndarray]:
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
-    root = Path(root)
-    hint = f"regenerate it with `jmandril data houses --out {root}`"
-    path = root / "manifest.json"
-    if not path.is_file():
-        raise DataError(f"{root} is not a Houses data set (no manifest.json); {hint}.")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DataError(f"{path} is not a {FORMAT} manifest; {hint}.")
-    if manifest.get("version") != VERSION:
-        raise DataError(f"{root} has format version {manifest.get('version')}, this jmandril "
-                        f"reads version {VERSION}; {hint}.")
-    return manifest
+    return io_lib.read_manifest(root, fmt=FORMAT, version=VERSION, name="Houses",
+                                command="jmandril data houses")
 
 
 def _load(root: Path, name: str, manifest: dict, verify_hash: bool) -> dict[str, np.ndarray]:

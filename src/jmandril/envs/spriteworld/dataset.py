@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jmandril import io as io_lib
 from jmandril import planning
 from jmandril.envs.spriteworld import sprites as sprites_lib
 from jmandril.envs.spriteworld import task as task_lib
@@ -101,8 +102,7 @@ def _expected_layout(n: int, k: int) -> dict[str, tuple[tuple[int, ...], np.dtyp
     }
 
 
-class DataError(ValueError):
-    """A data set on disk is missing, old, truncated, corrupt or foreign."""
+DataError = io_lib.DataError
 
 
 def _expert(init: jax.Array, cost: jax.Array, key: jax.Array, num_demos: int):
@@ -212,23 +212,8 @@ def _arrays(data: Split) -> dict[str, np.ndarray]:
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
-    root = Path(root)
-    hint = f"regenerate it with `jmandril data spriteworld --out {root}`"
-    path = root / "manifest.json"
-    if not path.is_file():
-        raise DataError(f"{root} is not a SpriteWorld data set (no manifest.json); {hint}.")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DataError(f"{path} is not a {FORMAT} manifest; {hint}.")
-    if manifest.get("version") != VERSION:
-        raise DataError(
-            f"{root} has format version {manifest.get('version')}, this jmandril reads "
-            f"version {VERSION}; {hint}."
-        )
-    return manifest
+    return io_lib.read_manifest(root, fmt=FORMAT, version=VERSION, name="SpriteWorld",
+                                command="jmandril data spriteworld")
 
 
 def load_split(
