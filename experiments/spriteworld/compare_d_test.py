@@ -27,14 +27,17 @@ def main() -> None:
     parser.add_argument("--out", default="runs/spriteworld-cpu/d_test")
     parser.add_argument("--config", default="cpu")
     parser.add_argument("--demos", default="1,5,20")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config key for both runs (VALUE is JSON)")
     args = parser.parse_args()
+    overrides = config.parse_overrides(args.set)
     t0 = time.perf_counter()
     if not Path(args.data).exists():
         dataset.generate(args.data, seed=0)
     val = methods.to_device(dataset.load_split(args.data, "meta_val"))
     results = {}
     for d_test in ("same_env", "other_env"):
-        cfg = config.load(args.config, d_test=d_test)
+        cfg = config.load(args.config, **{**overrides, "d_test": d_test})
         run = Path(args.out) / d_test
         if not (run / "summary.json").exists():
             print(f"training MandRIL with d_test={d_test} into {run}")
