@@ -14,8 +14,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from jmandril import config, evaluate, methods, train
 from jmandril.envs.spriteworld import dataset
 from jmandril.io import write_json
@@ -45,16 +43,8 @@ def main() -> None:
                         resume=(run / "run.json").exists(), config_name=args.config)
         _, cfg, params = train.load_params(str(run), "best")
         for n in (int(x) for x in args.demos.split(",")):
-            scores = evaluate.adapt_and_score("mandril", cfg, params, val, num_demos=n,
-                                              steps=cfg.adapt_steps, lr=cfg.inner_lr)
-            evd = scores["evd_test_hard"]  # [tasks, steps + 1]
-            best = int(np.argmin(evd.mean(0)))
             results[f"{d_test}/{n}"] = {
-                "demos": n, "d_test": d_test, "best_step": best,
-                "evd_best_step": evaluate.mean_ci(evd[:, best]),
-                "evd_inner_steps": evaluate.mean_ci(evd[:, cfg.inner_steps]),
-                "evd_prior": evaluate.mean_ci(evd[:, 0]),
-            }
+                "d_test": d_test, **evaluate.meta_val_scores("mandril", cfg, params, val, n)}
     write_json(Path(args.out) / "compare.json", results)
     print(f"\nmeta-val hard EVD in the held-out environment ({args.config} config)")
     print(f"{'d_test':>10} {'demos':>5} {'prior':>12} {'k inner':>12} {'best step':>16}")

@@ -81,7 +81,13 @@ def _show_sprites(args: argparse.Namespace) -> None:
 
 def _bench_meta_step(args: argparse.Namespace) -> None:
     if args.devices:
-        counts = [int(n) for n in args.devices.split(",")]
+        try:
+            counts = [int(n) for n in args.devices.split(",")]
+        except ValueError:
+            raise ValueError(f"--devices takes comma-separated counts such as 1,2,4,8, "
+                             f"got {args.devices!r}.") from None
+        if min(counts) < 1:
+            raise ValueError(f"--devices counts must be >= 1, got {args.devices!r}.")
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags:
             # Only the CPU platform reads this, and only before JAX starts: on a CPU

@@ -158,6 +158,20 @@ def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[st
     return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks)).items()}
 
 
+def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
+                    num_demos: int) -> dict:
+    """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
+    mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior.
+    """
+    scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
+                             steps=cfg.adapt_steps, lr=cfg.inner_lr)
+    evd = scores["evd_test_hard"]  # [tasks, steps + 1]
+    best = int(np.argmin(evd.mean(0)))
+    return {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
+            "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
+            "evd_prior": mean_ci(evd[:, 0])}
+
+
 def mean_ci(x: np.ndarray) -> tuple[float, float]:
     """Mean and the half-width of its 95% confidence interval (normal, 1.96 s.e.)."""
     x = np.asarray(x, np.float64)

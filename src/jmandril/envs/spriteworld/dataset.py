@@ -223,7 +223,7 @@ def load_split(
     """Loads one split, checking version, checksum, keys, shapes, dtypes and ranges.
 
     Args:
-      rows: optional sorted task indices; only these tasks are read (in this order).
+      rows: optional task indices [R]; only these tasks are read, in this order.
     """
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}.")

@@ -1,0 +1,35 @@
+"""Scores MandRIL runs on meta-val (for choosing hyper-parameters without touching the
+meta-test splits): hard EVD in the held-out environment after adapting each run's best
+checkpoint on 1 and 5 demos, at the best step count, after the meta-trained inner
+steps, and of the prior.
+
+    .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5]
+"""
+
+import argparse
+
+from jmandril import evaluate, methods, train
+from jmandril.envs.spriteworld import dataset
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="MandRIL run directories")
+    parser.add_argument("--data", default="data/spriteworld")
+    parser.add_argument("--demos", default="1,5")
+    args = parser.parse_args()
+    val = methods.to_device(dataset.load_split(args.data, "meta_val"))
+    fmt = "{:6.2f}+-{:4.2f}".format
+    for run in args.runs:
+        method, cfg, params = train.load_params(run, "best")
+        if method != "mandril":
+            raise SystemExit(f"{run} is a {method} run; this scores MandRIL runs.")
+        for n in (int(x) for x in args.demos.split(",")):
+            r = evaluate.meta_val_scores(method, cfg, params, val, n)
+            print(f"{run}  demos={n}  best step {fmt(*r['evd_best_step'])} @{r['best_step']:<2}"
+                  f"  after {cfg.inner_steps} step(s) {fmt(*r['evd_inner_steps'])}"
+                  f"  prior {fmt(*r['evd_prior'])}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
