@@ -42,7 +42,7 @@ def _data_spriteworld(args: argparse.Namespace) -> None:
 def _data_houses(args: argparse.Namespace) -> None:
     from jmandril.envs.houses import dataset
 
-    preset = "small" if args.small else "paper"
+    preset = "small" if args.small else args.preset
     print(f"generating Houses ({preset} preset, seed {args.seed}) into {args.out}")
     manifest = dataset.generate(args.out, seed=args.seed, preset=preset)
     print(f"done in {manifest['seconds']:.1f} s: " + ", ".join(
@@ -187,7 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     hs.add_argument("--out", required=True, help="directory to create (must not exist)")
     hs.add_argument("--seed", type=int, default=0)
     hs.add_argument("--small", action="store_true",
-                    help="the CPU/test preset (48/12/12) instead of the paper's 1004/236/173")
+                    help="the test preset (48/12/12), the same as --preset small")
+    hs.add_argument("--preset", default="paper", choices=("paper", "cpu", "small", "tiny"),
+                    help="paper: 1004/236/173 in 12x12 houses; cpu: 240/48/48 in 9x9 houses "
+                         "(the CPU experiment); small: 48/12/12, tiny: 12/4/4 (tests)")
     hs.set_defaults(func=_data_houses)
 
     show = commands.add_parser("show", help="draw pictures")
@@ -235,10 +238,13 @@ def build_parser() -> argparse.ArgumentParser:
     from jmandril.config import METHODS
 
     tr = commands.add_parser("train", help="train a method on SpriteWorld")
-    tr.add_argument("--method", required=True, choices=METHODS)
+    tr.add_argument("--method", required=True, choices=METHODS,
+                    help="SpriteWorld: mandril, pretrain, democond, lstm; Houses (a config "
+                         "with env houses): mandril, pretrain")
     tr.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
     tr.add_argument("--out", required=True, help="run directory")
-    tr.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
+    tr.add_argument("--data", default="data/spriteworld",
+                    help="data set (SpriteWorld, or Houses for a houses config)")
     tr.add_argument("--resume", action="store_true", help="continue a killed run")
     tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
     tr.add_argument("--devices", default="1",

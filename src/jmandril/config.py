@@ -24,6 +24,7 @@ class Config:
     """
 
     description: str = ""
+    env: str = "spriteworld"  # or "houses" (methods_houses)
     widths: tuple[int, int, int, int] = (256, 128, 64, 64)
     batch_size: int = 16
     meta_steps: int = 1000
@@ -45,6 +46,11 @@ class Config:
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
+    # Houses baselines (methods_houses): per-task IRL's momentum; BC / DAgger.
+    momentum: float = 0.9
+    bc_lr: float = 1e-3
+    bc_steps: int = 100
+    dagger_steps: int = 20
     seed: int = 0
 
     def __post_init__(self):
@@ -53,14 +59,18 @@ class Config:
             problems.append(f"widths must be 4 positive ints, got {self.widths}")
         for name in ("batch_size", "meta_steps", "inner_steps", "train_demos", "eval_every",
                      "val_tasks", "checkpoint_every", "adapt_steps", "scratch_steps",
-                     "lstm_hidden", "lstm_embedding"):
+                     "lstm_hidden", "lstm_embedding", "bc_steps", "dagger_steps"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("outer_lr", "inner_lr", "scratch_lr"):
+        for name in ("outer_lr", "inner_lr", "scratch_lr", "bc_lr"):
             if not float(getattr(self, name)) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
         if float(self.l2) < 0:
             problems.append(f"l2 must be >= 0, got {self.l2}")
+        if self.env not in ("spriteworld", "houses"):
+            problems.append(f"env must be 'spriteworld' or 'houses', got {self.env!r}")
+        if not 0 <= float(self.momentum) < 1:
+            problems.append(f"momentum must be in [0, 1), got {self.momentum}")
         if self.d_tr not in ("demos", "expert"):
             problems.append(f"d_tr must be 'demos' or 'expert', got {self.d_tr!r}")
         if self.d_test not in ("same_env", "other_env"):

@@ -204,3 +204,75 @@ class LSTMConditionalCNN(nn.Module):
 def image_to_input(image: jax.Array) -> jax.Array:
     """Maps a uint8 image [..., 80, 80, 3] to float32 in [0, 1]."""
     return image.astype(jnp.float32) / 255.0
+
+
+# Houses (Table 3): Conv(16-5x5-1) Conv(32-3x3-1) MLP(32) MLP(1) on each state's panorama.
+
+
+class PanoramaTrunk(nn.Module):
+    """The two convolutions of Table 3 on a house's views, per distinct patch.
+
+    Exactly the 'same'-padded convolutions of the one-hot view images (61 channels),
+    evaluated once per distinct 5x5 / 7x7 patch of `envs.houses.patches` and gathered
+    back to the pixels. Parameters are those of the dense layers: conv kernels
+    [5, 5, 61, 16] and [3, 3, 16, 32] (HWIO, Glorot) and biases.
+    """
+
+    num_classes: int = 61
+    widths: tuple[int, int] = (16, 32)
+
+    @nn.compact
+    def __call__(self, pixel: jax.Array, sub: jax.Array, classes5: jax.Array) -> jax.Array:
+        """Maps a house's code (pixel [V, h, w], sub [U7, 9], classes5 [U5, 25]) to view
+        features [V, h * w * widths[1]]."""
+        chex.assert_rank([pixel, sub, classes5], [3, 2, 2])
+        w1, w2 = self.widths
+        k1 = self.param("conv1_kernel", GLOROT, (5, 5, self.num_classes, w1), jnp.float32)
+        b1 = self.param("conv1_bias", nn.initializers.zeros, (w1,), jnp.float32)
+        k2 = self.param("conv2_kernel", GLOROT, (3, 3, w1, w2), jnp.float32)
+        b2 = self.param("conv2_bias", nn.initializers.zeros, (w2,), jnp.float32)
+        # Label num_classes (outside the image) reads a zero row: zero padding.
+        table = jnp.concatenate([k1.reshape(25, self.num_classes, w1),
+                                 jnp.zeros((25, 1, w1), k1.dtype)], axis=1)
+        pre1 = table[jnp.arange(25), classes5].sum(1)  # [U5, w1]
+        inside = (classes5[:, 12] != self.num_classes)[:, None]  # the 5x5 patch's centre
+        h1 = nn.relu(pre1 + b1) * inside  # zero outside the image: conv2's padding
+        h2 = nn.relu(h1[sub].reshape(sub.shape[0], 9 * w1) @ k2.reshape(9 * w1, w2) + b2)
+        return h2[pixel].reshape(pixel.shape[0], -1)
+
+
+class PanoramaNet(nn.Module):
+    """Table 3 on every state of a house: trunk, MLP(hidden) on the panorama and the
+    held category (one-hot), then `outputs` units per state.
+
+    A pose's panorama is its cell's four views rotated to (forward, right, back,
+    left), so MLP(hidden)'s panorama part is computed per view and summed per pose.
+    With outputs = 1 (the reward, no bias: the MaxEnt loss is shift-invariant, see
+    RewardCNN) it returns [S]; otherwise [S, outputs] (a policy's logits). Blocked
+    cells' states get 0.
+    """
+
+    num_held: int
+    outputs: int = 1
+    hidden: int = 32
+    num_classes: int = 61
+
+    @nn.compact
+    def __call__(self, code) -> jax.Array:
+        """Maps a house's `PatchCode` (one house, jnp leaves) to [S] or [S, outputs]."""
+        feats = PanoramaTrunk(self.num_classes)(code.pixel, code.sub, code.classes5)
+        views, d = feats.shape
+        cells = views // 4
+        kernel = self.param("mlp_kernel", GLOROT, (4 * d + self.num_held, self.hidden),
+                            jnp.float32)
+        bias = self.param("mlp_bias", nn.initializers.zeros, (self.hidden,), jnp.float32)
+        per_view = kernel[:4 * d].reshape(4, d, self.hidden).transpose(1, 0, 2)
+        z = (feats @ per_view.reshape(d, 4 * self.hidden)).reshape(cells, 4, 4, self.hidden)
+        # Pose (cell, heading o) sees view (o + j) % 4 in panorama slot j.
+        pose = sum(jnp.roll(z[:, :, j], -j, axis=1) for j in range(4))  # [F, 4, hidden]
+        held = kernel[4 * d:]  # [num_held, hidden]
+        h = nn.relu(pose[None] + held[:, None, None] + bias)  # [num_held, F, 4, hidden]
+        out = nn.Dense(self.outputs, use_bias=self.outputs > 1, kernel_init=GLOROT,
+                       param_dtype=jnp.float32)(h).reshape(-1, self.outputs)
+        out = jnp.concatenate([out, jnp.zeros((1, self.outputs), out.dtype)])[code.state_index]
+        return out[:, 0] if self.outputs == 1 else out

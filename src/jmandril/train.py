@@ -64,6 +64,22 @@ def _validation(method, cfg, params, val) -> float:
     return float(scores["evd_test_hard"][:, -1].mean())
 
 
+def family(cfg: Config):
+    """The environment family a config trains on (cfg.env): its methods, data and
+    validation score (lower is better), as `methods_houses.Family`."""
+    from jmandril import methods_houses
+
+    if cfg.env == "houses":
+        return methods_houses.FAMILY
+    return methods_houses.Family(
+        methods=METHODS, val_key="val_evd_test_hard", read_manifest=dataset_lib.read_manifest,
+        load_train_strata=methods.load_train_strata,
+        load_val=lambda data_dir, cfg: methods.to_device(
+            dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks),
+        init_params=methods.init_params, value_and_grad_fn=methods.value_and_grad_fn,
+        validate=_validation)
+
+
 def train(
     method: str,
     cfg: Config,
@@ -84,9 +100,11 @@ def train(
         (every process's, after `parallel.initialize`). Not part of the run: a run
         may be resumed on another device count.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}.")
-    manifest = dataset_lib.read_manifest(data_dir)  # clear error before anything compiles
+    fam = family(cfg)
+    if method not in fam.methods:
+        raise ValueError(f"unknown method {method!r} for env {cfg.env!r}; choose one of "
+                         f"{', '.join(fam.methods)}.")
+    manifest = fam.read_manifest(data_dir)  # clear error before anything compiles
     mesh = parallel.make_mesh(devices, cfg.batch_size)
     primary = jax.process_index() == 0  # the one process that writes logs
     out = Path(out)
@@ -94,18 +112,18 @@ def train(
             "data": str(Path(data_dir).resolve()), "data_seed": manifest["seed"]}
     if primary:
         _check_run_dir(out, meta, resume)
-    train_data = methods.load_train_strata(data_dir, cfg, mesh)
-    val_data = methods.to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
+    train_data = fam.load_train_strata(data_dir, cfg, mesh)
+    val_data = fam.load_val(data_dir, cfg)
     if primary:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "run.json", meta)
 
     key = jax.random.key(cfg.seed)
-    params = methods.init_params(method, cfg, jax.random.fold_in(key, 0))
+    params = fam.init_params(method, cfg, jax.random.fold_in(key, 0))
     tx = make_optimizer(cfg)
     params = parallel.replicate(params, mesh)
     opt_state = jax.jit(tx.init, out_shardings=parallel.replicated(mesh))(params)
-    meta_grad = methods.value_and_grad_fn(method, cfg, mesh)
+    meta_grad = fam.value_and_grad_fn(method, cfg, mesh)
 
     def value_and_grad(params, key):
         return meta_grad(params, key, train_data)
@@ -170,8 +188,8 @@ def train(
         if done % cfg.eval_every == 0 or done == cfg.meta_steps:
             # Every process validates (on its own first device) and gets the same EVD,
             # so all of them agree on when to save the best checkpoint.
-            val_evd = _validation(method, cfg, parallel.to_host(params), val_data)
-            row["val_evd_test_hard"] = val_evd
+            val_evd = fam.validate(method, cfg, parallel.to_host(params), val_data)
+            row[fam.val_key] = val_evd
             if val_evd < best_evd:
                 best_evd = val_evd
                 best.save(done, args=ocp.args.StandardSave(
@@ -244,7 +262,7 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     step = manager.latest_step()
     if step is None:
         raise ValueError(f"{run_dir} has no {which} checkpoint yet.")
-    template = methods.init_params(meta["method"], cfg, jax.random.key(0))
+    template = family(cfg).init_params(meta["method"], cfg, jax.random.key(0))
     tx = make_optimizer(cfg)
     target = {"params": template, "opt_state": tx.init(template),
               "best_evd": jnp.asarray(0.0, jnp.float32)}

@@ -44,14 +44,22 @@ from jmandril.envs.houses import task as task_lib
 from jmandril.io import atomic_dir, read_npz_rows, sha256, write_npz
 
 FORMAT = "jmandril-houses"
-VERSION = 1
+VERSION = 2  # 2: starts put at most task.MAX_START_SUCCESS on the goal
 SPLITS = ("train", "test", "unseen")
 NUM_DEMOS = 5
 PRESETS = {
     # The paper's sizes (appendix B.2): 1004 / 236 / 173 environments, PICK/NAV 716/697.
     "paper": dict(sizes={"train": 1004, "test": 236, "unseen": 173}, pick=716,
                   houses=80, unseen_houses=16, house_size=12),
-    # For the CPU and the tests; the same PICK share.
+    # The CPU experiment (`experiments/configs/houses_cpu.json`): smaller 9 x 9 houses
+    # (~33 free cells, S = 3564 states) so that 3 seeds of every method fit in 90
+    # minutes on 2 cores; the paper's PICK share.
+    "cpu": dict(sizes={"train": 240, "test": 48, "unseen": 48}, pick=170,
+                houses=24, unseen_houses=8, house_size=9),
+    # For the tests of the methods: tiny and fast.
+    "tiny": dict(sizes={"train": 12, "test": 4, "unseen": 4}, pick=10,
+                 houses=2, unseen_houses=1, house_size=9),
+    # For the tests; the same PICK share.
     "small": dict(sizes={"train": 48, "test": 12, "unseen": 12}, pick=36,
                   houses=6, unseen_houses=2, house_size=12),
 }

@@ -200,6 +200,10 @@ _sample = jax.jit(planning.sample_trajectories, static_argnums=3)
 
 
 MIN_EXPERT_SUCCESS = 0.9  # draws whose goal is too far for T = 40 are redrawn
+# Draws whose randomised start already puts more than this on the goal are redrawn:
+# staying put would succeed there (a 30-step walk rarely leaves its first room),
+# which says nothing about inferring the goal.
+MAX_START_SUCCESS = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,8 +229,8 @@ class Environment:
 
 def draw_environment(rng: np.random.Generator, house: House, table: np.ndarray,
                      tries: int = 50, pick: bool | None = None) -> Environment:
-    """Draws a task (`sample_task`) and a start until the expert succeeds with
-    >= MIN_EXPERT_SUCCESS."""
+    """Draws a task (`sample_task`) and a start until the start puts at most
+    MAX_START_SUCCESS on the goal and the expert succeeds with >= MIN_EXPERT_SUCCESS."""
     free_poses = np.flatnonzero(np.repeat(house.free.ravel(), 4))
     for _ in range(tries):
         spec = sample_task(rng, house, pick)
@@ -234,8 +238,8 @@ def draw_environment(rng: np.random.Generator, house: House, table: np.ndarray,
         init = start_distribution(house, table, start)
         mdp = house_mdp(house, init)
         success = success_states(house, spec)
-        if success[init > 0].all():
-            continue  # already at the goal wherever it starts: nothing to infer
+        if np.sum(init * success) > MAX_START_SUCCESS:
+            continue  # mostly at the goal already: nothing to infer
         log_pi, rate = expert(mdp, success)
         if rate >= MIN_EXPERT_SUCCESS:
             return Environment(spec, start, init, success, log_pi, rate)

@@ -1,0 +1,143 @@
+"""Reproduces the Houses (SUNCG stand-in) experiment, Table 5's layout, in one command.
+
+  .venv/bin/python experiments/houses/reproduce.py            # the houses_cpu config
+
+For each seed it trains MandRIL and pre-trained IRL with `jmandril train` (run
+directories under OUT/seedN/, resumed if interrupted), then adapts every method on
+each held-out environment's 5 demos (TEST: new tasks and starts in the training
+houses; UNSEEN HOUSES) and writes OUT/results.{json,csv,md} and OUT/houses_success.png.
+Each seed's evaluation is saved (OUT/seedN/eval.npz) as it finishes, so a rerun picks
+up where it stopped. The paper config (`--config houses_paper --preset paper`) runs
+the same command on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jmandril import config as config_lib
+from jmandril import evaluate_houses as E
+from jmandril import methods_houses as M
+from jmandril import train as train_lib
+from jmandril.envs.houses import dataset
+from jmandril.io import atomic_path, write_json, write_npz
+
+NAMES = {"mandril": "MandRIL (ours)", "pretrain": "pre-trained IRL", "scratch": "per-task IRL",
+         "bc": "behavioural cloning", "dagger": "DAgger", "expert": "expert (reference)",
+         "zero_reward": "zero reward (reference)"}
+PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV / TOTAL
+    "dagger": (1.0, 12.8, 7.5, 7.4, 15.5, 11.8),
+    "mandril": (52.3, 90.7, 77.3, 56.3, 91.0, 82.6),
+}
+
+
+def _eval_seed(cfg, run_dirs, data, splits, seed, path: Path):
+    if path.is_file():
+        with np.load(path) as z:
+            flat = {k: z[k] for k in z.files}
+        return {s: {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith(s + "/")}
+                for s in splits}
+    priors = {m: train_lib.load_params(d)[2] for m, d in run_dirs.items()}
+    key = jax.random.fold_in(jax.random.key(seed), 2)
+    out = {s: E.evaluate_split(cfg, priors, data[s], key=jax.random.fold_in(key, j),
+                               desc=f"seed {seed} {s}")
+           for j, s in enumerate(splits)}
+    with atomic_path(path) as tmp:
+        write_npz(tmp, {f"{s}/{k}": v for s, r in out.items() for k, v in r.items()})
+    return out
+
+
+def plot(tab: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(E.SPLITS), figsize=(5.5 * len(E.SPLITS), 3.6), sharey=True)
+    methods = list(tab)
+    width = 0.8 / len(methods)
+    for ax, split in zip(axes, E.SPLITS, strict=True):
+        for j, m in enumerate(methods):
+            vals = [tab[m][split][g] for g in E.GROUPS]
+            x = np.arange(len(E.GROUPS)) + (j - (len(methods) - 1) / 2) * width
+            ax.bar(x, [v["mean"] for v in vals], width, yerr=[v["std"] for v in vals],
+                   label=NAMES.get(m, m), capsize=2)
+        ax.set_xticks(np.arange(len(E.GROUPS)), E.GROUPS)
+        ax.set_title(E.SPLITS[split])
+        ax.set_ylim(0, 100)
+    axes[0].set_ylabel("success rate (%), mean over seeds")
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="houses_cpu")
+    p.add_argument("--preset", default="cpu", help="data preset generated if --data is missing")
+    p.add_argument("--data", default="data/houses-cpu")
+    p.add_argument("--out", default="runs/houses-cpu")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--eval-envs", type=int, default=0,
+                   help="evaluate the first N environments of each split (0: all)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    cfg = config_lib.load(args.config, **config_lib.parse_overrides(args.set))
+    if cfg.env != "houses":
+        raise SystemExit(f"config {args.config!r} is not a Houses config (env {cfg.env!r}).")
+    if not (Path(args.data) / "manifest.json").is_file():
+        print(f"generating the {args.preset} Houses data set into {args.data}")
+        dataset.generate(args.data, seed=0, preset=args.preset)
+    out = Path(args.out)
+    splits = tuple(E.SPLITS)
+    data = {}
+    for s in splits:
+        n = dataset.read_manifest(args.data)["splits"][s]["num_envs"]
+        rows = np.arange(min(n, args.eval_envs) if args.eval_envs else n)
+        data[s] = M.to_device(M.load_fields(args.data, s, rows))
+    seeds = [int(s) for s in args.seeds.split(",")]
+    per_seed = []
+    for seed in seeds:
+        seed_cfg = config_lib.from_dict({**cfg.to_json(), "seed": seed})
+        run_dirs = {}
+        for method in M.TRAIN_METHODS:
+            run = out / f"seed{seed}" / method
+            run_dirs[method] = run
+            if (run / "summary.json").is_file():
+                continue
+            print(f"training {method}, seed {seed} -> {run}", flush=True)
+            train_lib.train(method, seed_cfg, data_dir=args.data, out=str(run),
+                            resume=(run / "run.json").is_file(), config_name=args.config)
+        per_seed.append(_eval_seed(seed_cfg, run_dirs, data, splits, seed,
+                                   out / f"seed{seed}" / "eval.npz"))
+    shown = [m for m in M.METHODS] + list(E.REFERENCES)
+    tab = E.table(per_seed, shown)
+    md = E.markdown(tab, NAMES)
+    seconds = time.perf_counter() - t0
+    write_json(out / "results.json", {
+        "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
+        "data_manifest": dataset.read_manifest(args.data), "seeds": seeds,
+        "eval_envs": {s: int(data[s].num_envs) for s in splits}, "table": tab,
+        "paper": {m: dict(zip([f"{s}/{g}" for s in splits for g in E.GROUPS], v, strict=True))
+                  for m, v in PAPER.items()},
+        "seconds": seconds, "command": " ".join(sys.argv)})
+    (out / "results.csv").write_text(E.csv_text(tab))
+    (out / "results.md").write_text(md)
+    plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png")
+    print(md)
+    print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
+    print(f"houses reproduce took {seconds:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

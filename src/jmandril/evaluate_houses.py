@@ -1,0 +1,137 @@
+"""Houses evaluation: every method adapts per held-out environment on its 5 demos, and
+its success rate is tabulated as TEST / UNSEEN HOUSES x PICK / NAV / TOTAL (Table 5).
+
+A method's success in an environment is the probability that the agent is in a goal
+state at t = T-1 from the environment's randomised start, under the policy that is
+optimal for the learned reward (mandril, pretrain, scratch) or under the learned
+policy itself (bc, dagger); see `methods_houses`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from jmandril import methods_houses as M
+from jmandril import planning
+from jmandril.config import Config
+from jmandril.envs.houses import task as task_lib
+
+SPLITS = {"test": "TEST", "unseen": "UNSEEN HOUSES"}
+GROUPS = ("PICK", "NAV", "TOTAL")
+REFERENCES = ("expert", "zero_reward")
+
+
+def evaluate_split(
+    cfg: Config,
+    priors: dict,
+    split: M.HouseSplit,
+    *,
+    key: jax.Array,
+    num_demos: int = 5,
+    methods: tuple[str, ...] = M.METHODS,
+    progress: bool = True,
+    desc: str = "",
+) -> dict[str, np.ndarray]:
+    """Success rate of each method in each environment of `split`.
+
+    Args:
+      cfg: the Houses config (adaptation and baseline settings).
+      priors: trained parameters for "mandril" and "pretrain" (those methods are
+        skipped where missing).
+      key: per-environment keys for the from-scratch methods are folded from it.
+
+    Returns:
+      {method: [N] success rates, "<method>_curve": [N, steps + 1] for the IRL methods,
+       "expert", "zero_reward": [N], "kind": [N]}.
+    """
+    out: dict[str, list] = {}
+    adapt = M.Rule(cfg.adapt_steps, cfg.inner_lr)
+    scratch = M.Rule(cfg.scratch_steps, cfg.scratch_lr, cfg.momentum)
+    for i in tqdm(range(split.num_envs), desc=desc or "houses evaluation", disable=not progress):
+        row = jax.tree_util.tree_map(lambda x, i=i: x[i], split)
+        k = jax.random.fold_in(key, i)
+        res = {}
+        for method in methods:
+            if method in ("mandril", "pretrain"):
+                if method not in priors:
+                    continue
+                curve = M.adapt_irl(priors[method], row, adapt, num_demos)
+            elif method == "scratch":
+                curve = M.adapt_irl(M.init_params("scratch", cfg, k), row, scratch, num_demos)
+            else:
+                rounds = num_demos if method == "dagger" else 0
+                res[method] = M.clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
+                                      steps=cfg.bc_steps, lr=cfg.bc_lr, dagger_rounds=rounds,
+                                      dagger_steps=cfg.dagger_steps)
+                continue
+            res[method], res[f"{method}_curve"] = curve[-1], curve
+        log_pi, _ = M._expert(row.next_state, row.init, row.success)
+        res["expert"] = float(jnp.sum(
+            planning.state_visitations(M.env_mdp(row), log_pi)[-2] * row.success))
+        res["zero_reward"] = float(M.reward_success(row, jnp.zeros_like(row.success)))
+        res["kind"] = int(row.kind)
+        for name, v in res.items():
+            out.setdefault(name, []).append(v)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def table(per_seed: list[dict[str, dict[str, np.ndarray]]], methods) -> dict:
+    """Mean (over seeds) success in % per split x group, and its std over seeds.
+
+    Args:
+      per_seed: for each seed, {split: evaluate_split's output}.
+
+    Returns:
+      {method: {split: {group: {"mean": %, "std": %}}}}.
+    """
+    out = {}
+    for method in methods:
+        out[method] = {}
+        for split in SPLITS:
+            out[method][split] = {}
+            for group in GROUPS:
+                vals = []
+                for res in per_seed:
+                    r = res[split]
+                    if method not in r:
+                        continue
+                    pick = r["kind"] == task_lib.PICK_TO_ROOM
+                    mask = pick if group == "PICK" else ~pick if group == "NAV" else \
+                        np.ones_like(pick)
+                    vals.append(100.0 * float(np.mean(r[method][mask])))
+                if vals:
+                    out[method][split][group] = {"mean": float(np.mean(vals)),
+                                                 "std": float(np.std(vals))}
+    return out
+
+
+def markdown(tab: dict, names: dict[str, str] | None = None) -> str:
+    """Table 5's layout as a Markdown table (mean over seeds, +- std)."""
+    names = names or {}
+    head = "| method | " + " | ".join(f"{SPLITS[s]} {g}" for s in SPLITS for g in GROUPS) + " |"
+    lines = [head, "|" + "---|" * (1 + len(SPLITS) * len(GROUPS))]
+    for method, by_split in tab.items():
+        cells = []
+        for s in SPLITS:
+            for g in GROUPS:
+                v = by_split.get(s, {}).get(g)
+                cells.append(f"{v['mean']:.1f} ± {v['std']:.1f}" if v else "–")
+        lines.append(f"| {names.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(tab: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "split", "group", "mean_success_pct", "std_over_seeds_pct"])
+    for method, by_split in tab.items():
+        for s, by_group in by_split.items():
+            for g, v in by_group.items():
+                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['std']:.3f}"])
+    return buf.getvalue()

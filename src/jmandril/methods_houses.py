@@ -1,0 +1,378 @@
+"""The Houses methods (the SUNCG experiment, appendix B and D) and what they share.
+
+  mandril   Table 3 net on the panoramas; MAML: `inner_steps` of plain SGD on the
+            environment's demos (D_tr), the outer loss on its expert's exact
+            visitations (D_test, which cannot be overfitted); outer Adam.
+  pretrain  the same net fitted to every training environment's expert visitations
+            (one net for all tasks), fine-tuned per test environment like MandRIL.
+  scratch   per-task MaxEnt IRL from the Glorot init, SGD with momentum.
+  bc        behavioural cloning: a policy net (Table 3 trunk, 5 logits per state)
+            fitted to the demos' actions from the Glorot init; its greedy policy.
+  dagger    bc, then as many rounds as demos, each rolling out the greedy policy
+            once from the randomised start and labelling its states with the
+            expert's actions (as many expert labels as demonstrated steps).
+
+mandril and pretrain are meta-/pre-trained by `jmandril train` (config env
+"houses"); every method adapts per test environment in `evaluate_houses`. The metric
+is the success rate P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the
+policy that is optimal (hard value iteration) under the learned reward, or of the
+policy itself for bc and dagger.
+
+A split lives on the device as `HouseSplit`, one row per environment with its
+house's patch code and dynamics; training strata are [B, K, ...] as in `methods`.
+Validation uses the last `val_tasks` training environments, which training never sees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from tqdm.auto import tqdm
+
+from jmandril import maml, nets, parallel, planning
+from jmandril import mdp as mdp_lib
+from jmandril.config import Config
+from jmandril.envs.houses import dataset as dataset_lib
+from jmandril.envs.houses import patches
+from jmandril.envs.houses import task as task_lib
+
+TRAIN_METHODS = ("mandril", "pretrain")
+METHODS = ("mandril", "pretrain", "scratch", "bc", "dagger")
+VAL_KEY = "val_failure_rate"  # 1 - success after `inner_steps` on the demos; lower is better
+
+
+@struct.dataclass
+class HouseSplit:
+    """Environments on the device, N of them (S states, K demos).
+
+    Attributes:
+      code: `patches.PatchCode` of each environment's house, leaves [N, ...].
+      next_state: [N, S, 5] int32 dynamics.
+      init: [N, S] start distribution.
+      success: [N, S] float32, 1 where the true reward is 1.
+      expert_counts: [N, S] the expert's discounted visitation counts over t = 0..T-1
+        (`planning.visitation_counts`, like the demos' `irl.demo_visitation_counts`).
+      demo_states: [N, K, T+1] int32; demo_actions: [N, K, T] int32.
+      kind: [N] int32 task kind (task.NAV_ROOM / NAV_OBJECT / PICK_TO_ROOM).
+    """
+
+    code: patches.PatchCode
+    next_state: jax.Array
+    init: jax.Array
+    success: jax.Array
+    expert_counts: jax.Array
+    demo_states: jax.Array
+    demo_actions: jax.Array
+    kind: jax.Array
+
+    @property
+    def num_envs(self) -> int:
+        return self.init.shape[0]
+
+
+def env_mdp(row: HouseSplit) -> mdp_lib.TabularMDP:
+    """One environment's MDP (a row of a HouseSplit, leaves without the N axis)."""
+    return mdp_lib.TabularMDP(init=row.init, next_state=row.next_state,
+                              horizon=task_lib.HORIZON, discount=task_lib.DISCOUNT)
+
+
+@jax.jit
+def _expert(next_state, init, success):
+    """The expert's log-policy [T, S, A] and discounted counts [S] (as `task.expert`)."""
+    mdp = mdp_lib.TabularMDP(init=init, next_state=next_state, horizon=task_lib.HORIZON,
+                             discount=task_lib.DISCOUNT)
+    _, log_pi = planning.soft_value_iteration(mdp, task_lib.EXPERT_SCALE * success)
+    return log_pi, planning.visitation_counts(mdp, log_pi)
+
+
+def load_fields(data_dir: str, split: str, rows: np.ndarray | None = None,
+                progress: bool = False) -> dict:
+    """Loads a split's environments (`rows` of them, all if None) as numpy fields of
+    `HouseSplit`: patch codes per house, dynamics, and the expert's counts."""
+    houses = dataset_lib.load_houses(data_dir)
+    data = dataset_lib.load_split(data_dir, split)
+    rows = np.arange(data.num_envs) if rows is None else np.asarray(rows)
+    used = np.unique(data.house[rows])
+    built = {int(h): dataset_lib.house_at(houses, int(h)) for h in used}
+    max_free = max(int(h.free.sum()) for h in built.values())
+    codes, tables = {}, {}
+    for h in tqdm(used, desc=f"encoding {split} houses", disable=not progress):
+        house = built[int(h)]
+        codes[int(h)] = patches.encode_house(houses["panorama"][h], house.free,
+                                             task_lib.NUM_HELD, max_free)
+        tables[int(h)] = task_lib.next_state_table(house)
+    which = [int(h) for h in data.house[rows]]
+    next_state = np.stack([tables[h] for h in which])
+    success = data.success[rows].astype(np.float32)
+    init = data.init[rows]
+    counts = np.stack([np.asarray(_expert(n, i, s)[1])
+                       for n, i, s in zip(next_state, init, success, strict=True)])
+    return dict(code=patches.stack([codes[h] for h in which]), next_state=next_state,
+                init=init, success=success, expert_counts=counts.astype(np.float32),
+                demo_states=data.demo_states[rows].astype(np.int32),
+                demo_actions=data.demo_actions[rows].astype(np.int32),
+                kind=data.kind[rows].astype(np.int32))
+
+
+def to_device(fields: dict) -> HouseSplit:
+    return HouseSplit(**jax.tree_util.tree_map(jnp.asarray, fields))
+
+
+def _train_rows(data_dir: str, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Training and validation rows of the train split (validation: the last val_tasks)."""
+    n = dataset_lib.read_manifest(data_dir)["splits"]["train"]["num_envs"]
+    if cfg.val_tasks >= n:
+        raise ValueError(f"val_tasks {cfg.val_tasks} leaves no training environments of {n}.")
+    return np.arange(n - cfg.val_tasks), np.arange(n - cfg.val_tasks, n)
+
+
+def load_val(data_dir: str, cfg: Config) -> HouseSplit:
+    return to_device(load_fields(data_dir, "train", _train_rows(data_dir, cfg)[1]))
+
+
+def load_train_strata(data_dir: str, cfg: Config, mesh) -> HouseSplit:
+    """This process's strata of the training environments as global [B, K, ...] arrays."""
+    train_rows = _train_rows(data_dir, cfg)[0]
+    if cfg.batch_size > train_rows.size:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {train_rows.size} training "
+                         "environments.")
+    strata = parallel.strata_rows(train_rows.size, cfg.batch_size)
+    start, stop = parallel.local_slot_range(mesh, cfg.batch_size)
+    local = strata[start:stop]
+    wanted = np.unique(local)
+    fields = load_fields(data_dir, "train", train_rows[wanted])
+    where = np.searchsorted(wanted, local)
+    return HouseSplit(**parallel.shard_slots(
+        jax.tree_util.tree_map(lambda v: v[where], fields), mesh, cfg.batch_size))
+
+
+def reward_net() -> nets.PanoramaNet:
+    return nets.PanoramaNet(task_lib.NUM_HELD)
+
+
+def policy_net() -> nets.PanoramaNet:
+    return nets.PanoramaNet(task_lib.NUM_HELD, outputs=5)
+
+
+def reward_fn(params, code: patches.PatchCode) -> jax.Array:
+    """[S] rewards of one house."""
+    return reward_net().apply(params, code)
+
+
+def _dummy_code() -> patches.PatchCode:
+    return patches.PatchCode(
+        pixel=jnp.zeros((4, patches.ROWS, patches.COLS), jnp.int32),
+        sub=jnp.zeros((1, 9), jnp.int32), classes5=jnp.full((1, 25), patches.PAD),
+        state_index=jnp.zeros((task_lib.NUM_HELD * 4,), jnp.int32))
+
+
+def init_params(method: str, cfg: Config, key: jax.Array):
+    """Glorot-initialised parameters of the method's net (a policy for bc / dagger)."""
+    net = policy_net() if method in ("bc", "dagger") else reward_net()
+    return net.init(key, _dummy_code())
+
+
+def demo_target(row: HouseSplit, num_demos: int) -> maml.IRLTarget:
+    return maml.demo_target(env_mdp(row), row.code, row.demo_states[:num_demos])
+
+
+def expert_target(row: HouseSplit) -> maml.IRLTarget:
+    return maml.IRLTarget(row.code, row.init, row.expert_counts)
+
+
+def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
+    """One meta-batch slot's loss: draw an environment from the stratum, then the
+    method's objective (see the module docstring)."""
+    if method not in TRAIN_METHODS:
+        raise ValueError(f"{method!r} is not trained; train one of {TRAIN_METHODS}.")
+
+    def fn(params, key, stratum: HouseSplit, slot):
+        key = jax.random.fold_in(key, slot)
+        i = jax.random.randint(key, (), 0, stratum.num_envs)
+        row = jax.tree_util.tree_map(lambda x: x[i], stratum)
+        mdp = env_mdp(row)
+        if method == "pretrain":
+            return maml.irl_loss(params, mdp, reward_fn, expert_target(row))
+        task = maml.MetaTask(train=demo_target(row, cfg.train_demos), test=expert_target(row))
+        return maml.meta_loss(params, mdp, reward_fn, task, inner_steps=cfg.inner_steps,
+                              inner_lr=cfg.inner_lr, first_order=cfg.first_order)
+
+    return fn
+
+
+def value_and_grad_fn(method: str, cfg: Config, mesh):
+    """f(params, key, strata) -> (loss, grads), slots split over the mesh's devices."""
+    return parallel.make_value_and_grad(
+        slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,
+        task_map=cfg.task_map)
+
+
+# ---- Scoring and per-environment adaptation -------------------------------------------
+
+
+def _row(split: HouseSplit, i: int) -> HouseSplit:
+    return jax.tree_util.tree_map(lambda x: x[i], split)
+
+
+@jax.jit
+def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
+    """Success rate of the hard-optimal policy of `reward` [S] in the environment."""
+    mdp = env_mdp(row)
+    _, log_pi = planning.hard_value_iteration(mdp, reward)
+    return jnp.sum(planning.state_visitations(mdp, log_pi)[-2] * row.success)
+
+
+def _greedy(logits: jax.Array) -> jax.Array:
+    """[T, S, A] log of the (stationary) greedy policy of logits [S, A]."""
+    onehot = jax.nn.one_hot(jnp.argmax(logits, -1), logits.shape[-1])
+    return jnp.broadcast_to(jnp.log(onehot), (task_lib.HORIZON,) + logits.shape)
+
+
+@jax.jit
+def policy_success(row: HouseSplit, logits: jax.Array) -> jax.Array:
+    """Success rate of the greedy policy of logits [S, A]."""
+    mdp = env_mdp(row)
+    return jnp.sum(planning.state_visitations(mdp, _greedy(logits))[-2] * row.success)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """A per-environment optimiser: `steps` of SGD at `lr` with `momentum`."""
+
+    steps: int
+    lr: float
+    momentum: float = 0.0
+
+    def optimizer(self) -> optax.GradientTransformation:
+        return _sgd(self.lr, self.momentum)
+
+
+@functools.cache
+def _sgd(lr: float, momentum: float) -> optax.GradientTransformation:
+    # One object per setting: the jitted steps take it as a static argument.
+    return optax.sgd(lr, momentum=momentum or None)
+
+
+@functools.cache
+def _adam(lr: float) -> optax.GradientTransformation:
+    return optax.adam(lr)
+
+
+@functools.partial(jax.jit, static_argnames=("num_demos", "tx"))
+def _irl_step(params, opt_state, row, *, num_demos, tx):
+    mdp = env_mdp(row)
+    grads = jax.grad(maml.irl_loss)(params, mdp, reward_fn, demo_target(row, num_demos))
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+@jax.jit
+def _reward_success_of(params, row):
+    return reward_success(row, reward_fn(params, row.code))
+
+
+def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int) -> np.ndarray:
+    """MaxEnt IRL on one environment's demos from `params`; [steps + 1] success rates
+    of the hard-optimal policy after 0..steps updates."""
+    tx = rule.optimizer()
+    state = tx.init(params)
+    out = [_reward_success_of(params, row)]
+    for _ in range(rule.steps):
+        params, state = _irl_step(params, state, row, num_demos=num_demos, tx=tx)
+        out.append(_reward_success_of(params, row))
+    return np.asarray(jax.device_get(out), np.float64)
+
+
+def validate(method: str, cfg: Config, params, val: HouseSplit) -> float:
+    """1 - mean success after the meta-trained adaptation (`inner_steps` SGD at inner_lr
+    on `train_demos` demos) over the validation environments; lower is better."""
+    rule = Rule(cfg.inner_steps, cfg.inner_lr)
+    rates = [adapt_irl(params, _row(val, i), rule, cfg.train_demos)[-1]
+             for i in range(val.num_envs)]
+    return float(1.0 - np.mean(rates))
+
+
+def _bc_loss(params, states, actions, weight, code):
+    logits = policy_net().apply(params, code)[states]  # [M, A]
+    nll = -jnp.take_along_axis(jax.nn.log_softmax(logits), actions[:, None], 1)[:, 0]
+    return jnp.sum(weight * nll) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+@functools.partial(jax.jit, static_argnames=("tx",))
+def _bc_step(params, opt_state, states, actions, weight, code, *, tx):
+    grads = jax.grad(_bc_loss)(params, states, actions, weight, code)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+@jax.jit
+def _rollout_labels(key, params, row):
+    """One greedy rollout from the start; its states [T] and the expert's actions [T]."""
+    mdp = env_mdp(row)
+    logits = policy_net().apply(params, row.code)
+    states, _ = planning.sample_trajectories(key, mdp, _greedy(logits), 1)
+    expert_log_pi, _ = _expert(row.next_state, row.init, row.success)
+    t = jnp.arange(task_lib.HORIZON)
+    labels = jnp.argmax(expert_log_pi[t, states[0, :-1]], -1)
+    return states[0, :-1], labels
+
+
+def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: float,
+          dagger_rounds: int = 0, dagger_steps: int = 0) -> float:
+    """BC (dagger_rounds = 0) or DAgger on one environment; its greedy policy's success.
+
+    The data set is fixed-size (demos, then one rollout per round, masked until
+    filled) so that every update runs one compiled step.
+    """
+    T = task_lib.HORIZON
+    states = np.zeros((num_demos + dagger_rounds) * T, np.int32)
+    actions = np.zeros_like(states)
+    weight = np.zeros(states.size, np.float32)
+    states[:num_demos * T] = np.asarray(row.demo_states[:num_demos, :-1]).ravel()
+    actions[:num_demos * T] = np.asarray(row.demo_actions[:num_demos]).ravel()
+    weight[:num_demos * T] = 1.0
+    key_init, key_roll = jax.random.split(key)
+    params = init_params("bc", None, key_init)
+    tx = _adam(lr)
+    opt_state = tx.init(params)
+
+    def fit(params, opt_state, n):
+        s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
+        for _ in range(n):
+            params, opt_state = _bc_step(params, opt_state, s, a, w, row.code, tx=tx)
+        return params, opt_state
+
+    params, opt_state = fit(params, opt_state, steps)
+    for r in range(dagger_rounds):
+        visited, labels = _rollout_labels(jax.random.fold_in(key_roll, r), params, row)
+        lo = (num_demos + r) * T
+        states[lo:lo + T], actions[lo:lo + T], weight[lo:lo + T] = visited, labels, 1.0
+        params, opt_state = fit(params, opt_state, dagger_steps)
+    return float(policy_success(row, policy_net().apply(params, row.code)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """What `train.train` needs of an environment family."""
+
+    methods: tuple[str, ...]
+    val_key: str
+    read_manifest: Callable
+    load_train_strata: Callable
+    load_val: Callable
+    init_params: Callable
+    value_and_grad_fn: Callable
+    validate: Callable
+
+
+FAMILY = Family(methods=TRAIN_METHODS, val_key=VAL_KEY,
+                read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
+                load_val=load_val, init_params=init_params,
+                value_and_grad_fn=value_and_grad_fn, validate=validate)

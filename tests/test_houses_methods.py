@@ -1,0 +1,201 @@
+"""The Houses reward net (Table 3 on unique patches), its methods and the experiment."""
+
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from jmandril import config, maml, nets, train
+from jmandril import evaluate_houses as E
+from jmandril import methods_houses as M
+from jmandril.envs.houses import classes as C
+from jmandril.envs.houses import dataset, layout, patches, render
+from jmandril.envs.houses import task as task_lib
+
+_DN = ("NHWC", "HWIO", "NHWC")
+
+
+@pytest.fixture(scope="module")
+def house():
+    h = layout.generate_house(np.random.default_rng(5), 9)
+    pano = render.panoramas(render.render_views(h))
+    code = patches.encode_house(pano, h.free, task_lib.NUM_HELD, int(h.free.sum()) + 2)
+    return h, pano, jax.tree_util.tree_map(jnp.asarray, code)
+
+
+def _dense_trunk(p, images):
+    """The reference: dense 'same' convolutions of one-hot images [N, 24, 32]."""
+    x = jax.nn.one_hot(images, C.NUM_CLASSES, dtype=p["conv1_kernel"].dtype)
+    x = jax.nn.relu(lax.conv_general_dilated(x, p["conv1_kernel"], (1, 1), ((2, 2), (2, 2)),
+                                             dimension_numbers=_DN) + p["conv1_bias"])
+    x = jax.nn.relu(lax.conv_general_dilated(x, p["conv2_kernel"], (1, 1), ((1, 1), (1, 1)),
+                                             dimension_numbers=_DN) + p["conv2_bias"])
+    return x.reshape(x.shape[0], -1)
+
+
+def _random_params(net, code, seed=0):
+    params = net.init(jax.random.key(seed), code)
+    # Non-zero biases, so that padding and masking mistakes would show.
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(seed + 1), len(leaves))
+    noisy = [x + 0.1 * jax.random.normal(k, x.shape, x.dtype)
+             for x, k in zip(leaves, keys, strict=True)]
+    return jax.tree_util.tree_unflatten(tree, noisy)
+
+
+def test_patch_codes_compress_and_the_trunk_equals_dense_convolutions(house):
+    h, pano, code = house
+    cells = np.flatnonzero(h.free.ravel())
+    views = pano[cells * 4].reshape(-1, 24, 32)
+    assert code.sub.shape[0] < views.size / 5  # far fewer distinct patches than pixels
+    trunk = nets.PanoramaTrunk()
+    params = trunk.init(jax.random.key(0), code.pixel, code.sub, code.classes5)
+    p = jax.tree_util.tree_map(lambda x: x + 0.1, params["params"])
+    mine = trunk.apply({"params": p}, code.pixel, code.sub, code.classes5)[:views.shape[0]]
+    ref = _dense_trunk(p, views)
+    chex.assert_shape(mine, (views.shape[0], 24 * 32 * 32))
+    np.testing.assert_allclose(mine, ref, atol=1e-5 * float(np.abs(ref).max()))
+
+
+def test_each_state_sees_its_own_panorama_and_what_it_holds(house):
+    h, pano, code = house
+    net = nets.PanoramaNet(task_lib.NUM_HELD)
+    params = _random_params(net, code)
+    rewards = net.apply(params, code)
+    S = task_lib.num_states(h)
+    chex.assert_shape(rewards, (S,))
+    # Reference: Table 3 literally, on the panorama of a few states.
+    p = params["params"]
+    rng = np.random.default_rng(0)
+    free_poses = np.flatnonzero(np.repeat(h.free.ravel(), 4))
+    for _ in range(6):
+        held, pose = int(rng.integers(task_lib.NUM_HELD)), int(rng.choice(free_poses))
+        feats = _dense_trunk(p["PanoramaTrunk_0"], pano[pose]).reshape(-1)  # [4 * 24576]
+        x = jnp.concatenate([feats, jax.nn.one_hot(held, task_lib.NUM_HELD)])
+        hidden = jax.nn.relu(x @ p["mlp_kernel"] + p["mlp_bias"])
+        want = float((hidden @ p["Dense_0"]["kernel"])[0])
+        got = float(rewards[held * 4 * h.free.size + pose])
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-5)
+    blocked = ~np.repeat(h.free.ravel(), 4)
+    np.testing.assert_array_equal(np.asarray(rewards).reshape(task_lib.NUM_HELD, -1)[:, blocked],
+                                  0.0)
+
+
+def test_the_houses_meta_gradient_matches_finite_differences(house):
+    h, _, code = house
+    code64 = code  # int leaves; the parameters below are float64
+    table = task_lib.next_state_table(h)
+    rng = np.random.default_rng(1)
+    env = task_lib.draw_environment(rng, h, table)
+    mdp = M.env_mdp(M.HouseSplit(
+        code=code64, next_state=jnp.asarray(table), init=jnp.asarray(env.init, jnp.float64),
+        success=None, expert_counts=None, demo_states=None, demo_actions=None, kind=None))
+    states, _ = task_lib.sample_demos(jax.random.key(0), task_lib.house_mdp(h, env.init),
+                                      env.log_policy, 3)
+    train_t = maml.demo_target(mdp, code64, jnp.asarray(states))
+    _, counts = M._expert(jnp.asarray(table), jnp.asarray(env.init, jnp.float64),
+                          jnp.asarray(env.success, jnp.float64))
+    test_t = maml.IRLTarget(code64, mdp.init, counts)
+    task = maml.MetaTask(train_t, test_t)
+    params = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64),
+                                    M.init_params("mandril", None, jax.random.key(2)))
+
+    def loss(p):
+        return maml.meta_loss(p, mdp, M.reward_fn, task, inner_steps=2, inner_lr=3e-4)
+
+    grads = jax.jit(jax.grad(loss))(params)
+    direction = jax.tree_util.tree_map(
+        lambda x: jax.random.normal(jax.random.key(3), x.shape, x.dtype), params)
+    analytic = sum(float(jnp.vdot(g, d)) for g, d in zip(
+        jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(direction), strict=True))
+    f = jax.jit(lambda t: loss(jax.tree_util.tree_map(lambda p, d: p + t * d, params,
+                                                      direction)))
+    # ReLU kinks of the 3M-parameter net lie ~1e-8 away along a random direction, so
+    # the step is tiny; float64 keeps the central difference accurate there.
+    eps = 1e-9
+    numeric = (float(f(eps)) - float(f(-eps))) / (2 * eps)
+    assert analytic == pytest.approx(numeric, rel=1e-4)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("houses") / "tiny"
+    dataset.generate(root, seed=1, preset="tiny", progress=False)
+    return str(root)
+
+
+def _cfg(**kw):
+    base = config.load("houses_cpu").to_json()
+    base.update(dict(batch_size=2, meta_steps=2, eval_every=2, checkpoint_every=1,
+                     val_tasks=2, task_chunk=2, adapt_steps=2, scratch_steps=2,
+                     bc_steps=2, dagger_steps=1))
+    base.update(kw)
+    return config.from_dict(base)
+
+
+def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
+    cfg = _cfg()
+    out = tmp_path / "run"
+    train.train("mandril", cfg, data_dir=tiny_data, out=str(out), progress=False,
+                stop_after=1)
+    train.train("mandril", cfg, data_dir=tiny_data, out=str(out), resume=True, progress=False)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert 0.0 <= rows[-1][M.VAL_KEY] <= 1.0
+    uninterrupted = tmp_path / "straight"
+    train.train("mandril", cfg, data_dir=tiny_data, out=str(uninterrupted), progress=False)
+    a, b = train.load_params(str(out), "latest")[2], train.load_params(str(uninterrupted),
+                                                                        "latest")[2]
+    chex.assert_trees_all_close(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown method 'lstm' for env 'houses'"):
+        train.train("lstm", cfg, data_dir=tiny_data, out=str(tmp_path / "x"), progress=False)
+
+
+def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_data):
+    cfg = _cfg()
+    data = M.to_device(M.load_fields(tiny_data, "test"))
+    prior = M.init_params("mandril", cfg, jax.random.key(0))
+    res = E.evaluate_split(cfg, {"mandril": prior, "pretrain": prior}, data,
+                           key=jax.random.key(1), progress=False)
+    for m in M.METHODS + E.REFERENCES:
+        chex.assert_shape(res[m], (data.num_envs,))
+        assert np.all((res[m] >= -1e-6) & (res[m] <= 1 + 1e-6)), m
+    chex.assert_shape(res["mandril_curve"], (data.num_envs, cfg.adapt_steps + 1))
+    assert np.all(res["expert"] >= task_lib.MIN_EXPERT_SUCCESS - 1e-6)
+    # The same seed gives the same numbers.
+    again = E.evaluate_split(cfg, {}, data, key=jax.random.key(1), progress=False,
+                             methods=("scratch", "bc"))
+    np.testing.assert_array_equal(again["scratch"], res["scratch"])
+    np.testing.assert_array_equal(again["bc"], res["bc"])
+    tab = E.table([{"test": res, "unseen": res}], ["mandril", "dagger"])
+    pick = res["kind"] == task_lib.PICK_TO_ROOM
+    total = tab["mandril"]["test"]["TOTAL"]["mean"]
+    assert total == pytest.approx(100 * res["mandril"].mean())
+    if pick.any():
+        assert tab["mandril"]["test"]["PICK"]["mean"] == pytest.approx(
+            100 * res["mandril"][pick].mean())
+    md = E.markdown(tab)
+    assert "TEST PICK" in md and "UNSEEN HOUSES TOTAL" in md
+
+
+def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):
+    data = M.to_device(M.load_fields(tiny_data, "test"))
+    row = jax.tree_util.tree_map(lambda x: x[0], data)
+    params = M.init_params("dagger", None, jax.random.key(0))
+    states, labels = M._rollout_labels(jax.random.key(1), params, row)
+    chex.assert_shape([states, labels], [(task_lib.HORIZON,)] * 2)
+    log_pi, _ = M._expert(row.next_state, row.init, row.success)
+    t = np.arange(task_lib.HORIZON)
+    np.testing.assert_array_equal(labels, np.argmax(np.asarray(log_pi)[t, states], -1))
+    assert float(row.init[states[0]]) > 0  # it starts from the randomised start
+
+
+def test_houses_config_errors_are_clear():
+    with pytest.raises(ValueError, match="env must be"):
+        _cfg(env="sprites")
+    with pytest.raises(ValueError, match="momentum"):
+        _cfg(momentum=1.5)
