@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint train reproduce demo bench clean
+.PHONY: install test lint train reproduce reproduce-houses demo bench bench-houses clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,11 +28,18 @@ train: $(STAMP)
 reproduce: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py
 
+# The Houses experiment (Table 5's layout, 3 seeds, every method; houses_cpu config).
+reproduce-houses: $(STAMP)
+	$(BIN)/python experiments/houses/reproduce.py
+
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo
 
 bench: $(STAMP)
 	$(BIN)/jmandril bench planner --json
+
+bench-houses: $(STAMP)
+	$(BIN)/jmandril bench houses --json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -77,7 +77,7 @@ def test_each_state_sees_its_own_panorama_and_what_it_holds(house):
         feats = _dense_trunk(p["PanoramaTrunk_0"], pano[pose]).reshape(-1)  # [4 * 24576]
         x = jnp.concatenate([feats, jax.nn.one_hot(held, task_lib.NUM_HELD)])
         hidden = jax.nn.relu(x @ p["mlp_kernel"] + p["mlp_bias"])
-        want = float((hidden @ p["Dense_0"]["kernel"])[0])
+        want = float((hidden @ p["head_kernel"][held])[0])
         got = float(rewards[held * 4 * h.free.size + pose])
         assert got == pytest.approx(want, rel=1e-4, abs=1e-5)
     blocked = ~np.repeat(h.free.ravel(), 4)

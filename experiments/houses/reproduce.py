@@ -86,8 +86,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="data/houses-cpu")
     p.add_argument("--out", default="runs/houses-cpu")
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--eval-envs", type=int, default=0,
-                   help="evaluate the first N environments of each split (0: all)")
+    p.add_argument("--eval-envs", type=int, default=32,
+                   help="evaluate the first N environments of each split (0: all); 32 keeps "
+                        "3 seeds of the cpu config under 90 minutes on 2 cores")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
     args = p.parse_args(argv)
     t0 = time.perf_counter()

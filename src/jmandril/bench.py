@@ -195,3 +195,106 @@ def bench_meta_step_devices(
     return {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
             "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
             "demos": demos, "task_map": task_map, "chunk": chunk, "by_devices": rows}
+
+
+def _peak_rss_gb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeats: int = 3,
+                 dense: bool = True, seed: int = 0) -> dict:
+    """Times the Table 3 reward net over every state of one house, and one MandRIL
+    meta-step (second order, `inner_steps` SGD steps, `tasks` environments in the same
+    house, outer loss on the expert's visitations).
+
+    Beside the net it times the dense reference (one-hot 61-channel convolutions over
+    every free cell's views) in the same process, so the ratio is side by side. Peak
+    memory is the process's peak RSS after each phase (it only grows).
+    """
+    from jax import lax
+
+    from jmandril import maml, methods_houses, nets
+    from jmandril.envs.houses import layout, patches, render
+    from jmandril.envs.houses import task as task_lib
+
+    rng = np.random.default_rng(seed)
+    house = layout.generate_house(rng, size)
+    pano = render.panoramas(render.render_views(house))
+    t0 = time.perf_counter()
+    code = patches.encode_house(pano, house.free, task_lib.NUM_HELD, int(house.free.sum()))
+    encode_s = time.perf_counter() - t0
+    code = jax.tree_util.tree_map(jnp.asarray, code)
+    net = nets.PanoramaNet(task_lib.NUM_HELD)
+    params = net.init(jax.random.key(0), code)
+    table = task_lib.next_state_table(house)
+    out = {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
+           "device": str(jax.devices()[0]), "house_size": size, "states": int(table.shape[0]),
+           "free_cells": int(house.free.sum()), "pixels": int(code.pixel.size),
+           "patches7": int(code.sub.shape[0]), "patches5": int(code.classes5.shape[0]),
+           "encode_s": encode_s, "rss_gb_start": _peak_rss_gb()}
+    forward = jax.jit(net.apply)
+    gradient = jax.jit(jax.grad(lambda p: jnp.sum(jnp.tanh(net.apply(p, code)))))
+    jax.block_until_ready(forward(params, code))
+    jax.block_until_ready(gradient(params))
+    out["net_forward_ms"] = 1e3 * median_seconds(lambda: forward(params, code), repeats=repeats)
+    out["net_grad_ms"] = 1e3 * median_seconds(lambda: gradient(params), repeats=repeats)
+    if dense:
+        cells = np.flatnonzero(house.free.ravel())
+        views = jnp.asarray(pano[cells * 4].reshape(-1, render.ROWS, render.COLS))
+        trunk = params["params"]["PanoramaTrunk_0"]
+        dn = ("NHWC", "HWIO", "NHWC")
+
+        def dense_trunk(p):
+            x = jax.nn.one_hot(views, 61)
+            x = jax.nn.relu(lax.conv_general_dilated(
+                x, p["conv1_kernel"], (1, 1), ((2, 2), (2, 2)), dimension_numbers=dn)
+                + p["conv1_bias"])
+            return jax.nn.relu(lax.conv_general_dilated(
+                x, p["conv2_kernel"], (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn)
+                + p["conv2_bias"])
+
+        dense_fwd = jax.jit(dense_trunk)
+        dense_grad = jax.jit(jax.grad(lambda p: jnp.sum(jnp.tanh(dense_trunk(p)))))
+        patch_grad = jax.jit(jax.grad(lambda p: jnp.sum(jnp.tanh(nets.PanoramaTrunk().apply(
+            {"params": p}, code.pixel, code.sub, code.classes5)))))
+        patch_fwd = jax.jit(lambda p: nets.PanoramaTrunk().apply(
+            {"params": p}, code.pixel, code.sub, code.classes5))
+        for f in (dense_fwd, dense_grad, patch_fwd, patch_grad):
+            jax.block_until_ready(f(trunk))
+        out["trunk_forward_ms_dense"] = 1e3 * median_seconds(lambda: dense_fwd(trunk),
+                                                              repeats=repeats)
+        out["trunk_forward_ms_patches"] = 1e3 * median_seconds(lambda: patch_fwd(trunk),
+                                                                repeats=repeats)
+        out["trunk_grad_ms_dense"] = 1e3 * median_seconds(lambda: dense_grad(trunk),
+                                                           repeats=repeats)
+        out["trunk_grad_ms_patches"] = 1e3 * median_seconds(lambda: patch_grad(trunk),
+                                                             repeats=repeats)
+        out["trunk_grad_speedup"] = out["trunk_grad_ms_dense"] / out["trunk_grad_ms_patches"]
+    out["rss_gb_after_net"] = _peak_rss_gb()
+
+    # A meta-batch of `tasks` environments of this house (expert demos, random starts).
+    tasks_ = []
+    for i in range(tasks):
+        env = task_lib.draw_environment(rng, house, table)
+        mdp = task_lib.house_mdp(house, env.init)
+        states, _ = task_lib.sample_demos(jax.random.key(i), mdp, env.log_policy, 5)
+        _, counts = methods_houses._expert(mdp.next_state, mdp.init,
+                                           jnp.asarray(env.success, jnp.float32))
+        tasks_.append((mdp, maml.MetaTask(maml.demo_target(mdp, code, states),
+                                          maml.IRLTarget(code, mdp.init, counts))))
+
+    def meta_loss(p):
+        return sum(maml.meta_loss(p, mdp, methods_houses.reward_fn, task,
+                                  inner_steps=inner_steps, inner_lr=3e-4)
+                   for mdp, task in tasks_) / tasks
+
+    step = jax.jit(jax.value_and_grad(meta_loss))
+    t0 = time.perf_counter()
+    jax.block_until_ready(step(params))
+    out["meta_step_compile_s"] = time.perf_counter() - t0
+    out["meta_step_tasks"], out["inner_steps"] = tasks, inner_steps
+    out["meta_step_s"] = median_seconds(lambda: step(params), repeats=repeats, warmup=0)
+    out["rss_gb_after_meta_step"] = _peak_rss_gb()
+    return out

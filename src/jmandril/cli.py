@@ -79,6 +79,14 @@ def _show_sprites(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _bench_houses(args: argparse.Namespace) -> None:
+    from jmandril import bench
+
+    result = bench.bench_houses(size=args.size, tasks=args.tasks, inner_steps=args.inner_steps,
+                                repeats=args.repeats, dense=not args.no_dense)
+    bench.print_result(result, args.json)
+
+
 def _bench_meta_step(args: argparse.Namespace) -> None:
     if args.devices:
         try:
@@ -220,6 +228,17 @@ def build_parser() -> argparse.ArgumentParser:
     show_sprites = show_what.add_parser("sprites", help="the sprite sheet")
     show_sprites.add_argument("--out", required=True, help="PNG to write")
     show_sprites.set_defaults(func=_show_sprites)
+
+    houses = bench_cases.add_parser(
+        "houses", help="the Table 3 net over one house's states, and one Houses meta-step")
+    houses.add_argument("--size", type=int, default=12, help="house size (12: the paper preset)")
+    houses.add_argument("--tasks", type=int, default=4, help="environments in the meta-batch")
+    houses.add_argument("--inner-steps", type=int, default=3)
+    houses.add_argument("--repeats", type=int, default=3)
+    houses.add_argument("--no-dense", action="store_true",
+                        help="skip the dense one-hot convolution reference")
+    houses.add_argument("--json", action="store_true")
+    houses.set_defaults(func=_bench_houses)
 
     meta = bench_cases.add_parser("meta-step", help="one second-order MandRIL meta-gradient")
     meta.add_argument("--tasks", type=int, default=16)

@@ -32,6 +32,7 @@ class Config:
     inner_lr: float = 1e-3  # beta
     inner_steps: int = 1
     l2: float = 0.0
+    clip_norm: float = 0.0  # clip the outer gradient's global norm (0: no clipping)
     first_order: bool = False
     train_demos: int = 1
     d_tr: str = "demos"
@@ -65,6 +66,8 @@ class Config:
         for name in ("outer_lr", "inner_lr", "scratch_lr", "bc_lr"):
             if not float(getattr(self, name)) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if float(self.clip_norm) < 0:
+            problems.append(f"clip_norm must be >= 0, got {self.clip_norm}")
         if float(self.l2) < 0:
             problems.append(f"l2 must be >= 0, got {self.l2}")
         if self.env not in ("spriteworld", "houses"):

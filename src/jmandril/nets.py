@@ -272,7 +272,16 @@ class PanoramaNet(nn.Module):
         pose = sum(jnp.roll(z[:, :, j], -j, axis=1) for j in range(4))  # [F, 4, hidden]
         held = kernel[4 * d:]  # [num_held, hidden]
         h = nn.relu(pose[None] + held[:, None, None] + bias)  # [num_held, F, 4, hidden]
-        out = nn.Dense(self.outputs, use_bias=self.outputs > 1, kernel_init=GLOROT,
-                       param_dtype=jnp.float32)(h).reshape(-1, self.outputs)
+        # One output layer per held category. With a shared one, the held one-hot is
+        # 11 of ~98k inputs and barely moves the net's tangent kernel, so a gradient
+        # step on demos changes the reward alike whatever is held, and PICK rewards
+        # (hold c *and* be in room r) need many steps to separate the layers.
+        head = self.param("head_kernel", GLOROT, (self.num_held, self.hidden, self.outputs),
+                          jnp.float32)
+        out = jnp.einsum("hfoj,hjk->hfok", h, head)
+        if self.outputs > 1:
+            out = out + self.param("head_bias", nn.initializers.zeros, (self.outputs,),
+                                   jnp.float32)
+        out = out.reshape(-1, self.outputs)
         out = jnp.concatenate([out, jnp.zeros((1, self.outputs), out.dtype)])[code.state_index]
         return out[:, 0] if self.outputs == 1 else out

@@ -33,8 +33,9 @@ class TrainingError(RuntimeError):
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam at alpha with optional l2 weight decay on the initial parameters."""
-    parts = [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
+    """Adam at alpha with optional global-norm clipping and l2 weight decay."""
+    parts = [optax.clip_by_global_norm(cfg.clip_norm)] if cfg.clip_norm else []
+    parts += [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
     return optax.chain(*parts, optax.adam(cfg.outer_lr))
 
 
