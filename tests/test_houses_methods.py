@@ -199,3 +199,38 @@ def test_houses_config_errors_are_clear():
         _cfg(env="sprites")
     with pytest.raises(ValueError, match="momentum"):
         _cfg(momentum=1.5)
+
+
+def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "houses" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("houses_reproduce", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "repro"
+    argv = ["--data", tiny_data, "--out", str(out), "--seeds", "0", "--eval-envs", "2",
+            "--set", "meta_steps=2", "--set", "batch_size=2", "--set", "val_tasks=2",
+            "--set", "eval_every=2", "--set", "adapt_steps=1", "--set", "scratch_steps=1",
+            "--set", "bc_steps=1", "--set", "dagger_steps=1", "--set", "task_chunk=2"]
+    assert mod.main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    for m in M.METHODS:
+        for s in E.SPLITS:
+            assert "TOTAL" in results["table"][m][s]
+            assert set(results["table"][m][s]) <= set(E.GROUPS)
+    assert (out / "houses_success.png").stat().st_size > 0
+    first = (out / "results.csv").read_text()
+    # A rerun finds the trained runs and the saved evaluation and gives the same table.
+    assert mod.main(argv) == 0
+    assert (out / "results.csv").read_text() == first
+    assert "training" not in capsys.readouterr().out.split("paper (Table 5)")[-1]
+    # `jmandril evaluate` on Houses runs gives the same numbers for that seed.
+    from jmandril import cli
+
+    runs = [str(out / "seed0" / m) for m in M.TRAIN_METHODS]
+    cli.main(["evaluate", *runs, "--data", tiny_data, "--out", str(tmp_path / "ev"),
+              "--eval-envs", "2", "--seed", "0"])
+    ev = json.loads((tmp_path / "ev" / "results.json").read_text())["table"]
+    assert ev["mandril"]["test"]["TOTAL"] == results["table"]["mandril"]["test"]["TOTAL"]

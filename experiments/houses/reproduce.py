@@ -18,7 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from jmandril import config as config_lib
@@ -37,46 +36,17 @@ PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV 
 }
 
 
-def _eval_seed(cfg, run_dirs, data, splits, seed, path: Path):
+def _eval_seed(run_dirs, data, seed, path: Path):
+    """One seed's evaluation, cached in `path` (a rerun reads it back)."""
     if path.is_file():
         with np.load(path) as z:
             flat = {k: z[k] for k in z.files}
         return {s: {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith(s + "/")}
-                for s in splits}
-    priors = {m: train_lib.load_params(d)[2] for m, d in run_dirs.items()}
-    key = jax.random.fold_in(jax.random.key(seed), 2)
-    out = {s: E.evaluate_split(cfg, priors, data[s], key=jax.random.fold_in(key, j),
-                               desc=f"seed {seed} {s}")
-           for j, s in enumerate(splits)}
+                for s in E.SPLITS}
+    _, out = E.evaluate_runs([str(d) for d in run_dirs.values()], data, seed=seed)
     with atomic_path(path) as tmp:
         write_npz(tmp, {f"{s}/{k}": v for s, r in out.items() for k, v in r.items()})
     return out
-
-
-def plot(tab: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(E.SPLITS), figsize=(5.5 * len(E.SPLITS), 3.6), sharey=True)
-    methods = list(tab)
-    width = 0.8 / len(methods)
-    for ax, split in zip(axes, E.SPLITS, strict=True):
-        for j, m in enumerate(methods):
-            vals = [tab[m][split][g] for g in E.GROUPS]
-            x = np.arange(len(E.GROUPS)) + (j - (len(methods) - 1) / 2) * width
-            ax.bar(x, [v["mean"] for v in vals], width, yerr=[v["std"] for v in vals],
-                   label=NAMES.get(m, m), capsize=2)
-        ax.set_xticks(np.arange(len(E.GROUPS)), E.GROUPS)
-        ax.set_title(E.SPLITS[split])
-        ax.set_ylim(0, 100)
-    axes[0].set_ylabel("success rate (%), mean over seeds")
-    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -100,11 +70,7 @@ def main(argv=None) -> int:
         dataset.generate(args.data, seed=0, preset=args.preset)
     out = Path(args.out)
     splits = tuple(E.SPLITS)
-    data = {}
-    for s in splits:
-        n = dataset.read_manifest(args.data)["splits"][s]["num_envs"]
-        rows = np.arange(min(n, args.eval_envs) if args.eval_envs else n)
-        data[s] = M.to_device(M.load_fields(args.data, s, rows))
+    data = E.load_splits(args.data, args.eval_envs)
     seeds = [int(s) for s in args.seeds.split(",")]
     per_seed = []
     for seed in seeds:
@@ -118,8 +84,7 @@ def main(argv=None) -> int:
             print(f"training {method}, seed {seed} -> {run}", flush=True)
             train_lib.train(method, seed_cfg, data_dir=args.data, out=str(run),
                             resume=(run / "run.json").is_file(), config_name=args.config)
-        per_seed.append(_eval_seed(seed_cfg, run_dirs, data, splits, seed,
-                                   out / f"seed{seed}" / "eval.npz"))
+        per_seed.append(_eval_seed(run_dirs, data, seed, out / f"seed{seed}" / "eval.npz"))
     shown = [m for m in M.METHODS] + list(E.REFERENCES)
     tab = E.table(per_seed, shown)
     md = E.markdown(tab, NAMES)
@@ -133,7 +98,7 @@ def main(argv=None) -> int:
         "seconds": seconds, "command": " ".join(sys.argv)})
     (out / "results.csv").write_text(E.csv_text(tab))
     (out / "results.md").write_text(md)
-    plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png")
+    E.plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png", NAMES)
     print(md)
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
     print(f"houses reproduce took {seconds:.0f} s")

@@ -144,8 +144,44 @@ def jax_process_index() -> int:
     return jax.process_index()
 
 
+def _run_env(run: str) -> str:
+    import json
+    from pathlib import Path
+
+    try:
+        return json.loads((Path(run) / "run.json").read_text())["config"].get("env",
+                                                                               "spriteworld")
+    except (OSError, ValueError, KeyError):
+        return "spriteworld"  # the SpriteWorld path reports a missing or bad run clearly
+
+
+def _evaluate_houses(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from jmandril import evaluate_houses as E
+    from jmandril.io import write_json
+
+    data_dir = "data/houses-cpu" if args.data == "data/spriteworld" else args.data
+    data = E.load_splits(data_dir, args.eval_envs)
+    cfg, res = E.evaluate_runs(args.runs, data, seed=args.seed)
+    methods = [m for m in ("mandril", "pretrain", "scratch", "bc", "dagger") if m in res["test"]]
+    tab = E.table([res], methods + list(E.REFERENCES))
+    out = Path(args.out)
+    write_json(out / "results.json", {"runs": args.runs, "data": data_dir, "seed": args.seed,
+                                      "config": cfg.to_json(), "table": tab})
+    (out / "results.csv").write_text(E.csv_text(tab))
+    (out / "results.md").write_text(E.markdown(tab))
+    E.plot({m: tab[m] for m in methods}, out / "houses_success.png")
+    print(E.markdown(tab))
+    print(f"wrote {out}/results.json, results.csv, results.md, houses_success.png")
+
+
 def _evaluate(args: argparse.Namespace) -> None:
     from jmandril import config, report
+
+    if args.runs and _run_env(args.runs[0]) == "houses":
+        _evaluate_houses(args)
+        return
 
     demos = [int(n) for n in args.demos.split(",")]
     scratch_cfg = config.load(args.scratch_config) if args.scratch_config else None
@@ -276,13 +312,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a config key (VALUE is JSON), e.g. --set d_test=same_env")
     tr.set_defaults(func=_train)
 
-    ev = commands.add_parser("evaluate", help="adapt and score runs on the meta-test splits")
+    ev = commands.add_parser(
+        "evaluate", help="adapt and score runs on the meta-test splits (SpriteWorld: EVD; "
+                         "Houses runs: success rates of every method, Table 5's layout)")
     ev.add_argument("runs", nargs="*", help="run directories")
-    ev.add_argument("--data", default="data/spriteworld")
+    ev.add_argument("--data", default="data/spriteworld",
+                    help="data set (Houses runs: data/houses-cpu unless given)")
     ev.add_argument("--demos", default="1,2,3,5,10,20")
     ev.add_argument("--out", required=True)
     ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")
     ev.add_argument("--scratch-config", default=None, help="config for the scratch baseline")
+    ev.add_argument("--eval-envs", type=int, default=0,
+                    help="Houses: the first N environments of each split (0: all)")
+    ev.add_argument("--seed", type=int, default=0,
+                    help="Houses: seed of the from-scratch baselines (per-task IRL, BC, DAgger)")
     ev.set_defaults(func=_evaluate)
 
     demo = commands.add_parser("demo", help="small self-contained demonstrations")

@@ -88,7 +88,7 @@ def table(per_seed: list[dict[str, dict[str, np.ndarray]]], methods) -> dict:
       per_seed: for each seed, {split: evaluate_split's output}.
 
     Returns:
-      {method: {split: {group: {"mean": %, "std": %}}}}.
+      {method: {split: {group: {"mean": %, "std": %, "envs": environments per seed}}}}.
     """
     out = {}
     for method in methods:
@@ -104,10 +104,12 @@ def table(per_seed: list[dict[str, dict[str, np.ndarray]]], methods) -> dict:
                     pick = r["kind"] == task_lib.PICK_TO_ROOM
                     mask = pick if group == "PICK" else ~pick if group == "NAV" else \
                         np.ones_like(pick)
-                    vals.append(100.0 * float(np.mean(r[method][mask])))
+                    if mask.any():  # a group may be empty in a small evaluation
+                        vals.append(100.0 * float(np.mean(r[method][mask])))
+                        count = int(mask.sum())
                 if vals:
                     out[method][split][group] = {"mean": float(np.mean(vals)),
-                                                 "std": float(np.std(vals))}
+                                                 "std": float(np.std(vals)), "envs": count}
     return out
 
 
@@ -129,9 +131,78 @@ def markdown(tab: dict, names: dict[str, str] | None = None) -> str:
 def csv_text(tab: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["method", "split", "group", "mean_success_pct", "std_over_seeds_pct"])
+    w.writerow(["method", "split", "group", "mean_success_pct", "std_over_seeds_pct", "envs"])
     for method, by_split in tab.items():
         for s, by_group in by_split.items():
             for g, v in by_group.items():
-                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['std']:.3f}"])
+                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['std']:.3f}", v["envs"]])
     return buf.getvalue()
+
+
+def load_splits(data_dir: str, eval_envs: int = 0) -> dict[str, M.HouseSplit]:
+    """The held-out splits on the device (their first `eval_envs` environments; 0: all)."""
+    from jmandril.envs.houses import dataset
+
+    out = {}
+    for s in SPLITS:
+        n = dataset.read_manifest(data_dir)["splits"][s]["num_envs"]
+        rows = np.arange(min(n, eval_envs) if eval_envs else n)
+        out[s] = M.to_device(M.load_fields(data_dir, s, rows))
+    return out
+
+
+def evaluate_runs(runs: list[str], data: dict[str, M.HouseSplit], *, seed: int = 0,
+                  progress: bool = True) -> tuple[Config, dict[str, dict[str, np.ndarray]]]:
+    """Evaluates trained Houses runs (at most one per method) and the untrained baselines
+    (per-task IRL, BC, DAgger, with the first run's config) on every split.
+
+    Returns:
+      the config used for the baselines, and {split: `evaluate_split` output}.
+    """
+    from jmandril import train
+
+    if not runs:
+        raise ValueError("give at least one Houses run directory (mandril or pretrain).")
+    priors, cfg = {}, None
+    for run in runs:
+        method, run_cfg, params = train.load_params(run)
+        if run_cfg.env != "houses":
+            raise ValueError(f"{run} is a {run_cfg.env} run, not a Houses run.")
+        if method in priors:
+            raise ValueError(f"two {method} runs given; evaluate one per method.")
+        priors[method] = params
+        cfg = cfg or run_cfg
+    key = jax.random.fold_in(jax.random.key(seed), 2)
+    return cfg, {s: evaluate_split(cfg, priors, data[s], key=jax.random.fold_in(key, j),
+                                   progress=progress, desc=f"seed {seed} {s}")
+                 for j, s in enumerate(SPLITS)}
+
+
+def plot(tab: dict, path, names: dict[str, str] | None = None) -> None:
+    """Bar chart of `table` (mean over seeds, std as error bars), one panel per split."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jmandril.io import atomic_path
+
+    names = names or {}
+    fig, axes = plt.subplots(1, len(SPLITS), figsize=(5.5 * len(SPLITS), 3.6), sharey=True)
+    methods = list(tab)
+    width = 0.8 / len(methods)
+    for ax, split in zip(axes, SPLITS, strict=True):
+        for j, m in enumerate(methods):
+            vals = [tab[m][split].get(g, {"mean": np.nan, "std": 0.0}) for g in GROUPS]
+            x = np.arange(len(GROUPS)) + (j - (len(methods) - 1) / 2) * width
+            ax.bar(x, [v["mean"] for v in vals], width, yerr=[v["std"] for v in vals],
+                   label=names.get(m, m), capsize=2)
+        ax.set_xticks(np.arange(len(GROUPS)), GROUPS)
+        ax.set_title(SPLITS[split])
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("success rate (%)")
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
