@@ -146,11 +146,11 @@ def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
     assert 0.0 <= rows[-1][M.VAL_KEY] <= 1.0
-    uninterrupted = tmp_path / "straight"
-    train.train("mandril", cfg, data_dir=tiny_data, out=str(uninterrupted), progress=False)
-    a, b = train.load_params(str(out), "latest")[2], train.load_params(str(uninterrupted),
-                                                                        "latest")[2]
-    chex.assert_trees_all_close(a, b, atol=1e-6)
+    # (That a resumed run equals an uninterrupted one is tested on SpriteWorld: the same
+    # loop. Here: the Houses family's data, validation and checkpoints plug into it.)
+    method, run_cfg, params = train.load_params(str(out), "latest")
+    assert method == "mandril" and run_cfg.env == "houses"
+    chex.assert_trees_all_equal_shapes(params, M.init_params("mandril", cfg, jax.random.key(0)))
     with pytest.raises(ValueError, match="unknown method 'lstm' for env 'houses'"):
         train.train("lstm", cfg, data_dir=tiny_data, out=str(tmp_path / "x"), progress=False)
 

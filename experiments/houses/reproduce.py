@@ -1,6 +1,8 @@
 """Reproduces the Houses (SUNCG stand-in) experiment, Table 5's layout, in one command.
 
-  .venv/bin/python experiments/houses/reproduce.py            # the houses_cpu config
+  .venv/bin/python experiments/houses/reproduce.py   # houses_cpu config, cpu data preset
+  .venv/bin/python experiments/houses/reproduce.py --config houses_paper --preset paper \
+      --data data/houses --out runs/houses-paper --eval-envs 0        # on a GPU
 
 For each seed it trains MandRIL and pre-trained IRL with `jmandril train` (run
 directories under OUT/seedN/, resumed if interrupted), then adapts every method on
@@ -88,18 +90,26 @@ def main(argv=None) -> int:
     shown = [m for m in M.METHODS] + list(E.REFERENCES)
     tab = E.table(per_seed, shown)
     md = E.markdown(tab, NAMES)
+    E.plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png", NAMES)
+    E.plot_curves(per_seed, out / "houses_adaptation.png", NAMES)
+    curves = E.curve_table(per_seed)
     seconds = time.perf_counter() - t0
     write_json(out / "results.json", {
         "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
         "data_manifest": dataset.read_manifest(args.data), "seeds": seeds,
         "eval_envs": {s: int(data[s].num_envs) for s in splits}, "table": tab,
+        "success_by_adaptation_step": curves,
         "paper": {m: dict(zip([f"{s}/{g}" for s in splits for g in E.GROUPS], v, strict=True))
                   for m, v in PAPER.items()},
         "seconds": seconds, "command": " ".join(sys.argv)})
     (out / "results.csv").write_text(E.csv_text(tab))
     (out / "results.md").write_text(md)
-    E.plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png", NAMES)
     print(md)
+    print("TOTAL success (%) after 0/1/2/3/5/10/20 adaptation steps:")
+    for m, by_split in curves.items():
+        print(f"  {NAMES[m]:>16}: " + "; ".join(
+            f"{E.SPLITS[s]} " + " ".join(f"{v:.0f}" for v in c.values())
+            for s, c in by_split.items()))
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
     print(f"houses reproduce took {seconds:.0f} s")
     return 0

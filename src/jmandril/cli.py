@@ -132,7 +132,8 @@ def _train(args: argparse.Namespace) -> None:
 
     overrides = config.parse_overrides(args.set)
     cfg = config.load(args.config, meta_steps=args.meta_steps, **overrides)
-    summary = train.train(args.method, cfg, data_dir=args.data, out=args.out,
+    data = args.data or ("data/houses-cpu" if cfg.env == "houses" else "data/spriteworld")
+    summary = train.train(args.method, cfg, data_dir=data, out=args.out,
                           resume=args.resume, config_name=args.config, devices=args.devices)
     if jax_process_index() == 0:
         print(summary)
@@ -298,8 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "with env houses): mandril, pretrain")
     tr.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
     tr.add_argument("--out", required=True, help="run directory")
-    tr.add_argument("--data", default="data/spriteworld",
-                    help="data set (SpriteWorld, or Houses for a houses config)")
+    tr.add_argument("--data", default=None,
+                    help="data set (default data/spriteworld, or data/houses-cpu for a "
+                         "config with env houses)")
     tr.add_argument("--resume", action="store_true", help="continue a killed run")
     tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
     tr.add_argument("--devices", default="1",

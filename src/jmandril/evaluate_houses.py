@@ -206,3 +206,47 @@ def plot(tab: dict, path, names: dict[str, str] | None = None) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
+
+
+def plot_curves(per_seed: list[dict], path, names: dict[str, str] | None = None,
+                methods=("mandril", "pretrain", "scratch")) -> None:
+    """Success (TOTAL, mean over seeds and environments) against adaptation steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jmandril.io import atomic_path
+
+    names = names or {}
+    fig, axes = plt.subplots(1, len(SPLITS), figsize=(5.0 * len(SPLITS), 3.4), sharey=True)
+    for ax, split in zip(axes, SPLITS, strict=True):
+        for m in methods:
+            curves = [r[split][f"{m}_curve"] for r in per_seed if f"{m}_curve" in r[split]]
+            if not curves:
+                continue
+            mean = 100 * np.mean([c.mean(0) for c in curves], 0)
+            ax.plot(np.arange(mean.size), mean, marker=".", label=names.get(m, m))
+        ax.set_title(SPLITS[split])
+        ax.set_xlabel("adaptation steps on the 5 demos")
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("success rate (%), TOTAL")
+    axes[-1].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
+def curve_table(per_seed: list[dict], methods=("mandril", "pretrain", "scratch"),
+                steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
+    """{method: {split: {step: mean TOTAL success %}}} over seeds and environments."""
+    out = {}
+    for m in methods:
+        out[m] = {}
+        for split in SPLITS:
+            curves = [r[split][f"{m}_curve"] for r in per_seed if f"{m}_curve" in r[split]]
+            if curves:
+                mean = 100 * np.mean([c.mean(0) for c in curves], 0)
+                out[m][split] = {int(k): float(mean[k]) for k in steps if k < mean.size}
+    return out
