@@ -142,7 +142,9 @@ def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
     out = tmp_path / "run"
     train.train("mandril", cfg, data_dir=tiny_data, out=str(out), progress=False,
                 stop_after=1)
-    train.train("mandril", cfg, data_dir=tiny_data, out=str(out), resume=True, progress=False)
+    summary = train.train("mandril", cfg, data_dir=tiny_data, out=str(out), resume=True,
+                          progress=False)
+    assert 0.0 <= summary["best_val_failure_rate"] <= 1.0
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
     assert 0.0 <= rows[-1][M.VAL_KEY] <= 1.0

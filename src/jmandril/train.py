@@ -206,7 +206,7 @@ def train(
         bar.set_postfix(loss=f"{loss:.3f}", val_evd=f"{val_evd:.2f}")
     latest.wait_until_finished()
     best.wait_until_finished()
-    summary.update({"finished_step": end, "best_val_evd_test_hard": best_evd,
+    summary.update({"finished_step": end, f"best_{fam.val_key}": best_evd,
                     "seconds": time.perf_counter() - t0})
     if primary:
         writer.close()
