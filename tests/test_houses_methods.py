@@ -153,6 +153,9 @@ def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
     method, run_cfg, params = train.load_params(str(out), "latest")
     assert method == "mandril" and run_cfg.env == "houses"
     chex.assert_trees_all_equal_shapes(params, M.init_params("mandril", cfg, jax.random.key(0)))
+    with pytest.raises(dataset.DataError, match="config env 'spriteworld' needs a spriteworld"):
+        train.train("mandril", config.load("cpu"), data_dir=tiny_data, out=str(tmp_path / "y"),
+                    progress=False)
     with pytest.raises(ValueError, match="unknown method 'lstm' for env 'houses'"):
         train.train("lstm", cfg, data_dir=tiny_data, out=str(tmp_path / "x"), progress=False)
 

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from jmandril import evaluate, methods, parallel
 from jmandril.config import METHODS, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
-from jmandril.io import write_json
+from jmandril.io import DataError, write_json
 
 
 class TrainingError(RuntimeError):
@@ -105,7 +105,11 @@ def train(
     if method not in fam.methods:
         raise ValueError(f"unknown method {method!r} for env {cfg.env!r}; choose one of "
                          f"{', '.join(fam.methods)}.")
-    manifest = fam.read_manifest(data_dir)  # clear error before anything compiles
+    try:  # a clear error before anything compiles
+        manifest = fam.read_manifest(data_dir)
+    except DataError as err:
+        raise DataError(f"config env {cfg.env!r} needs a {cfg.env} data set: {err} (or pass "
+                        "--data with the right data set).") from err
     mesh = parallel.make_mesh(devices, cfg.batch_size)
     primary = jax.process_index() == 0  # the one process that writes logs
     out = Path(out)
