@@ -204,6 +204,8 @@ def test_houses_config_errors_are_clear():
         _cfg(env="sprites")
     with pytest.raises(ValueError, match="momentum"):
         _cfg(momentum=1.5)
+    with pytest.raises(ValueError, match="eval_envs must be >= 0"):
+        E.load_splits("data/houses-cpu", -1)
 
 
 def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, capsys):

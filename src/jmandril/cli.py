@@ -162,7 +162,7 @@ def _evaluate_houses(args: argparse.Namespace) -> None:
     from jmandril import evaluate_houses as E
     from jmandril.io import write_json
 
-    data_dir = "data/houses-cpu" if args.data == "data/spriteworld" else args.data
+    data_dir = args.data or "data/houses-cpu"
     data = E.load_splits(data_dir, args.eval_envs)
     cfg, res = E.evaluate_runs(args.runs, data, seed=args.seed)
     methods = [m for m in ("mandril", "pretrain", "scratch", "bc", "dagger") if m in res["test"]]
@@ -186,7 +186,8 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     demos = [int(n) for n in args.demos.split(",")]
     scratch_cfg = config.load(args.scratch_config) if args.scratch_config else None
-    results = report.evaluate_runs(args.runs, data_dir=args.data, demos=demos, out=args.out,
+    results = report.evaluate_runs(args.runs, data_dir=args.data or "data/spriteworld",
+                                   demos=demos, out=args.out,
                                    scratch=not args.no_scratch, scratch_config=scratch_cfg)
     print(report.table(results))
     print(report.table(results, "evd_train_hard"))
@@ -318,8 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate", help="adapt and score runs on the meta-test splits (SpriteWorld: EVD; "
                          "Houses runs: success rates of every method, Table 5's layout)")
     ev.add_argument("runs", nargs="*", help="run directories")
-    ev.add_argument("--data", default="data/spriteworld",
-                    help="data set (Houses runs: data/houses-cpu unless given)")
+    ev.add_argument("--data", default=None,
+                    help="data set (default data/spriteworld, or data/houses-cpu for Houses runs)")
     ev.add_argument("--demos", default="1,2,3,5,10,20")
     ev.add_argument("--out", required=True)
     ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")

@@ -143,6 +143,8 @@ def load_splits(data_dir: str, eval_envs: int = 0) -> dict[str, M.HouseSplit]:
     """The held-out splits on the device (their first `eval_envs` environments; 0: all)."""
     from jmandril.envs.houses import dataset
 
+    if eval_envs < 0:
+        raise ValueError(f"eval_envs must be >= 0 (0: every environment), got {eval_envs}.")
     out = {}
     for s in SPLITS:
         n = dataset.read_manifest(data_dir)["splits"][s]["num_envs"]
