@@ -124,14 +124,24 @@ def test_the_same_seed_gives_identical_bytes(houses_data, tmp_path):
 def test_splits_have_the_preset_sizes_unseen_houses_stay_unseen_and_the_expert_succeeds(
         houses_data):
     houses = dataset.load_houses(houses_data)
-    chex.assert_shape(houses["panorama"], (8, 4 * 144, 4, render.ROWS, render.COLS))
-    sizes = dataset.PRESETS["small"]["sizes"]
+    chex.assert_shape(houses["panorama"], (9, 4 * 144, 4, render.ROWS, render.COLS))
+    preset = dataset.PRESETS["small"]
+    sizes, val_envs = preset["sizes"], preset["val_envs"]
+    assert houses["val"].sum() == preset["val_houses"]
+    assert not (houses["val"] & houses["unseen"]).any()
     picks = 0
     for split in dataset.SPLITS:
         data = dataset.load_split(houses_data, split)
         assert data.num_envs == sizes[split]
         unseen = houses["unseen"][data.house]
         assert unseen.all() if split == "unseen" else not unseen.any()
+        # Validation houses: the train split's last val_envs environments, and only they.
+        in_val = houses["val"][data.house]
+        if split == "train":
+            last = np.arange(data.num_envs) >= data.num_envs - val_envs
+            np.testing.assert_array_equal(in_val, last)
+        else:
+            assert not in_val.any()
         assert data.expert_success.mean() >= 0.95, (split, data.expert_success)
         picks += int((data.kind == task.PICK_TO_ROOM).sum())
         # Demos follow the house's dynamics and start where the start distribution is.

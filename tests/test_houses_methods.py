@@ -160,6 +160,19 @@ def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
         train.train("lstm", cfg, data_dir=tiny_data, out=str(tmp_path / "x"), progress=False)
 
 
+def test_validation_environments_lie_in_their_own_houses_and_training_never_sees_them(
+        tiny_data):
+    houses = dataset.load_houses(tiny_data)
+    house = dataset.load_split(tiny_data, "train").house
+    train_rows, val_rows = M._train_rows(tiny_data, _cfg(val_tasks=2))
+    assert houses["val"][house[val_rows]].all() and not houses["val"][house[train_rows]].any()
+    # Fewer validation tasks than validation environments: training still skips them all.
+    train_rows, val_rows = M._train_rows(tiny_data, _cfg(val_tasks=1))
+    assert val_rows.size == 1 and not houses["val"][house[train_rows]].any()
+    with pytest.raises(ValueError, match="exceeds the 2 validation environments"):
+        M._train_rows(tiny_data, _cfg(val_tasks=3))
+
+
 def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_data):
     cfg = _cfg()
     data = M.to_device(M.load_fields(tiny_data, "test"))

@@ -20,7 +20,8 @@ policy itself for bc and dagger.
 
 A split lives on the device as `HouseSplit`, one row per environment with its
 house's patch code and dynamics; training strata are [B, K, ...] as in `methods`.
-Validation uses the last `val_tasks` training environments, which training never sees.
+Validation uses the last `val_tasks` training environments, which training never sees
+(on the cpu preset they lie in validation houses of their own: see dataset.py).
 """
 
 from __future__ import annotations
@@ -126,11 +127,21 @@ def to_device(fields: dict) -> HouseSplit:
 
 
 def _train_rows(data_dir: str, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """Training and validation rows of the train split (validation: the last val_tasks)."""
-    n = dataset_lib.read_manifest(data_dir)["splits"]["train"]["num_envs"]
+    """Training and validation rows of the train split (validation: the last val_tasks).
+
+    Where the data set ends its train split in validation houses (`val_envs` > 0),
+    training never uses those environments and validation takes the last val_tasks
+    of them.
+    """
+    manifest = dataset_lib.read_manifest(data_dir)
+    n, held = manifest["splits"]["train"]["num_envs"], manifest["val_envs"]
     if cfg.val_tasks >= n:
         raise ValueError(f"val_tasks {cfg.val_tasks} leaves no training environments of {n}.")
-    return np.arange(n - cfg.val_tasks), np.arange(n - cfg.val_tasks, n)
+    if held and cfg.val_tasks > held:
+        raise ValueError(f"val_tasks {cfg.val_tasks} exceeds the {held} validation environments "
+                         f"(in {manifest['num_val_houses']} houses of their own) at the end of "
+                         f"{data_dir}'s train split; set val_tasks to at most {held}.")
+    return np.arange(n - max(held, cfg.val_tasks)), np.arange(n - cfg.val_tasks, n)
 
 
 def load_val(data_dir: str, cfg: Config) -> HouseSplit:

@@ -8,6 +8,8 @@ A data set is a directory:
     room         [NH, H, W] int8     room index per cell, -1 on walls and doors
     room_types   [NH, R] int8        type of each room, -1 past the house's rooms
     unseen       [NH] bool           held out: only the `unseen` split uses it
+    val          [NH] bool           validation houses: only the train split's last
+                                     `val_envs` environments use them
     panorama     [NH, P, 4, 24, 32] uint8  class labels, P = 4 H W poses (render.py)
   train.npz, test.npz, unseen.npz   environments (N of them), S = NUM_HELD * P:
     house        [N] int16           index into houses.npz
@@ -20,9 +22,11 @@ A data set is a directory:
     demo_states  [N, 5, T+1] int16, demo_actions [N, 5, T] int8
 
 `train` and `test` use the training houses (`test` holds other tasks and starts in
-them); `unseen` uses only the held-out houses. Files are uncompressed npz with fixed
-timestamps (the same seed gives identical bytes), written under a temporary directory
-that is renamed into place.
+them); `unseen` uses only the held-out houses. A preset with `val_houses` ends the
+train split with `val_envs` environments in houses of their own, so that validation
+measures what UNSEEN HOUSES measures, a new house (manifest: num_val_houses, val_envs).
+Files are uncompressed npz with fixed timestamps (the same seed gives identical bytes),
+written under a temporary directory that is renamed into place.
 """
 
 from __future__ import annotations
@@ -44,24 +48,28 @@ from jmandril.envs.houses import task as task_lib
 from jmandril.io import atomic_dir, read_npz_rows, sha256, write_npz
 
 FORMAT = "jmandril-houses"
-VERSION = 2  # 2: starts put at most task.MAX_START_SUCCESS on the goal
+VERSION = 3  # 2: starts put at most task.MAX_START_SUCCESS on the goal; 3: val houses
 SPLITS = ("train", "test", "unseen")
 NUM_DEMOS = 5
 PRESETS = {
-    # The paper's sizes (appendix B.2): 1004 / 236 / 173 environments, PICK/NAV 716/697.
+    # The paper's sizes (appendix B.2): 1004 / 236 / 173 environments, PICK/NAV 716/697;
+    # the last 64 training environments in 8 validation houses (not in the paper).
     "paper": dict(sizes={"train": 1004, "test": 236, "unseen": 173}, pick=716,
-                  houses=80, unseen_houses=16, house_size=12),
+                  houses=80, val_houses=8, val_envs=64, unseen_houses=16, house_size=12),
     # The CPU experiment (`experiments/configs/houses_cpu.json`): smaller 9 x 9 houses
     # (~33 free cells, S = 3564 states) so that 3 seeds of every method fit in 90
-    # minutes on 2 cores; the paper's PICK share.
-    "cpu": dict(sizes={"train": 240, "test": 48, "unseen": 48}, pick=170,
-                houses=24, unseen_houses=8, house_size=9),
+    # minutes on 2 cores; the paper's PICK share. 64 training houses (the paper has 80)
+    # because what a prior learns of houses is what UNSEEN HOUSES tests: with 24, MandRIL's
+    # NAV success fell from 98.6% in training houses to 88.3% in unseen ones. The last 24
+    # training environments lie in 8 validation houses (`val_tasks` 24).
+    "cpu": dict(sizes={"train": 480, "test": 48, "unseen": 48}, pick=291,
+                houses=64, val_houses=8, val_envs=24, unseen_houses=8, house_size=9),
     # For the tests of the methods: tiny and fast.
     "tiny": dict(sizes={"train": 12, "test": 4, "unseen": 4}, pick=10,
-                 houses=2, unseen_houses=1, house_size=9),
+                 houses=2, val_houses=1, val_envs=2, unseen_houses=1, house_size=9),
     # For the tests; the same PICK share.
     "small": dict(sizes={"train": 48, "test": 12, "unseen": 12}, pick=36,
-                  houses=6, unseen_houses=2, house_size=12),
+                  houses=6, val_houses=1, val_envs=4, unseen_houses=2, house_size=12),
 }
 
 
@@ -88,7 +96,8 @@ class Split:
         return self.house.shape[0]
 
 
-def _house_arrays(houses: list[layout.House], unseen: list[bool]) -> dict[str, np.ndarray]:
+def _house_arrays(houses: list[layout.House], unseen: list[bool],
+                  val: list[bool]) -> dict[str, np.ndarray]:
     max_rooms = max(len(h.room_types) for h in houses)
     types = np.full((len(houses), max_rooms), -1, np.int8)
     for i, h in enumerate(houses):
@@ -98,6 +107,7 @@ def _house_arrays(houses: list[layout.House], unseen: list[bool]) -> dict[str, n
         "room": np.stack([h.room for h in houses]),
         "room_types": types,
         "unseen": np.asarray(unseen, bool),
+        "val": np.asarray(val, bool),
         "panorama": np.stack([render.panoramas(render.render_views(h)) for h in houses]),
     }
 
@@ -118,8 +128,14 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     n_train, n_unseen = cfg["houses"], cfg["unseen_houses"]
-    houses = [layout.generate_house(rng, cfg["house_size"]) for _ in range(n_train + n_unseen)]
-    unseen = [i >= n_train for i in range(len(houses))]
+    n_val, val_envs = cfg.get("val_houses", 0), cfg.get("val_envs", 0)
+    if (n_val > 0) != (val_envs > 0) or val_envs >= cfg["sizes"]["train"]:
+        raise ValueError(f"preset {preset!r}: val_houses and val_envs go together, and "
+                         "val_envs must leave training environments.")
+    houses = [layout.generate_house(rng, cfg["house_size"])
+              for _ in range(n_train + n_val + n_unseen)]
+    unseen = [i >= n_train + n_val for i in range(len(houses))]
+    val = [n_train <= i < n_train + n_val for i in range(len(houses))]
     tables = [task_lib.next_state_table(h) for h in houses]
     # PICK/NAV over all environments, in a fixed shuffled order.
     total = sum(cfg["sizes"].values())
@@ -128,17 +144,22 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
     with atomic_dir(out) as tmp:
         manifest = {"format": FORMAT, "version": VERSION, "seed": seed, "preset": preset,
                     "house_size": cfg["house_size"], "num_houses": len(houses),
-                    "num_unseen_houses": n_unseen, "horizon": task_lib.HORIZON,
+                    "num_unseen_houses": n_unseen, "num_val_houses": n_val,
+                    "val_envs": val_envs, "horizon": task_lib.HORIZON,
                     "discount": task_lib.DISCOUNT, "num_demos": NUM_DEMOS,
                     "num_classes": C.NUM_CLASSES, "files": {}, "splits": {}}
         manifest["files"]["houses.npz"] = write_npz(tmp / "houses.npz",
-                                                    _house_arrays(houses, unseen))
+                                                    _house_arrays(houses, unseen, val))
         offset = 0
         bar = tqdm(total=total, disable=not progress, desc="houses environments")
         for split in SPLITS:
-            pool = [i for i in range(len(houses)) if unseen[i] == (split == "unseen")]
+            pool = [i for i in range(len(houses))
+                    if unseen[i] == (split == "unseen") and not val[i]]
+            val_pool = [i for i in range(len(houses)) if val[i]]
             rows = []
             for j in range(cfg["sizes"][split]):
+                if split == "train" and j == cfg["sizes"][split] - val_envs:
+                    pool = val_pool  # the last val_envs: validation houses
                 pick = bool(is_pick[offset + j])
                 choices = [i for i in pool if not pick or task_lib.pickable_in(houses[i])]
                 hi = int(rng.choice(choices))
@@ -199,7 +220,7 @@ def load_houses(root: str | os.PathLike, *, verify_hash: bool = True) -> dict[st
     manifest = read_manifest(root)
     arrays = _load(root, "houses.npz", manifest, verify_hash)
     n, size = manifest["num_houses"], manifest["house_size"]
-    want = {"cls": (n, size, size), "room": (n, size, size), "unseen": (n,),
+    want = {"cls": (n, size, size), "room": (n, size, size), "unseen": (n,), "val": (n,),
             "panorama": (n, 4 * size * size, 4, render.ROWS, render.COLS)}
     for name, shape in want.items():
         if name not in arrays or arrays[name].shape != shape:
