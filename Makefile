@@ -17,8 +17,12 @@ install: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests experiments
 
+# Two pytest workers, one test file each at a time (files share module fixtures):
+# most tests wait on single-threaded XLA compiles, so two keep both cores busy.
+TEST_WORKERS ?= 2
+
 test: $(STAMP) lint
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadfile
 
 # Data (if missing) -> MandRIL on the cpu config -> meta-test EVD beside scratch.
 train: $(STAMP)

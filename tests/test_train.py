@@ -84,9 +84,19 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir), out=str(tmp_path / "z"),
                 progress=False)
-    with pytest.raises(train.TrainingError, match="another run"):
+    with pytest.raises(train.TrainingError, match="another run .method: 'pretrain' vs 'mandril'"):
         train.train("mandril", _cfg(meta_steps=1), data_dir=str(data_dir),
                     out=str(tmp_path / "z"), resume=True)
+    with pytest.raises(train.TrainingError, match="outer_lr: 0.01 vs 0.02"):
+        train.train("pretrain", _cfg(meta_steps=1, outer_lr=0.02), data_dir=str(data_dir),
+                    out=str(tmp_path / "z"), resume=True)
+    # A run started before a config key existed resumes: the key counts as its default.
+    run_file = tmp_path / "z" / "run.json"
+    meta = json.loads(run_file.read_text())
+    del meta["config"]["clip_norm"]
+    run_file.write_text(json.dumps(meta))
+    train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir), out=str(tmp_path / "z"),
+                resume=True, progress=False)
     with pytest.raises(ValueError, match="batch_size"):
         train.train("mandril", _cfg(batch_size=64), data_dir=str(data_dir),
                     out=str(tmp_path / "w"))

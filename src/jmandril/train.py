@@ -22,6 +22,7 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
+from jmandril import config as config_lib
 from jmandril import evaluate, methods, parallel
 from jmandril.config import METHODS, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
@@ -39,6 +40,29 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     return optax.chain(*parts, optax.adam(cfg.outer_lr))
 
 
+def _run_differences(stored: dict, meta: dict) -> list[str]:
+    """What differs between a stored run.json and this run, as "key: stored vs now".
+
+    Config keys added to jmandril after the run was started count as their defaults,
+    so an older run directory still resumes when nothing it used has changed.
+    """
+    out = []
+    for key in sorted(set(stored) | set(meta)):
+        if key == "config":
+            continue
+        if stored.get(key) != meta.get(key):
+            out.append(f"{key}: {stored.get(key)!r} vs {meta.get(key)!r}")
+    raw = stored.get("config")
+    try:
+        old = json.loads(json.dumps(config_lib.from_dict(raw).to_json()))
+    except (TypeError, ValueError):
+        return out + [f"config: {raw!r} is not a valid config"]
+    now = meta["config"]
+    out += [f"{k}: {old.get(k)!r} vs {now.get(k)!r}" for k in sorted(set(old) | set(now))
+            if old.get(k) != now.get(k)]
+    return out
+
+
 def _check_run_dir(out: Path, meta: dict, resume: bool) -> None:
     run_file = out / "run.json"
     if run_file.exists():
@@ -46,10 +70,11 @@ def _check_run_dir(out: Path, meta: dict, resume: bool) -> None:
             existing = json.loads(run_file.read_text())
         except json.JSONDecodeError as err:
             raise TrainingError(f"{run_file} is corrupt ({err}); use another --out.") from err
-        if existing != json.loads(json.dumps(meta)):  # compare as stored (tuples -> lists)
+        diffs = _run_differences(existing, json.loads(json.dumps(meta)))
+        if diffs:
             raise TrainingError(
-                f"{out} already holds another run (method {existing.get('method')!r}); "
-                "choose another --out or remove it."
+                f"{out} already holds another run ({'; '.join(diffs)}); choose another "
+                "--out or remove it."
             )
         if not resume:
             raise TrainingError(f"{out} already holds this run; pass --resume to continue it.")
@@ -177,7 +202,7 @@ def train(
     bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps,
                disable=not (progress and primary), desc=method, dynamic_ncols=True,
                mininterval=1.0)
-    val_evd = float("nan")
+    val = float("nan")  # the family's validation score (lower is better)
     t0 = time.perf_counter()
     for step in bar:
         new_params, new_opt_state, loss, grad_norm = train_step(params, opt_state, step)
@@ -193,10 +218,10 @@ def train(
         if done % cfg.eval_every == 0 or done == cfg.meta_steps:
             # Every process validates (on its own first device) and gets the same EVD,
             # so all of them agree on when to save the best checkpoint.
-            val_evd = fam.validate(method, cfg, parallel.to_host(params), val_data)
-            row[fam.val_key] = val_evd
-            if val_evd < best_evd:
-                best_evd = val_evd
+            val = fam.validate(method, cfg, parallel.to_host(params), val_data)
+            row[fam.val_key] = val
+            if val < best_evd:
+                best_evd = val
                 best.save(done, args=ocp.args.StandardSave(
                     _state(params, opt_state, best_evd, mesh)), force=True)
         if done % cfg.checkpoint_every == 0 or done == end:
@@ -207,7 +232,7 @@ def train(
             for k, v in row.items():
                 if k != "step":
                     writer.add_scalar(k, v, done)
-        bar.set_postfix(loss=f"{loss:.3f}", val_evd=f"{val_evd:.2f}")
+        bar.set_postfix({"loss": f"{loss:.3f}", fam.val_key: f"{val:.3f}"})
     latest.wait_until_finished()
     best.wait_until_finished()
     summary.update({"finished_step": end, f"best_{fam.val_key}": best_evd,
