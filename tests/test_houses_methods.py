@@ -241,6 +241,15 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
             assert "TOTAL" in results["table"][m][s]
             assert set(results["table"][m][s]) <= set(E.GROUPS)
     assert (out / "houses_success.png").stat().st_size > 0
+    # IRL step counts are chosen on validation, and the table reads the curves there.
+    steps = results["chosen_steps"]["0"]
+    assert set(steps) == set(E.IRL_METHODS)
+    assert 0 <= steps["mandril"] <= 1 and 0 <= steps["scratch"] <= 1
+    with np.load(out / "seed0" / "eval.npz") as z:
+        for m, k in steps.items():
+            curve = z[f"test/{m}_curve"][:, k]
+            assert results["table"][m]["test"]["TOTAL"]["mean"] == pytest.approx(
+                100 * curve.mean())
     first = (out / "results.csv").read_text()
     # A rerun finds the trained runs and the saved evaluation and gives the same table.
     assert mod.main(argv) == 0
@@ -254,3 +263,17 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
               "--eval-envs", "2", "--seed", "0"])
     ev = json.loads((tmp_path / "ev" / "results.json").read_text())["table"]
     assert ev["mandril"]["test"]["TOTAL"] == results["table"]["mandril"]["test"]["TOTAL"]
+
+
+def test_step_counts_are_chosen_on_validation_and_read_off_the_curves():
+    val = {"mandril_curve": np.array([[0.0, 0.5, 1.0, 1.0], [0.0, 1.0, 1.0, 0.0]]),
+           "scratch_curve": np.array([[0.0, 0.2, 0.1]]), "bc": np.array([0.3])}
+    # Mean curves: mandril 0, .75, 1, .5 -> 2; scratch -> 1. BC has no curve.
+    assert E.choose_steps(val) == {"mandril": 2, "scratch": 1}
+    assert E.choose_steps({"mandril_curve": np.array([[0.0, 1.0, 1.0]])}) == {"mandril": 1}
+    res = {"test": {"mandril": np.array([0.0]), "mandril_curve": np.array([[0.1, 0.7, 0.0]]),
+                    "bc": np.array([0.4])}}
+    out = E.at_steps(res, {"mandril": 1, "scratch": 1})
+    np.testing.assert_array_equal(out["test"]["mandril"], [0.7])
+    np.testing.assert_array_equal(out["test"]["bc"], [0.4])
+    assert res["test"]["mandril"][0] == 0.0  # the input is left as it was

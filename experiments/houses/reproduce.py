@@ -8,9 +8,13 @@ For each seed it trains MandRIL and pre-trained IRL with `jmandril train` (run
 directories under OUT/seedN/, resumed if interrupted), then adapts every method on
 each held-out environment's 5 demos (TEST: new tasks and starts in the training
 houses; UNSEEN HOUSES) and writes OUT/results.{json,csv,md} and OUT/houses_success.png.
-Each seed's evaluation is saved (OUT/seedN/eval.npz) as it finishes, so a rerun picks
-up where it stopped. The paper config (`--config houses_paper --preset paper`) runs
-the same command on a GPU.
+The IRL methods' step counts (at most `adapt_steps` for MandRIL and pre-trained IRL,
+`scratch_steps` for per-task IRL) are chosen per seed on the validation environments,
+as SpriteWorld's evaluation chooses them on meta-val; results.json also holds the
+table after the config's full step counts. Each seed's evaluation and validation are
+saved (OUT/seedN/eval.npz, val.npz) as they finish, so a rerun picks up where it
+stopped. The paper config (`--config houses_paper --preset paper`) runs the same
+command on a GPU.
 """
 
 from __future__ import annotations
@@ -38,17 +42,30 @@ PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV 
 }
 
 
-def _eval_seed(run_dirs, data, seed, path: Path):
-    """One seed's evaluation, cached in `path` (a rerun reads it back)."""
+def _cached(path: Path, compute):
+    """{split: {name: array}} from `path`, or computed and saved there atomically."""
     if path.is_file():
         with np.load(path) as z:
             flat = {k: z[k] for k in z.files}
+        splits = sorted({k.split("/", 1)[0] for k in flat})
         return {s: {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith(s + "/")}
-                for s in E.SPLITS}
-    _, out = E.evaluate_runs([str(d) for d in run_dirs.values()], data, seed=seed)
+                for s in splits}
+    out = compute()
     with atomic_path(path) as tmp:
         write_npz(tmp, {f"{s}/{k}": v for s, r in out.items() for k, v in r.items()})
     return out
+
+
+def _eval_seed(run_dirs, data, data_dir, seed, root: Path):
+    """One seed's evaluation and validation curves, each cached under `root` (a rerun
+    reads them back); returns (results at the validation-chosen steps, chosen steps,
+    results at the config's step counts, validation curves)."""
+    runs = [str(d) for d in run_dirs.values()]
+    raw = _cached(root / "eval.npz", lambda: E.evaluate_runs(runs, data, seed=seed)[1])
+    val = _cached(root / "val.npz",
+                  lambda: {"val": E.validation_curves(runs, data_dir, seed=seed)})["val"]
+    steps = E.choose_steps(val)
+    return E.at_steps(raw, steps), steps, raw, val
 
 
 def main(argv=None) -> int:
@@ -74,7 +91,7 @@ def main(argv=None) -> int:
     splits = tuple(E.SPLITS)
     data = E.load_splits(args.data, args.eval_envs)
     seeds = [int(s) for s in args.seeds.split(",")]
-    per_seed = []
+    per_seed, per_seed_fixed, chosen, val_curves = [], [], {}, {}
     for seed in seeds:
         seed_cfg = config_lib.from_dict({**cfg.to_json(), "seed": seed})
         run_dirs = {}
@@ -86,9 +103,16 @@ def main(argv=None) -> int:
             print(f"training {method}, seed {seed} -> {run}", flush=True)
             train_lib.train(method, seed_cfg, data_dir=args.data, out=str(run),
                             resume=(run / "run.json").is_file(), config_name=args.config)
-        per_seed.append(_eval_seed(run_dirs, data, seed, out / f"seed{seed}" / "eval.npz"))
+        res, steps, raw, val = _eval_seed(run_dirs, data, args.data, seed, out / f"seed{seed}")
+        per_seed.append(res)
+        per_seed_fixed.append(raw)
+        chosen[str(seed)] = steps
+        val_curves[str(seed)] = {m: np.round(100 * val[f"{m}_curve"].mean(0), 2).tolist()
+                                 for m in steps}
+        print(f"seed {seed}: adaptation steps chosen on validation {steps}", flush=True)
     shown = [m for m in M.METHODS] + list(E.REFERENCES)
     tab = E.table(per_seed, shown)
+    tab_fixed = E.table(per_seed_fixed, list(E.IRL_METHODS))
     md = E.markdown(tab, NAMES)
     E.plot({m: tab[m] for m in M.METHODS}, out / "houses_success.png", NAMES)
     E.plot_curves(per_seed, out / "houses_adaptation.png", NAMES)
@@ -98,6 +122,8 @@ def main(argv=None) -> int:
         "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
         "data_manifest": dataset.read_manifest(args.data), "seeds": seeds,
         "eval_envs": {s: int(data[s].num_envs) for s in splits}, "table": tab,
+        "chosen_steps": chosen, "validation_success_by_step": val_curves,
+        "table_at_config_steps": tab_fixed,
         "success_by_adaptation_step": curves,
         "paper": {m: dict(zip([f"{s}/{g}" for s in splits for g in E.GROUPS], v, strict=True))
                   for m, v in PAPER.items()},
@@ -105,6 +131,9 @@ def main(argv=None) -> int:
     (out / "results.csv").write_text(E.csv_text(tab))
     (out / "results.md").write_text(md)
     print(md)
+    print(f"IRL methods after the config's step counts (adapt_steps {cfg.adapt_steps}, "
+          f"scratch_steps {cfg.scratch_steps}), not chosen on validation:")
+    print(E.markdown(tab_fixed, NAMES))
     print("TOTAL success (%) after 0/1/2/3/5/10/20 adaptation steps:")
     for m, by_split in curves.items():
         print(f"  {NAMES[m]:>16}: " + "; ".join(

@@ -164,12 +164,17 @@ def _evaluate_houses(args: argparse.Namespace) -> None:
 
     data_dir = args.data or "data/houses-cpu"
     data = E.load_splits(data_dir, args.eval_envs)
-    cfg, res = E.evaluate_runs(args.runs, data, seed=args.seed)
+    cfg, raw = E.evaluate_runs(args.runs, data, seed=args.seed)
+    steps = E.choose_steps(E.validation_curves(args.runs, data_dir, seed=args.seed))
+    print(f"adaptation steps chosen on validation: {steps}")
+    res = E.at_steps(raw, steps)
     methods = [m for m in ("mandril", "pretrain", "scratch", "bc", "dagger") if m in res["test"]]
     tab = E.table([res], methods + list(E.REFERENCES))
     out = Path(args.out)
     write_json(out / "results.json", {"runs": args.runs, "data": data_dir, "seed": args.seed,
-                                      "config": cfg.to_json(), "table": tab})
+                                      "config": cfg.to_json(), "chosen_steps": steps,
+                                      "table": tab,
+                                      "table_at_config_steps": E.table([raw], list(steps))})
     (out / "results.csv").write_text(E.csv_text(tab))
     (out / "results.md").write_text(E.markdown(tab))
     E.plot({m: tab[m] for m in methods}, out / "houses_success.png")

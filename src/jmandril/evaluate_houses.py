@@ -25,6 +25,7 @@ from jmandril.envs.houses import task as task_lib
 SPLITS = {"test": "TEST", "unseen": "UNSEEN HOUSES"}
 GROUPS = ("PICK", "NAV", "TOTAL")
 REFERENCES = ("expert", "zero_reward")
+IRL_METHODS = ("mandril", "pretrain", "scratch")  # the ones with a curve over steps
 
 
 def evaluate_split(
@@ -153,14 +154,8 @@ def load_splits(data_dir: str, eval_envs: int = 0) -> dict[str, M.HouseSplit]:
     return out
 
 
-def evaluate_runs(runs: list[str], data: dict[str, M.HouseSplit], *, seed: int = 0,
-                  progress: bool = True) -> tuple[Config, dict[str, dict[str, np.ndarray]]]:
-    """Evaluates trained Houses runs (at most one per method) and the untrained baselines
-    (per-task IRL, BC, DAgger, with the first run's config) on every split.
-
-    Returns:
-      the config used for the baselines, and {split: `evaluate_split` output}.
-    """
+def _load_runs(runs: list[str]) -> tuple[dict, Config]:
+    """The runs' trained parameters by method, and the first run's config."""
     from jmandril import train
 
     if not runs:
@@ -174,10 +169,58 @@ def evaluate_runs(runs: list[str], data: dict[str, M.HouseSplit], *, seed: int =
             raise ValueError(f"two {method} runs given; evaluate one per method.")
         priors[method] = params
         cfg = cfg or run_cfg
+    return priors, cfg
+
+
+def evaluate_runs(runs: list[str], data: dict[str, M.HouseSplit], *, seed: int = 0,
+                  progress: bool = True) -> tuple[Config, dict[str, dict[str, np.ndarray]]]:
+    """Evaluates trained Houses runs (at most one per method) and the untrained baselines
+    (per-task IRL, BC, DAgger, with the first run's config) on every split.
+
+    Returns:
+      the config used for the baselines, and {split: `evaluate_split` output} with the
+      IRL methods' success after the config's step counts (see `at_steps`).
+    """
+    priors, cfg = _load_runs(runs)
     key = jax.random.fold_in(jax.random.key(seed), 2)
     return cfg, {s: evaluate_split(cfg, priors, data[s], key=jax.random.fold_in(key, j),
                                    progress=progress, desc=f"seed {seed} {s}")
                  for j, s in enumerate(SPLITS)}
+
+
+def validation_curves(runs: list[str], data_dir: str, *, seed: int = 0,
+                      progress: bool = True) -> dict[str, np.ndarray]:
+    """The IRL methods' success by adaptation step on the validation environments.
+
+    Validation is the runs' own (`methods_houses.load_val`: environments training never
+    used; on the cpu preset, in houses of their own). Returns `evaluate_split` output.
+    """
+    priors, cfg = _load_runs(runs)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 2), len(SPLITS))
+    return evaluate_split(cfg, priors, M.load_val(data_dir, cfg), key=key,
+                          methods=IRL_METHODS, progress=progress, desc=f"seed {seed} validation")
+
+
+def choose_steps(val: dict[str, np.ndarray]) -> dict[str, int]:
+    """Per IRL method, the step count with the highest mean validation success (the
+    fewest steps on a tie), at most the config's count (the curves' length - 1)."""
+    return {m: int(np.argmax(val[f"{m}_curve"].mean(0))) for m in IRL_METHODS
+            if f"{m}_curve" in val}
+
+
+def at_steps(res: dict[str, dict[str, np.ndarray]], steps: dict[str, int]) -> dict:
+    """{split: results} with each IRL method's success read after its chosen step count.
+
+    Adaptation is deterministic and does not look ahead, so the curve's entry k is
+    exactly the success of a run with k steps.
+    """
+    out = {}
+    for split, r in res.items():
+        out[split] = dict(r)
+        for m, k in steps.items():
+            if f"{m}_curve" in r:
+                out[split][m] = r[f"{m}_curve"][:, k]
+    return out
 
 
 def plot(tab: dict, path, names: dict[str, str] | None = None) -> None:
