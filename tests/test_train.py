@@ -95,8 +95,10 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
     meta = json.loads(run_file.read_text())
     del meta["config"]["clip_norm"]
     run_file.write_text(json.dumps(meta))
-    train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir), out=str(tmp_path / "z"),
-                resume=True, progress=False)
+    summary = train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir),
+                          out=str(tmp_path / "z"), resume=True, progress=False)
+    # It was finished: the stored summary comes back and nothing is trained again.
+    assert summary == json.loads((tmp_path / "z" / "summary.json").read_text())
     with pytest.raises(ValueError, match="batch_size"):
         train.train("mandril", _cfg(batch_size=64), data_dir=str(data_dir),
                     out=str(tmp_path / "w"))

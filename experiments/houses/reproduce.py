@@ -31,7 +31,7 @@ from jmandril import evaluate_houses as E
 from jmandril import methods_houses as M
 from jmandril import train as train_lib
 from jmandril.envs.houses import dataset
-from jmandril.io import atomic_path, write_json, write_npz
+from jmandril.io import atomic_path, write_json, write_npz, write_text
 
 NAMES = {"mandril": "MandRIL (ours)", "pretrain": "pre-trained IRL", "scratch": "per-task IRL",
          "bc": "behavioural cloning", "dagger": "DAgger", "expert": "expert (reference)",
@@ -62,6 +62,11 @@ def _eval_seed(run_dirs, data, data_dir, seed, root: Path):
     results at the config's step counts, validation curves)."""
     runs = [str(d) for d in run_dirs.values()]
     raw = _cached(root / "eval.npz", lambda: E.evaluate_runs(runs, data, seed=seed)[1])
+    for s in E.SPLITS:
+        if raw[s]["kind"].shape[0] != data[s].num_envs:
+            raise SystemExit(f"{root / 'eval.npz'} holds {raw[s]['kind'].shape[0]} {s} "
+                             f"environments, not the {data[s].num_envs} of --eval-envs; "
+                             "use another --out or delete it.")
     val = _cached(root / "val.npz",
                   lambda: {"val": E.validation_curves(runs, data_dir, seed=seed)})["val"]
     steps = E.choose_steps(val)
@@ -98,9 +103,8 @@ def main(argv=None) -> int:
         for method in M.TRAIN_METHODS:
             run = out / f"seed{seed}" / method
             run_dirs[method] = run
-            if (run / "summary.json").is_file():
-                continue
-            print(f"training {method}, seed {seed} -> {run}", flush=True)
+            if not (run / "summary.json").is_file():  # else train() checks and reuses it
+                print(f"training {method}, seed {seed} -> {run}", flush=True)
             train_lib.train(method, seed_cfg, data_dir=args.data, out=str(run),
                             resume=(run / "run.json").is_file(), config_name=args.config)
         res, steps, raw, val = _eval_seed(run_dirs, data, args.data, seed, out / f"seed{seed}")
@@ -128,8 +132,8 @@ def main(argv=None) -> int:
         "paper": {m: dict(zip([f"{s}/{g}" for s in splits for g in E.GROUPS], v, strict=True))
                   for m, v in PAPER.items()},
         "seconds": seconds, "command": " ".join(sys.argv)})
-    (out / "results.csv").write_text(E.csv_text(tab))
-    (out / "results.md").write_text(md)
+    write_text(out / "results.csv", E.csv_text(tab))
+    write_text(out / "results.md", md)
     print(md)
     print(f"IRL methods after the config's step counts (adapt_steps {cfg.adapt_steps}, "
           f"scratch_steps {cfg.scratch_steps}), not chosen on validation:")

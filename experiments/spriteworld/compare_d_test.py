@@ -37,10 +37,10 @@ def main() -> None:
     for d_test in ("same_env", "other_env"):
         cfg = config.load(args.config, **{**overrides, "d_test": d_test})
         run = Path(args.out) / d_test
-        if not (run / "summary.json").exists():
+        if not (run / "summary.json").exists():  # else train() checks and reuses it
             print(f"training MandRIL with d_test={d_test} into {run}")
-            train.train("mandril", cfg, data_dir=args.data, out=str(run),
-                        resume=(run / "run.json").exists(), config_name=args.config)
+        train.train("mandril", cfg, data_dir=args.data, out=str(run),
+                    resume=(run / "run.json").exists(), config_name=args.config)
         _, cfg, params = train.load_params(str(run), "best")
         for n in (int(x) for x in args.demos.split(",")):
             results[f"{d_test}/{n}"] = {

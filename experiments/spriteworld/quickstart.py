@@ -28,13 +28,12 @@ def main() -> None:
         dataset.read_manifest(args.data)  # fail early and clearly on a bad data set
         print(f"[1/3] using the data set in {args.data}")
     run = Path(args.out) / "mandril"
-    if (run / "summary.json").exists():
-        print(f"[2/3] {run} is finished; skipping training")
+    if (run / "summary.json").exists():  # train() checks its config and reuses it
+        print(f"[2/3] {run} is finished; reusing it")
     else:
         print(f"[2/3] meta-training MandRIL ({args.config} config) into {run}")
-        cfg = config.load(args.config)
-        train.train("mandril", cfg, data_dir=args.data, out=str(run),
-                    resume=(run / "run.json").exists(), config_name=args.config)
+    train.train("mandril", config.load(args.config), data_dir=args.data, out=str(run),
+                resume=(run / "run.json").exists(), config_name=args.config)
     print("[3/3] adapting on the meta-test tasks (MandRIL and learning from scratch)")
     demos = [int(n) for n in args.demos.split(",")]
     results = report.evaluate_runs([str(run)], data_dir=args.data, demos=demos,

@@ -32,10 +32,8 @@ def main() -> None:
     for method in args.methods.split(","):
         run = Path(args.out) / method
         runs.append(str(run))
-        if (run / "summary.json").exists():
-            print(f"{run} is finished; skipping")
-            continue
-        print(f"training {method} into {run}")
+        finished = (run / "summary.json").exists()  # train() checks its config, reuses it
+        print(f"{run} is finished; reusing it" if finished else f"training {method} into {run}")
         train.train(method, cfg, data_dir=args.data, out=str(run),
                     resume=(run / "run.json").exists(), config_name=args.config)
     demos = [int(n) for n in args.demos.split(",")]

@@ -160,7 +160,7 @@ def _evaluate_houses(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from jmandril import evaluate_houses as E
-    from jmandril.io import write_json
+    from jmandril.io import write_json, write_text
 
     data_dir = args.data or "data/houses-cpu"
     data = E.load_splits(data_dir, args.eval_envs)
@@ -175,8 +175,8 @@ def _evaluate_houses(args: argparse.Namespace) -> None:
                                       "config": cfg.to_json(), "chosen_steps": steps,
                                       "table": tab,
                                       "table_at_config_steps": E.table([raw], list(steps))})
-    (out / "results.csv").write_text(E.csv_text(tab))
-    (out / "results.md").write_text(E.markdown(tab))
+    write_text(out / "results.csv", E.csv_text(tab))
+    write_text(out / "results.md", E.markdown(tab))
     E.plot({m: tab[m] for m in methods}, out / "houses_success.png")
     print(E.markdown(tab))
     print(f"wrote {out}/results.json, results.csv, results.md, houses_success.png")

@@ -41,6 +41,12 @@ def write_json(path: str | os.PathLike, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Writes `text` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary directory beside `path`; renames it onto `path` on success.

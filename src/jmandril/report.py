@@ -17,7 +17,7 @@ from jmandril import __version__, evaluate, methods
 from jmandril import train as train_lib
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
-from jmandril.io import atomic_path, write_json
+from jmandril.io import atomic_path, write_json, write_text
 
 TEST_SPLITS = ("test_new_positions", "test_new_sprites")
 
@@ -93,8 +93,7 @@ def evaluate_runs(
     results["seconds"] = time.perf_counter() - t0
     out = Path(out)
     write_json(out / "results.json", results)
-    with atomic_path(out / "results.csv") as tmp:
-        tmp.write_text(to_csv(results))
+    write_text(out / "results.csv", to_csv(results))
     return results
 
 

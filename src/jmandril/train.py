@@ -142,6 +142,9 @@ def train(
             "data": str(Path(data_dir).resolve()), "data_seed": manifest["seed"]}
     if primary:
         _check_run_dir(out, meta, resume)
+    if resume and (out / "summary.json").is_file():
+        # Finished, and run.json matched this run: nothing to train.
+        return json.loads((out / "summary.json").read_text())
     train_data = fam.load_train_strata(data_dir, cfg, mesh)
     val_data = fam.load_val(data_dir, cfg)
     if primary:
