@@ -263,6 +263,22 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
               "--eval-envs", "2", "--seed", "0"])
     ev = json.loads((tmp_path / "ev" / "results.json").read_text())["table"]
     assert ev["mandril"]["test"]["TOTAL"] == results["table"]["mandril"]["test"]["TOTAL"]
+    # The tuning script's curve at the run's own rate is the reproduction's validation
+    # curve (adaptation is deterministic); another meta-test rate starts from the same
+    # prior, so its step 0 agrees.
+    spec = importlib.util.spec_from_file_location("houses_validate", path.with_name(
+        "validate.py"))
+    val_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(val_mod)
+    run = str(out / "seed0" / "mandril")
+    own = val_mod.curves([run], tiny_data, scratch_steps=1)
+    lr = json.loads((out / "seed0" / "mandril" / "run.json").read_text())["config"]["inner_lr"]
+    with np.load(out / "seed0" / "val.npz") as z:
+        np.testing.assert_allclose(own[f"{run} (mandril, rate {lr:g})"],
+                                   z["val/mandril_curve"].mean(0))
+    other = val_mod.curves([run], tiny_data, scratch_steps=1, adapt_lrs=[lr / 3])
+    assert other[f"{run} (mandril, rate {lr / 3:g})"][0] == own[f"{run} (mandril, rate {lr:g})"][0]
+    assert len(own["per-task IRL"]) == 2
 
 
 def test_step_counts_are_chosen_on_validation_and_read_off_the_curves():

@@ -1,10 +1,12 @@
 """Success on the Houses validation environments, by adaptation step: for tuning.
 
   .venv/bin/python experiments/houses/validate.py RUN [RUN...] [--scratch-steps 30]
+      [--adapt-lr 1e-4,3e-4]
 
 Validation = the last `val_tasks` environments of `train`, which training never sees
 (`methods_houses.load_val`). For each run (MandRIL or pre-trained IRL) it adapts on the
-5 demos with the run's rule (`adapt_steps` plain SGD at `inner_lr`), and beside them
+5 demos with the run's rule (`adapt_steps` plain SGD at `inner_lr`, or at each rate of
+--adapt-lr, for trying meta-test rates other than the meta-trained one), and beside them
 per-task IRL from the Glorot init (SGD + momentum, the first run's config, up to
 --scratch-steps), and prints mean success after each step.
 """
@@ -23,25 +25,40 @@ from jmandril import methods_houses as M
 from jmandril import train
 
 
+def curves(runs: list[str], data: str, *, scratch_steps: int,
+           adapt_lrs: list[float] | None = None) -> dict[str, np.ndarray]:
+    """{label: [steps + 1] mean validation success}, one per (run, meta-test rate), then
+    "per-task IRL" (the first run's config, `scratch_steps` steps)."""
+    out, first_cfg, val = {}, None, None
+    for run in runs:
+        method, cfg, params = train.load_params(run)
+        first_cfg = first_cfg or cfg
+        val = M.load_val(data, cfg)
+        for lr in adapt_lrs or [cfg.inner_lr]:
+            rule_cfg = config_lib.from_dict({**cfg.to_json(), "inner_lr": lr})
+            res = E.evaluate_split(rule_cfg, {method: params}, val, key=jax.random.key(0),
+                                   methods=(method,), desc=run)
+            out[f"{run} ({method}, rate {lr:g})"] = res[f"{method}_curve"].mean(0)
+    cfg = config_lib.from_dict({**first_cfg.to_json(), "scratch_steps": scratch_steps})
+    res = E.evaluate_split(cfg, {}, val, key=jax.random.key(0), methods=("scratch",),
+                           desc="per-task IRL")
+    out["per-task IRL"] = res["scratch_curve"].mean(0)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+")
     p.add_argument("--data", default="data/houses-cpu")
     p.add_argument("--scratch-steps", type=int, default=30)
+    p.add_argument("--adapt-lr", default="",
+                   help="comma-separated meta-test SGD rates (default: each run's inner_lr)")
     args = p.parse_args(argv)
     np.set_printoptions(linewidth=250)
-    first_cfg = None
-    for run in args.runs:
-        method, cfg, params = train.load_params(run)
-        first_cfg = first_cfg or cfg
-        val = M.load_val(args.data, cfg)
-        res = E.evaluate_split(cfg, {method: params}, val, key=jax.random.key(0),
-                               methods=(method,), desc=run)
-        print(f"{run} ({method}): success by step", np.round(res[f"{method}_curve"].mean(0), 2))
-    cfg = config_lib.from_dict({**first_cfg.to_json(), "scratch_steps": args.scratch_steps})
-    res = E.evaluate_split(cfg, {}, val, key=jax.random.key(0), methods=("scratch",),
-                           desc="per-task IRL")
-    print("per-task IRL: success by step", np.round(res["scratch_curve"].mean(0), 2))
+    rates = [float(r) for r in args.adapt_lr.split(",") if r] or None
+    for label, curve in curves(args.runs, args.data, scratch_steps=args.scratch_steps,
+                               adapt_lrs=rates).items():
+        print(f"{label}: success by step", np.round(curve, 2))
     return 0
 
 
