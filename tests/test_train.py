@@ -94,6 +94,7 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
     run_file = tmp_path / "z" / "run.json"
     meta = json.loads(run_file.read_text())
     del meta["config"]["clip_norm"]
+    meta["config"]["description"] = "prose edited since"  # not a difference either
     run_file.write_text(json.dumps(meta))
     summary = train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir),
                           out=str(tmp_path / "z"), resume=True, progress=False)

@@ -44,7 +44,8 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
     """What differs between a stored run.json and this run, as "key: stored vs now".
 
     Config keys added to jmandril after the run was started count as their defaults,
-    so an older run directory still resumes when nothing it used has changed.
+    so an older run directory still resumes when nothing it used has changed; the
+    free-text `description` does not count (editing a config's prose changes no run).
     """
     out = []
     for key in sorted(set(stored) | set(meta)):
@@ -59,7 +60,7 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
         return out + [f"config: {raw!r} is not a valid config"]
     now = meta["config"]
     out += [f"{k}: {old.get(k)!r} vs {now.get(k)!r}" for k in sorted(set(old) | set(now))
-            if old.get(k) != now.get(k)]
+            if k != "description" and old.get(k) != now.get(k)]
     return out
 
 
