@@ -73,8 +73,8 @@ def evaluate_split(
                 continue
             res[method], res[f"{method}_curve"] = curve[-1], curve
         log_pi, _ = M._expert(row.next_state, row.init, row.success)
-        res["expert"] = float(jnp.sum(
-            planning.state_visitations(M.env_mdp(row), log_pi)[-2] * row.success))
+        res["expert"] = min(1.0, float(jnp.sum(
+            planning.state_visitations(M.env_mdp(row), log_pi)[-2] * row.success)))
         res["zero_reward"] = float(M.reward_success(row, jnp.zeros_like(row.success)))
         res["kind"] = int(row.kind)
         for name, v in res.items():
