@@ -215,7 +215,7 @@ def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeat
     """
     from jax import lax
 
-    from jmandril import maml, methods_houses, nets
+    from jmandril import config, maml, methods_houses, nets
     from jmandril.envs.houses import layout, patches, render
     from jmandril.envs.houses import task as task_lib
 
@@ -285,9 +285,11 @@ def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeat
         tasks_.append((mdp, maml.MetaTask(maml.demo_target(mdp, code, states),
                                           maml.IRLTarget(code, mdp.init, counts))))
 
+    inner_lr = config.load("houses_cpu").inner_lr  # the rate does not change the cost
+
     def meta_loss(p):
         return sum(maml.meta_loss(p, mdp, methods_houses.reward_fn, task,
-                                  inner_steps=inner_steps, inner_lr=3e-4)
+                                  inner_steps=inner_steps, inner_lr=inner_lr)
                    for mdp, task in tasks_) / tasks
 
     step = jax.jit(jax.value_and_grad(meta_loss))
