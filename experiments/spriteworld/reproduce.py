@@ -23,11 +23,13 @@ def main() -> None:
     parser.add_argument("--demos", default="1,2,3,5,10,20")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config key (use a fresh --out)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if not Path(args.data).exists():
         dataset.generate(args.data, seed=args.seed)
-    cfg = config.load(args.config)
+    cfg = config.load(args.config, **config.parse_overrides(args.set))
     runs = []
     for method in args.methods.split(","):
         run = Path(args.out) / method
