@@ -29,6 +29,8 @@ def curves(runs: list[str], data: str, *, scratch_steps: int,
            adapt_lrs: list[float] | None = None) -> dict[str, np.ndarray]:
     """{label: [steps + 1] mean validation success}, one per (run, meta-test rate), then
     "per-task IRL" (the first run's config, `scratch_steps` steps)."""
+    if not runs:
+        raise ValueError("give at least one MandRIL or pre-trained IRL run directory.")
     out, first_cfg, val = {}, None, None
     for run in runs:
         method, cfg, params = train.load_params(run)
@@ -55,7 +57,11 @@ def main(argv=None) -> int:
                    help="comma-separated meta-test SGD rates (default: each run's inner_lr)")
     args = p.parse_args(argv)
     np.set_printoptions(linewidth=250)
-    rates = [float(r) for r in args.adapt_lr.split(",") if r] or None
+    try:
+        rates = [float(r) for r in args.adapt_lr.split(",") if r] or None
+    except ValueError:
+        p.error(f"--adapt-lr expects comma-separated rates such as 1e-4,3e-4, got "
+                f"{args.adapt_lr!r}")
     for label, curve in curves(args.runs, args.data, scratch_steps=args.scratch_steps,
                                adapt_lrs=rates).items():
         print(f"{label}: success by step", np.round(curve, 2))

@@ -18,7 +18,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jmandril import methods_houses as M
-from jmandril import planning
 from jmandril.config import Config
 from jmandril.envs.houses import task as task_lib
 
@@ -73,8 +72,7 @@ def evaluate_split(
                 continue
             res[method], res[f"{method}_curve"] = curve[-1], curve
         log_pi, _ = M._expert(row.next_state, row.init, row.success)
-        res["expert"] = min(1.0, float(jnp.sum(
-            planning.state_visitations(M.env_mdp(row), log_pi)[-2] * row.success)))
+        res["expert"] = float(task_lib.success_rate(M.env_mdp(row), row.success, log_pi))
         res["zero_reward"] = float(M.reward_success(row, jnp.zeros_like(row.success)))
         res["kind"] = int(row.kind)
         for name, v in res.items():

@@ -237,12 +237,7 @@ def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
     """Success rate of the hard-optimal policy of `reward` [S] in the environment."""
     mdp = env_mdp(row)
     _, log_pi = planning.hard_value_iteration(mdp, reward)
-    return _probability(jnp.sum(planning.state_visitations(mdp, log_pi)[-2] * row.success))
-
-
-def _probability(p: jax.Array) -> jax.Array:
-    # A sum of visitation probabilities: float32 rounding can put it a few ulp past 1.
-    return jnp.clip(p, 0.0, 1.0)
+    return task_lib.success_rate(mdp, row.success, log_pi)
 
 
 def _greedy(logits: jax.Array) -> jax.Array:
@@ -255,8 +250,7 @@ def _greedy(logits: jax.Array) -> jax.Array:
 def policy_success(row: HouseSplit, logits: jax.Array) -> jax.Array:
     """Success rate of the greedy policy of logits [S, A]."""
     mdp = env_mdp(row)
-    return _probability(jnp.sum(planning.state_visitations(mdp, _greedy(logits))[-2]
-                                * row.success))
+    return task_lib.success_rate(mdp, row.success, _greedy(logits))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -142,14 +142,16 @@ def expert(mdp: mdp_lib.TabularMDP, success: np.ndarray):
     return log_pi, float(rate)
 
 
-def success_rate(mdp: mdp_lib.TabularMDP, success: np.ndarray, log_policy) -> float:
-    """P(s_{T-1} in success) of a policy [T, S, A] from the MDP's start distribution.
+def success_rate(mdp: mdp_lib.TabularMDP, success, log_policy) -> jax.Array:
+    """P(s_{T-1} in success) of a policy [T, S, A] from the MDP's start distribution, a
+    scalar in [0, 1] (jittable); success [S].
 
     s_{T-1} is the last state that collects reward: the last action (into s_T) changes
     no return, so a MaxEnt policy takes it uniformly and s_T is not a fair test.
     """
     d = planning.state_visitations(mdp, log_policy)
-    return float(jnp.sum(d[-2] * jnp.asarray(success, d.dtype)))
+    p = jnp.sum(d[-2] * jnp.asarray(success, d.dtype))
+    return jnp.clip(p, 0.0, 1.0)  # float32 rounding can put the sum a few ulp past 1
 
 
 def pickable_in(house: House) -> list[int]:
