@@ -136,6 +136,20 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
         evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
 
 
+def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):
+    split = sw.load_split(data_dir, "meta_val")
+    data = methods.to_device(split)
+    out = evaluate.unit_value_sweep(data, split.unit_cells, [0.0, 1.5, 8.0])
+    n = data.num_tasks
+    assert out["nll"].shape == out["evd_hard"].shape == (3, n)
+    assert out["nll_true"].shape == (n,)
+    # The expert is the soft-optimal policy of the true reward, so its exact
+    # visitations are most likely under it (the MaxEnt loss is convex in r).
+    assert (out["nll"] >= out["nll_true"][None] - 1e-4).all()
+    ref = evaluate.reference_evds(data, split.unit_cells)
+    np.testing.assert_allclose(out["evd_hard"][2], ref["goal_unknown_oracle_test"], atol=1e-4)
+
+
 def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     from jmandril import report
 

@@ -158,6 +158,45 @@ def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[st
     return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks)).items()}
 
 
+def unit_value_sweep(data: methods.DeviceSplit, unit_cells: np.ndarray,
+                     values) -> dict[str, np.ndarray]:
+    """Scores the goal-agnostic priors "true terrain, every unit at reward -c".
+
+    These are the rewards a perfect visual prior can express without the demos. For
+    each c it gives the MaxEnt loss of the test environment's exact expert visitations
+    (what MandRIL's outer loop minimises) and the hard-optimal policy's EVD (what the
+    paper reports), to show where the two disagree.
+
+    Args:
+      data: the split on the device.
+      unit_cells: [N, E, 3, S] bool unit footprints (from the loaded split).
+      values: the costs c >= 0 to try, [V].
+
+    Returns:
+      nll: [V, N]; evd_hard: [V, N]; nll_true: [N], the loss of the true reward.
+    """
+    mdp = task_lib.spriteworld_mdp()
+    cells = jnp.asarray(unit_cells[: data.num_tasks, 1]).any(1)  # [N, S], test env
+    costs = jnp.asarray(values, jnp.float32)
+
+    def one(i):
+        task_mdp = mdp.replace(init=data.init[i, 1])
+        true = -data.cost[i, 1]
+
+        def at(c):
+            reward = jnp.where(cells[i], -c, true)
+            return (irl.maxent_nll_from_visitations(task_mdp, reward, data.expert_counts[i, 1]),
+                    irl.evd_of_reward(task_mdp, true, reward))
+
+        nll, evd = jax.vmap(at)(costs)
+        nll_true = irl.maxent_nll_from_visitations(task_mdp, true, data.expert_counts[i, 1])
+        return nll, evd, nll_true
+
+    nll, evd, nll_true = jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks))
+    return {"nll": np.asarray(nll).T, "evd_hard": np.asarray(evd).T,
+            "nll_true": np.asarray(nll_true)}
+
+
 def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
                     num_demos: int) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
