@@ -1,6 +1,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -134,6 +135,20 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
     assert ref["goal_unknown_oracle_test"].mean() < ref["zero_test"].mean()
     with pytest.raises(ValueError, match="num_demos"):
         evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
+
+
+def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
+    cfg = _cfg()
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    broken = jax.tree_util.tree_map(lambda p: p * jnp.nan, params)
+    out = evaluate.adapt_and_score("mandril", cfg, broken, data, num_demos=1, steps=0, lr=0.1)
+    for metric in evaluate.METRICS:  # argmax over NaN would score action 0 instead
+        assert np.isnan(out[metric]).all(), metric
+    evd = np.array([[9.0, 3.0, np.nan, 5.0], [9.0, 3.0, 1.0, 4.0]])
+    assert evaluate.pick_step(evd) == 1  # step 2 has the lowest finite entry, but diverged
+    with pytest.raises(ValueError, match="diverged"):
+        evaluate.pick_step(np.full((2, 3), np.nan))
 
 
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):

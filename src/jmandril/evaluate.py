@@ -31,9 +31,25 @@ def _score(fn, params, data: methods.DeviceSplit, i, inputs_for):
         task_mdp = mdp.replace(init=data.init[i, env])
         reward = fn(params, inputs_for(env))
         true = -data.cost[i, env]
-        out[f"evd_{name}_hard"] = irl.evd_of_reward(task_mdp, true, reward)
-        out[f"evd_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward, soft=True)
+        # A diverged adaptation (non-finite reward) has no optimal policy; argmax over
+        # NaN values would silently pick action 0 and score it, so it scores NaN.
+        finite = jnp.isfinite(reward).all()
+        for kind, soft in (("hard", False), ("soft", True)):
+            evd = irl.evd_of_reward(task_mdp, true, reward, soft=soft)
+            out[f"evd_{name}_{kind}"] = jnp.where(finite, evd, jnp.nan)
     return out
+
+
+def pick_step(evd: np.ndarray) -> int:
+    """Returns the step count with the lowest mean EVD over tasks, evd [N, steps + 1].
+
+    Step counts at which any task's adaptation diverged (NaN) are never picked.
+    """
+    means = np.asarray(evd, np.float64).mean(0)
+    if not np.isfinite(means).any():
+        raise ValueError("the adaptation diverged (non-finite rewards) at every step count; "
+                         "lower the adaptation step size.")
+    return int(np.nanargmin(means))
 
 
 def adapt_and_score(
@@ -205,7 +221,7 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr)
     evd = scores["evd_test_hard"]  # [tasks, steps + 1]
-    best = int(np.argmin(evd.mean(0)))
+    best = pick_step(evd)
     return {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
             "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
             "evd_prior": mean_ci(evd[:, 0])}

@@ -73,8 +73,7 @@ def evaluate_runs(
         per = {"run": run, "config": cfg.to_json(), "splits": {}, "chosen_steps": {}}
         for n in demos:
             val = _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed)
-            curve = val["evd_test_hard"].mean(0)
-            step = int(np.argmin(curve))  # the step count picked on meta-val
+            step = evaluate.pick_step(val["evd_test_hard"])  # picked on meta-val
             per["chosen_steps"][str(n)] = step
             for split in TEST_SPLITS:
                 scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1)
