@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, methods, train
+from jmandril import config, evaluate, irl, methods, train
 from jmandril.envs import spriteworld as sw
 
 TINY = dict(widths=(4, 4, 4, 4), batch_size=4, meta_steps=6, eval_every=3,
@@ -126,9 +126,16 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
     data = methods.to_device(split)
     cfg = _cfg()
     params = methods.init_params("mandril", cfg, jax.random.key(0))
-    out = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3, lr=0.05)
-    assert set(out) == set(evaluate.METRICS)
+    out = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3, lr=0.05,
+                                   keep_rewards=True)
+    assert set(out) == set(evaluate.METRICS) | {"reward_test"}
     assert out["evd_test_hard"].shape == (4, 4)
+    assert out["reward_test"].shape == (4, 4, data.cost.shape[-1])
+    # the kept rewards are the ones scored: their hard EVD is the recorded one
+    task_mdp = sw.task.spriteworld_mdp().replace(init=data.init[1, 1])
+    np.testing.assert_allclose(
+        irl.evd_of_reward(task_mdp, -data.cost[1, 1], out["reward_test"][1, 3]),
+        out["evd_test_hard"][1, 3], rtol=1e-4, atol=1e-4)
     assert (out["evd_test_hard"] >= -1e-3).all()
     ref = evaluate.reference_evds(data, split.unit_cells)
     np.testing.assert_allclose(ref["true_test"], 0.0, atol=1e-3)
@@ -149,6 +156,19 @@ def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir)
     assert evaluate.pick_step(evd) == 1  # step 2 has the lowest finite entry, but diverged
     with pytest.raises(ValueError, match="diverged"):
         evaluate.pick_step(np.full((2, 3), np.nan))
+
+
+def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():
+    cost = np.array([[0.0, 1.0, 1.0, 2.0, 8.0, 8.0]])
+    g = evaluate.reward_gaps(-cost, cost)
+    np.testing.assert_allclose([g["goal"][0], g["obstacle"][0], g["grass"][0]], [1, -7, -1])
+    assert not g["obstacle_above_dirt"][0]
+    g = evaluate.reward_gaps(np.array([[2.0, 0.0, 1.0, -1.0, -3.0, 0.7]]), cost)
+    np.testing.assert_allclose([g["goal"][0], g["obstacle"][0], g["grass"][0]],
+                               [1.5, -1.65, -1.5])
+    assert g["obstacle_above_dirt"][0]  # 0.7 > dirt's mean 0.5
+    with pytest.raises(ValueError, match=r"\[N, S\]"):
+        evaluate.reward_gaps(cost[0], cost[0])
 
 
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):

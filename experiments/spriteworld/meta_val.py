@@ -1,9 +1,9 @@
 """Scores MandRIL runs on meta-val (for choosing hyper-parameters without touching the
 meta-test splits): hard EVD in the held-out environment after adapting each run's best
 checkpoint on 1 and 5 demos, at the best step count, after the meta-trained inner
-steps, and of the prior.
+steps, and of the prior (`--gaps`: and how those rewards rank the cell classes).
 
-    .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5]
+    .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5] [--gaps]
 """
 
 import argparse
@@ -17,6 +17,9 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", help="MandRIL run directories")
     parser.add_argument("--data", default="data/spriteworld")
     parser.add_argument("--demos", default="1,5")
+    parser.add_argument("--gaps", action="store_true",
+                        help="also print how the test environment's learned reward ranks "
+                             "goal, obstacle and grass cells against dirt")
     args = parser.parse_args()
     val = methods.to_device(dataset.load_split(args.data, "meta_val"))
     fmt = "{:6.2f}+-{:4.2f}".format
@@ -29,6 +32,13 @@ def main() -> None:
             print(f"{run}  demos={n}  best step {fmt(*r['evd_best_step'])} @{r['best_step']:<2}"
                   f"  after {cfg.inner_steps} step(s) {fmt(*r['evd_inner_steps'])}"
                   f"  prior {fmt(*r['evd_prior'])}", flush=True)
+            if args.gaps:
+                for when in ("prior", "best_step"):
+                    g = r[f"gaps_{when}"]
+                    print(f"    {when:>9}: reward minus dirt's: goal {g['goal'].mean():+.2f}"
+                          f"  obstacle {g['obstacle'].mean():+.2f}  grass {g['grass'].mean():+.2f}"
+                          f"  (true +1 / -7 / -1); an obstacle cell above dirt in"
+                          f" {g['obstacle_above_dirt'].mean():.0%} of tasks", flush=True)
 
 
 if __name__ == "__main__":

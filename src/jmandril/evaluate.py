@@ -19,6 +19,7 @@ import optax
 from jmandril import irl, maml, methods
 from jmandril.config import Config
 from jmandril.envs.spriteworld import task as task_lib
+from jmandril.envs.spriteworld import terrain as terrain_lib
 
 METRICS = ("evd_train_hard", "evd_test_hard", "evd_train_soft", "evd_test_soft")
 
@@ -63,6 +64,7 @@ def adapt_and_score(
     lr: float,
     optimizer: str = "sgd",
     key: jax.Array | None = None,
+    keep_rewards: bool = False,
 ) -> dict[str, np.ndarray]:
     """Adapts on each task's first `num_demos` training-environment demos.
 
@@ -78,7 +80,9 @@ def adapt_and_score(
       lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
 
     Returns:
-      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]).
+      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]); with
+      `keep_rewards` (non-conditional methods), also "reward_test" [N, steps + 1, S],
+      the test environment's learned reward before and after each step.
     """
     half = data.num_demos // 2
     if not 1 <= num_demos <= half:
@@ -97,13 +101,47 @@ def adapt_and_score(
         params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
     targets = compiled.targets(data, demos)
     opt_state = jax.vmap(compiled.tx.init)(params)
-    history = {k: [] for k in METRICS}
+    history = {k: [] for k in METRICS + (("reward_test",) if keep_rewards else ())}
     for t in range(steps + 1):
         if t:
             params, opt_state = compiled.step(params, opt_state, targets)
         for k, v in compiled.score(params, data).items():
             history[k].append(np.asarray(v))
+        if keep_rewards:
+            history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
     return {k: np.stack(v, axis=1) for k, v in history.items()}
+
+
+def reward_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, np.ndarray]:
+    """How a learned reward ranks SpriteWorld's cell classes, relative to dirt.
+
+    The hard-optimal policy depends on the ranking: it fails when an obstacle cell
+    (true cost 8) is worth more than dirt (cost 1), as it then parks there.
+
+    Args:
+      reward: [N, S] learned rewards; cost: [N, S] the true costs of the same cells.
+
+    Returns:
+      goal, obstacle, grass: [N], the class's mean reward minus dirt's (the true
+        reward gives +1, -7, -1); obstacle_above_dirt: [N] bool, whether some
+        obstacle cell's reward exceeds dirt's mean.
+    """
+    reward, cost = np.asarray(reward, np.float64), np.asarray(cost)
+    if reward.shape != cost.shape or reward.ndim != 2:
+        raise ValueError(f"reward and cost must both be [N, S], got {reward.shape} and "
+                         f"{cost.shape}.")
+
+    def mean(c):
+        mask = np.isclose(cost, c)
+        return (reward * mask).sum(1) / np.maximum(mask.sum(1), 1)
+
+    grass_cost, dirt_cost = terrain_lib.CATEGORY_COST
+    dirt = mean(dirt_cost)
+    obstacle = np.isclose(cost, task_lib.OBSTACLE_COST)
+    return {"goal": mean(task_lib.GOAL_COST) - dirt,
+            "obstacle": mean(task_lib.OBSTACLE_COST) - dirt,
+            "grass": mean(grass_cost) - dirt,
+            "obstacle_above_dirt": (np.where(obstacle, reward, -np.inf).max(1) > dirt)}
 
 
 @functools.cache
@@ -141,7 +179,11 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.Simp
         return jax.vmap(lambda i: maml.demo_target(mdp, data.image[i, 0], demos[i]))(
             jnp.arange(data.num_tasks))
 
-    return types.SimpleNamespace(tx=tx, step=step, score=score,
+    @jax.jit
+    def test_rewards(params, data):
+        return jax.vmap(lambda p, i: fn(p, data.image[i, 1]))(params, jnp.arange(data.num_tasks))
+
+    return types.SimpleNamespace(tx=tx, step=step, score=score, test_rewards=test_rewards,
                                  score_conditional=score_conditional, targets=targets)
 
 
@@ -216,15 +258,19 @@ def unit_value_sweep(data: methods.DeviceSplit, unit_cells: np.ndarray,
 def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
                     num_demos: int) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
-    mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior.
+    mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
+    and the `reward_gaps` of the prior's and the best step's rewards there.
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
-                             steps=cfg.adapt_steps, lr=cfg.inner_lr)
+                             steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
     evd = scores["evd_test_hard"]  # [tasks, steps + 1]
     best = pick_step(evd)
+    cost = np.asarray(val.cost[:, 1])
     return {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
             "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
-            "evd_prior": mean_ci(evd[:, 0])}
+            "evd_prior": mean_ci(evd[:, 0]),
+            "gaps_prior": reward_gaps(scores["reward_test"][:, 0], cost),
+            "gaps_best_step": reward_gaps(scores["reward_test"][:, best], cost)}
 
 
 def mean_ci(x: np.ndarray) -> tuple[float, float]:
