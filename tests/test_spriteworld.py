@@ -163,6 +163,23 @@ def test_expert_avoids_obstacles_prefers_dirt_and_ends_on_the_goal(data_dir):
     assert (on_goal_last > (visits[:, 0] * goal).sum(-1)).all()
 
 
+def test_demo_goal_stats_count_hand_made_demos_and_agree_with_the_expert(data_dir):
+    d = sw.load_split(data_dir, "meta_train")
+    goal = np.flatnonzero(d.cost[0, 0] == task.GOAL_COST)[0]
+    other = np.flatnonzero(d.cost[0, 0] == 1.0)[0]
+    states = d.demo_states.copy()
+    states[0, 0, 0] = [goal] * 3 + [other] * (task.HORIZON - 3) + [goal]  # last state unrewarded
+    states[0, 0, 1] = other
+    stats = dataset.demo_goal_stats(d.replace(demo_states=states))
+    assert stats["visits_goal"].shape == stats["steps_on_goal"].shape == (12, 6)
+    assert stats["steps_on_goal"][0, 0] == 3 and stats["visits_goal"][0, 0]
+    assert stats["steps_on_goal"][0, 1] == 0 and not stats["visits_goal"][0, 1]
+    # Over all 12 x 6 sampled demos, the mean is the exact expectation up to sampling.
+    stats = dataset.demo_goal_stats(d)
+    sampled, exact = stats["steps_on_goal"].mean(), stats["expert_steps_on_goal"].mean()
+    assert abs(sampled - exact) < 4 * stats["steps_on_goal"].std() / np.sqrt(72)
+
+
 def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path):
     import shutil
 

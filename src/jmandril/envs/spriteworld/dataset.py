@@ -278,6 +278,23 @@ def _check_ranges(data: Split, path: Path, hint: str) -> None:
         raise DataError(f"{path}: {'; '.join(problems)}; {hint}.")
 
 
+def demo_goal_stats(split: Split, env: int = 0) -> dict[str, np.ndarray]:
+    """How much of the goal a split's demos show (environment `env`, 0: training).
+
+    Returns:
+      visits_goal: [N, K] bool, whether demo k of task i steps on the goal.
+      steps_on_goal: [N, K], its steps on the goal over t = 0..T-1.
+      expert_steps_on_goal: [N], the cached expert's expected steps on the goal, the
+        same count under its exact visitations (what the demos sample).
+    """
+    goal = np.isclose(split.cost[:, env], task_lib.GOAL_COST)  # [N, S]
+    states = split.demo_states[:, env, :, :-1].astype(np.int64)  # [N, K, T]
+    on = goal[np.arange(split.num_tasks)[:, None, None], states]
+    expert = (split.expert_visitations[:, env, :-1] * goal[:, None]).sum((1, 2))
+    return {"visits_goal": on.any(-1), "steps_on_goal": on.sum(-1),
+            "expert_steps_on_goal": expert}
+
+
 def expert_log_policy(split: Split, task: int, env: int) -> jax.Array:
     """Reconstructs the cached expert's log-policy [T, S, A] from its soft values."""
     mdp = task_lib.spriteworld_mdp()
