@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -205,3 +206,15 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     assert "mandril" in text and "ref: goal_unknown_oracle" in text and "MandRIL prior" in text
     report.plot(results, str(tmp_path / "eval" / "plot.png"))
     assert (tmp_path / "eval" / "plot.png").read_bytes()[:4] == b"\x89PNG"
+    # Two runs of one method (e.g. two seeds) are kept apart, not overwritten; a copy
+    # of a run scores exactly what the run scores.
+    shutil.copytree(tmp_path / "m", tmp_path / "m2")
+    runs = [str(tmp_path / "m"), str(tmp_path / "m2")]
+    both = report.evaluate_runs(runs, data_dir=str(data_dir), demos=[2], scratch=False,
+                                out=str(tmp_path / "eval2"), progress=False)
+    assert set(both["methods"]) == {f"mandril:{r}" for r in runs}
+    first, second = (both["methods"][f"mandril:{r}"]["splits"] for r in runs)
+    assert first == second == results["methods"]["mandril"]["splits"]
+    assert report._prior(both, "test_new_sprites", "test") is not None
+    with pytest.raises(ValueError, match="more than once"):
+        report.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2], out=str(tmp_path))

@@ -8,6 +8,7 @@ import csv
 import io
 import subprocess
 import time
+from collections import Counter
 from pathlib import Path
 
 import jax
@@ -53,10 +54,15 @@ def evaluate_runs(
     """Evaluates runs (and learning from scratch) on both test splits; writes results."""
     t0 = time.perf_counter()
     manifest = dataset_lib.read_manifest(data_dir)
-    entries = []
-    for run in run_dirs:
-        method, cfg, params = train_lib.load_params(run, "best")
-        entries.append((f"{method}", method, cfg, params, run))
+    twice = sorted(run for run, k in Counter(map(str, run_dirs)).items() if k > 1)
+    if twice:
+        raise ValueError(f"run directories given more than once: {twice}.")
+    loaded = [(run, *train_lib.load_params(run, "best")) for run in run_dirs]
+    repeated = Counter(method for _, method, _, _ in loaded)
+    # Results are keyed by name: several runs of one method (seeds, variants) are
+    # told apart by their directories rather than overwriting each other.
+    entries = [(method if repeated[method] == 1 else f"{method}:{run}", method, cfg, params, run)
+               for run, method, cfg, params in loaded]
     if scratch:
         cfg = scratch_config or (entries[0][2] if entries else Config())
         entries.append(("scratch", "mandril", cfg, None, None))
@@ -70,7 +76,9 @@ def evaluate_runs(
         ref = evaluate.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
     for name, method, cfg, params, run in entries:
-        per = {"run": run, "config": cfg.to_json(), "splits": {}, "chosen_steps": {}}
+        per = {"run": run, "method": "scratch" if run is None else method,
+               "config": cfg.to_json(), "splits": {},
+               "chosen_steps": {}}
         for n in demos:
             val = _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed)
             step = evaluate.pick_step(val["evd_test_hard"])  # picked on meta-val
@@ -144,10 +152,13 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
 
 
 def _prior(results: dict, split: str, env: str) -> float | None:
-    """MandRIL's EVD before adaptation (step 0), averaged over the demo counts."""
-    per = results["methods"].get("mandril")
-    if per is None:
+    """MandRIL's EVD before adaptation (step 0), averaged over the demo counts (of the
+    first MandRIL run, where there are several)."""
+    found = [per for name, per in results["methods"].items()
+             if per.get("method", name) == "mandril"]
+    if not found:
         return None
+    per = found[0]
     key = f"curve_evd_{env}_hard"
     curves = [cell[key][0] for cell in per["splits"][split].values() if key in cell]
     return float(np.mean(curves)) if curves else None
