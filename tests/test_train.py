@@ -172,6 +172,19 @@ def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():
         evaluate.reward_gaps(cost[0], cost[0])
 
 
+def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
+    cfg = _cfg(adapt_steps=2)
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    r = evaluate.meta_val_scores("mandril", cfg, params, data, 1)
+    json.dumps(r)  # compare_d_test.py writes it as JSON
+    curve = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=2,
+                                     lr=cfg.inner_lr)["evd_test_hard"]
+    assert r["best_step"] == evaluate.pick_step(curve)
+    np.testing.assert_allclose(r["evd_best_step"], evaluate.mean_ci(curve[:, r["best_step"]]))
+    assert set(r["gaps_prior"]) == {"goal", "obstacle", "grass", "obstacle_above_dirt"}
+
+
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):
     split = sw.load_split(data_dir, "meta_val")
     data = methods.to_device(split)

@@ -35,10 +35,10 @@ def main() -> None:
             if args.gaps:
                 for when in ("prior", "best_step"):
                     g = r[f"gaps_{when}"]
-                    print(f"    {when:>9}: reward minus dirt's: goal {g['goal'].mean():+.2f}"
-                          f"  obstacle {g['obstacle'].mean():+.2f}  grass {g['grass'].mean():+.2f}"
+                    print(f"    {when:>9}: reward minus dirt's: goal {g['goal']:+.2f}"
+                          f"  obstacle {g['obstacle']:+.2f}  grass {g['grass']:+.2f}"
                           f"  (true +1 / -7 / -1); an obstacle cell above dirt in"
-                          f" {g['obstacle_above_dirt'].mean():.0%} of tasks", flush=True)
+                          f" {g['obstacle_above_dirt']:.0%} of tasks", flush=True)
 
 
 if __name__ == "__main__":

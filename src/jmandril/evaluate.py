@@ -259,7 +259,8 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
                     num_demos: int) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
-    and the `reward_gaps` of the prior's and the best step's rewards there.
+    and the `reward_gaps` of the prior's and the best step's rewards there, averaged
+    over tasks (floats: the result is JSON-serialisable).
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
@@ -269,8 +270,12 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     return {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
             "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
             "evd_prior": mean_ci(evd[:, 0]),
-            "gaps_prior": reward_gaps(scores["reward_test"][:, 0], cost),
-            "gaps_best_step": reward_gaps(scores["reward_test"][:, best], cost)}
+            "gaps_prior": _mean_gaps(scores["reward_test"][:, 0], cost),
+            "gaps_best_step": _mean_gaps(scores["reward_test"][:, best], cost)}
+
+
+def _mean_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, float]:
+    return {k: float(v.mean()) for k, v in reward_gaps(reward, cost).items()}
 
 
 def mean_ci(x: np.ndarray) -> tuple[float, float]:
