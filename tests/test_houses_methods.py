@@ -200,6 +200,16 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
     assert "TEST PICK" in md and "UNSEEN HOUSES TOTAL" in md
 
 
+def test_a_diverged_reward_or_policy_counts_as_failure(tiny_data):
+    data = M.to_device(M.load_fields(tiny_data, "test"))
+    row = jax.tree_util.tree_map(lambda x: x[0], data)
+    goal = row.success.astype(jnp.float32)  # the true reward: the goal is worth 1
+    assert float(M.reward_success(row, goal)) > 0.5
+    assert float(M.reward_success(row, goal.at[0].set(jnp.nan))) == 0.0
+    logits = jnp.zeros(row.next_state.shape)  # [S, A]
+    assert float(M.policy_success(row, logits.at[0, 0].set(jnp.inf))) == 0.0
+
+
 def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):
     data = M.to_device(M.load_fields(tiny_data, "test"))
     row = jax.tree_util.tree_map(lambda x: x[0], data)

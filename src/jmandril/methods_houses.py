@@ -233,11 +233,18 @@ def _row(split: HouseSplit, i: int) -> HouseSplit:
 
 
 @jax.jit
+def _unless_diverged(x: jax.Array, success: jax.Array) -> jax.Array:
+    # A non-finite reward or logit (a diverged adaptation) has no optimal policy;
+    # argmax over NaN would silently take action 0 and score it. It counts as failure.
+    return jnp.where(jnp.isfinite(x).all(), success, 0.0)
+
+
 def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
-    """Success rate of the hard-optimal policy of `reward` [S] in the environment."""
+    """Success rate of the hard-optimal policy of `reward` [S] in the environment
+    (0 for a non-finite reward)."""
     mdp = env_mdp(row)
     _, log_pi = planning.hard_value_iteration(mdp, reward)
-    return task_lib.success_rate(mdp, row.success, log_pi)
+    return _unless_diverged(reward, task_lib.success_rate(mdp, row.success, log_pi))
 
 
 def _greedy(logits: jax.Array) -> jax.Array:
@@ -248,9 +255,9 @@ def _greedy(logits: jax.Array) -> jax.Array:
 
 @jax.jit
 def policy_success(row: HouseSplit, logits: jax.Array) -> jax.Array:
-    """Success rate of the greedy policy of logits [S, A]."""
+    """Success rate of the greedy policy of logits [S, A] (0 for non-finite logits)."""
     mdp = env_mdp(row)
-    return task_lib.success_rate(mdp, row.success, _greedy(logits))
+    return _unless_diverged(logits, task_lib.success_rate(mdp, row.success, _greedy(logits)))
 
 
 @dataclasses.dataclass(frozen=True)
