@@ -120,6 +120,14 @@ def test_evd_is_nonnegative_for_random_rewards_and_batches_under_vmap():
     assert bool(jnp.all(evd >= -1e-9))
 
 
+def test_evd_of_a_non_finite_reward_is_nan_not_the_score_of_action_0():
+    m = grid_mdp(4, 4, horizon=5)
+    true = -jnp.ones(16)  # every policy is optimal: action 0 would score EVD 0
+    for bad in (jnp.full(16, jnp.nan), jnp.zeros(16).at[3].set(jnp.inf)):
+        for soft in (False, True):
+            assert bool(jnp.isnan(irl.evd_of_reward(m, true, bad, soft=soft)))
+
+
 def _features(key):
     return jax.random.normal(key, (9, 4))
 

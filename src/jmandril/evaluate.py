@@ -32,12 +32,9 @@ def _score(fn, params, data: methods.DeviceSplit, i, inputs_for):
         task_mdp = mdp.replace(init=data.init[i, env])
         reward = fn(params, inputs_for(env))
         true = -data.cost[i, env]
-        # A diverged adaptation (non-finite reward) has no optimal policy; argmax over
-        # NaN values would silently pick action 0 and score it, so it scores NaN.
-        finite = jnp.isfinite(reward).all()
-        for kind, soft in (("hard", False), ("soft", True)):
-            evd = irl.evd_of_reward(task_mdp, true, reward, soft=soft)
-            out[f"evd_{name}_{kind}"] = jnp.where(finite, evd, jnp.nan)
+        # A diverged adaptation (non-finite reward) scores NaN (`irl.evd_of_reward`).
+        out[f"evd_{name}_hard"] = irl.evd_of_reward(task_mdp, true, reward)
+        out[f"evd_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward, soft=True)
     return out
 
 

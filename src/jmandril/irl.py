@@ -120,10 +120,15 @@ def expected_value_difference(
 def evd_of_reward(
     mdp: TabularMDP, true_reward: jax.Array, learned_reward: jax.Array, *, soft: bool = False
 ) -> jax.Array:
-    """Returns the EVD of the hard- (default) or soft-optimal policy of a learned reward."""
+    """Returns the EVD of the hard- (default) or soft-optimal policy of a learned reward.
+
+    A non-finite learned reward (e.g. a diverged adaptation) has no optimal policy and
+    gives NaN: argmax over NaN values would silently pick action 0 and score it.
+    """
     planner = planning.soft_value_iteration if soft else planning.hard_value_iteration
     _, log_policy = planner(mdp, learned_reward)
-    return expected_value_difference(mdp, true_reward, log_policy)
+    evd = expected_value_difference(mdp, true_reward, log_policy)
+    return jnp.where(jnp.isfinite(learned_reward).all(), evd, jnp.nan)
 
 
 __all__ = [

@@ -232,13 +232,13 @@ def _row(split: HouseSplit, i: int) -> HouseSplit:
     return jax.tree_util.tree_map(lambda x: x[i], split)
 
 
-@jax.jit
 def _unless_diverged(x: jax.Array, success: jax.Array) -> jax.Array:
     # A non-finite reward or logit (a diverged adaptation) has no optimal policy;
     # argmax over NaN would silently take action 0 and score it. It counts as failure.
     return jnp.where(jnp.isfinite(x).all(), success, 0.0)
 
 
+@jax.jit
 def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
     """Success rate of the hard-optimal policy of `reward` [S] in the environment
     (0 for a non-finite reward)."""
