@@ -115,6 +115,28 @@ def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_checkpoint(data_dir, 
         (tmp_path / "nan" / "checkpoints" / "latest").iterdir())
 
 
+def test_a_run_whose_every_validation_diverged_says_so_when_asked_for_best(
+        data_dir, tmp_path, monkeypatch, capsys):
+    # A validation task's adaptation diverging (NaN EVD) is not a training failure; the
+    # run finishes, but no step can become "best", and loading it must say why.
+    monkeypatch.setattr(train, "_validation", lambda *args: float("nan"))
+    out = tmp_path / "diverged"
+    train.train("mandril", _cfg(), data_dir=str(data_dir), out=str(out))
+    captured = capsys.readouterr()
+    assert "not a best-checkpoint candidate" in captured.out + captured.err
+    with pytest.raises(ValueError, match="no best checkpoint yet. Every one of its 2 "
+                                         "validations was non-finite"):
+        train.load_params(str(out), "best")
+    assert train.load_params(str(out), "latest")[0] == "mandril"
+    # The explanation is only given where it is true.
+    (tmp_path / "ok").mkdir()
+    (tmp_path / "ok" / "metrics.jsonl").write_text(
+        '{"step": 3, "loss": 1.0, "val_evd_test_hard": NaN}\n'
+        '{"step": 6, "loss": 1.0, "val_evd_test_hard": 4.5}\n')
+    assert train._why_no_best(tmp_path / "ok") == ""
+    assert train._why_no_best(tmp_path / "nothing") == ""
+
+
 def test_a_short_run_under_debug_nans_stays_finite(data_dir, tmp_path):
     with jax.debug_nans(True):
         summary = train.train("mandril", _cfg(meta_steps=2, eval_every=2), data_dir=str(data_dir),

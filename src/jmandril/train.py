@@ -224,6 +224,10 @@ def train(
             # so all of them agree on when to save the best checkpoint.
             val = fam.validate(method, cfg, parallel.to_host(params), val_data)
             row[fam.val_key] = val
+            if not math.isfinite(val) and primary:
+                # NaN never compares below the best, so this step cannot become "best".
+                bar.write(f"step {done}: {fam.val_key} is {val} (an adaptation diverged "
+                          "on a validation task); not a best-checkpoint candidate.")
             if val < best_evd:
                 best_evd = val
                 best.save(done, args=ocp.args.StandardSave(
@@ -278,6 +282,18 @@ def _row_step(line: str):
         return None  # a line cut short by a kill
 
 
+def _why_no_best(run_dir: Path) -> str:
+    """Says why a run has validated but saved no best checkpoint, if it has."""
+    path = run_dir / "metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()
+            if _row_step(line) is not None] if path.exists() else []
+    vals = [v for row in rows for k, v in row.items() if k.startswith("val_")]
+    if vals and not any(math.isfinite(v) for v in vals):
+        return (f" Every one of its {len(vals)} validations was non-finite (an adaptation "
+                "diverged on a validation task): lower inner_lr, or load 'latest'.")
+    return ""
+
+
 def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     """Restores a run's checkpoint ('best' or 'latest') on the default device.
 
@@ -295,7 +311,8 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     manager = ocp.CheckpointManager((run_dir / "checkpoints" / which).resolve())
     step = manager.latest_step()
     if step is None:
-        raise ValueError(f"{run_dir} has no {which} checkpoint yet.")
+        why = _why_no_best(run_dir) if which == "best" else ""
+        raise ValueError(f"{run_dir} has no {which} checkpoint yet.{why}")
     template = family(cfg).init_params(meta["method"], cfg, jax.random.key(0))
     tx = make_optimizer(cfg)
     target = {"params": template, "opt_state": tx.init(template),
