@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, methods, train
+from jmandril import config, evaluate, irl, methods, planning, train
 from jmandril.envs import spriteworld as sw
 
 TINY = dict(widths=(4, 4, 4, 4), batch_size=4, meta_steps=6, eval_every=3,
@@ -163,6 +163,15 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
     ref = evaluate.reference_evds(data, split.unit_cells)
     np.testing.assert_allclose(ref["true_test"], 0.0, atol=1e-3)
     assert ref["goal_unknown_oracle_test"].mean() < ref["zero_test"].mean()
+    # The true reward's soft policy is the expert: its EVD is what the expert's cached
+    # visitations lose against the hard optimum (reward collected at t = 0 .. T-1).
+    for i in range(data.num_tasks):
+        task_mdp = sw.task.spriteworld_mdp().replace(init=data.init[i, 1])
+        best, _ = planning.hard_value_iteration(task_mdp, -data.cost[i, 1])
+        expert = (split.expert_visitations[i, 1, :-1] @ -split.cost[i, 1]).sum()
+        np.testing.assert_allclose(ref["true_test_soft"][i],
+                                   float(task_mdp.init @ best[0]) - expert, rtol=1e-4)
+    assert (ref["true_test_soft"] > 0.1).all()
     with pytest.raises(ValueError, match="num_demos"):
         evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
 
@@ -237,10 +246,42 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     assert saved["data_seed"] == 11 and saved["demos"] == [2]
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
     assert rows[0] == "method,split,demos,metric,mean,ci95" and len(rows) > 2 * 2 * 4
+    assert sum(",evd_soft," in r for r in rows) == sum(",evd_hard," in r for r in rows) == 12
     text = report.table(results)
     assert "mandril" in text and "ref: goal_unknown_oracle" in text and "MandRIL prior" in text
-    report.plot(results, str(tmp_path / "eval" / "plot.png"))
-    assert (tmp_path / "eval" / "plot.png").read_bytes()[:4] == b"\x89PNG"
+    # The soft table carries the soft references (the true reward's is the expert's own,
+    # above 0) and the prior's soft EVD, not the hard ones.
+    soft = report.table(results, "evd_test_soft")
+    refs = results["references"]["test_new_positions"]
+    assert f"{refs['true_test_soft'][0]:6.2f}" in soft and refs["true_test_soft"][0] > 0
+    prior = cell["curve_evd_test_soft"][0]
+    step = results["methods"]["mandril"]["chosen_steps"]["2"]
+    assert cell["curve_evd_test_soft"][step] == pytest.approx(cell["evd_test_soft"][0])
+    assert report._prior(results, "test_new_sprites", "test", "soft") == pytest.approx(prior)
+    with pytest.raises(ValueError, match="unknown metric"):
+        report.table(results, "evd_test")
+    # Results written before the soft references existed still print, and say so.
+    old = json.loads(json.dumps(results))
+    for per_split in old["references"].values():
+        for k in [k for k in per_split if k.endswith("_soft")]:
+            del per_split[k]
+    assert "no soft-policy references" in report.table(old, "evd_test_soft")
+    assert "no soft-policy references" not in report.table(old)
+    for kind in ("hard", "soft"):
+        report.plot(results, str(tmp_path / "eval" / f"plot_{kind}.png"), kind=kind)
+        assert (tmp_path / "eval" / f"plot_{kind}.png").read_bytes()[:4] == b"\x89PNG"
+    report.plot(old, str(tmp_path / "eval" / "plot_old.png"), kind="soft")
+    # `jmandril table` reads the saved file; bad files get one clear line.
+    from jmandril import cli
+
+    assert cli.main(["table", str(tmp_path / "eval"), "--metric",
+                     "evd_test_hard,evd_test_soft"]) == 0
+    (tmp_path / "bad.json").write_text('{"methods": {}')
+    assert cli.main(["table", str(tmp_path / "bad.json")]) == 2
+    assert cli.main(["table", str(tmp_path / "none.json")]) == 2
+    with pytest.raises(ValueError, match="not a SpriteWorld results file"):
+        (tmp_path / "h.json").write_text('{"methods": {}}')
+        report.load_results(tmp_path / "h.json")
     # Two runs of one method (e.g. two seeds) are kept apart, not overwritten; a copy
     # of a run scores exactly what the run scores.
     shutil.copytree(tmp_path / "m", tmp_path / "m2")

@@ -198,7 +198,17 @@ def _evaluate(args: argparse.Namespace) -> None:
     print(report.table(results, "evd_train_hard"))
     for env in ("test", "train"):
         report.plot(results, f"{args.out}/evd_{env}_env.png", metric_env=env)
-    print(f"wrote {args.out}/results.json, results.csv, evd_test_env.png, evd_train_env.png")
+    report.plot(results, f"{args.out}/evd_test_env_soft.png", metric_env="test", kind="soft")
+    print(f"wrote {args.out}/results.json, results.csv, evd_test_env.png, evd_train_env.png, "
+          "evd_test_env_soft.png")
+
+
+def _table(args: argparse.Namespace) -> None:
+    from jmandril import report
+
+    results = report.load_results(args.results)
+    for metric in args.metric.split(","):
+        print(report.table(results, metric))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -335,6 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0,
                     help="Houses: seed of the from-scratch baselines (per-task IRL, BC, DAgger)")
     ev.set_defaults(func=_evaluate)
+
+    tb = commands.add_parser(
+        "table", help="print the EVD table of a SpriteWorld results.json (any metric)")
+    tb.add_argument("results", help="a results.json, or the directory holding it")
+    tb.add_argument("--metric", default="evd_test_hard",
+                    help="comma-separated, of evd_{train,test}_{hard,soft}")
+    tb.set_defaults(func=_table)
 
     demo = commands.add_parser("demo", help="small self-contained demonstrations")
     demo_cases = demo.add_subparsers(dest="case", required=True)

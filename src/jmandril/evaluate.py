@@ -185,12 +185,15 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.Simp
 
 
 def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[str, np.ndarray]:
-    """EVDs of the reference rewards, [N] each, in the test environment (hard policy).
+    """EVDs of the reference rewards, [N] each, in both environments.
 
+    Keys are `{reference}_{env}` (env "train" or "test") for the hard-optimal policy
+    and `{reference}_{env}_soft` for the soft (MaxEnt) one, with references
       zero: the zero reward (a uniformly random policy).
       goal_unknown_oracle: the true costs with every unit, the goal included, treated
         as an obstacle: the best a perfect visual prior can do without the demos.
-      true: the true reward (0 by definition; a check of the planner).
+      true: the true reward (hard: 0 by definition, a check of the planner; soft: the
+        expert's own EVD, what its randomness costs).
 
     Args:
       data: the split on the device.
@@ -208,6 +211,8 @@ def reference_evds(data: methods.DeviceSplit, unit_cells: np.ndarray) -> dict[st
             for label, reward in (("zero", jnp.zeros_like(true)), ("goal_unknown_oracle", oracle),
                                   ("true", true)):
                 out[f"{label}_{name}"] = irl.evd_of_reward(task_mdp, true, reward)
+                out[f"{label}_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward,
+                                                                soft=True)
         return out
 
     return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks)).items()}

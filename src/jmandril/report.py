@@ -90,8 +90,9 @@ def evaluate_runs(
                 cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
                     scores["evd_test_hard"][:, 0])
                 for env in ("test", "train"):
-                    cell[str(n)][f"curve_evd_{env}_hard"] = (
-                        scores[f"evd_{env}_hard"].mean(0).tolist())
+                    for kind in ("hard", "soft"):
+                        cell[str(n)][f"curve_evd_{env}_{kind}"] = (
+                            scores[f"evd_{env}_{kind}"].mean(0).tolist())
             if progress:
                 print(f"  {name:>9} demos={n:<3} step={step:<3} " + "  ".join(
                     f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
@@ -116,12 +117,52 @@ def to_csv(results: dict) -> str:
                     w.writerow([name, split, n, metric, f"{mean:.4f}", f"{ci:.4f}"])
     for split, refs in results["references"].items():
         for k, (mean, ci) in refs.items():
-            w.writerow([f"reference:{k}", split, "", "evd_hard", f"{mean:.4f}", f"{ci:.4f}"])
+            kind = "soft" if k.endswith("_soft") else "hard"
+            w.writerow([f"reference:{k.removesuffix('_soft')}", split, "", f"evd_{kind}",
+                        f"{mean:.4f}", f"{ci:.4f}"])
     return buf.getvalue()
 
 
+def load_results(path: str | Path) -> dict:
+    """Reads a results.json written by `evaluate_runs`, with clear errors."""
+    import json
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist; `jmandril evaluate ... --out DIR` "
+                                "writes DIR/results.json.")
+    try:
+        results = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); re-run `jmandril evaluate`.") \
+            from err
+    missing = [k for k in ("methods", "references", "demos") if k not in results] \
+        if isinstance(results, dict) else ["methods", "references", "demos"]
+    if missing:
+        raise ValueError(f"{path} is not a SpriteWorld results file (no {', '.join(missing)}); "
+                         "Houses results are printed by `jmandril evaluate` itself.")
+    return results
+
+
+def _metric_parts(metric: str) -> tuple[str, str]:
+    """"evd_test_soft" -> ("test", "soft"), with a clear error for anything else."""
+    if metric not in evaluate.METRICS:
+        raise ValueError(f"unknown metric {metric!r}; choose one of "
+                         f"{', '.join(evaluate.METRICS)}.")
+    _, env, kind = metric.split("_")
+    return env, kind
+
+
+def _ref_key(ref: str, env: str, kind: str) -> str:
+    return f"{ref}_{env}" + ("_soft" if kind == "soft" else "")
+
+
 def table(results: dict, metric: str = "evd_test_hard") -> str:
-    """A plain-text table: mean +- 95% CI of `metric` per method, split and demos."""
+    """A plain-text table: mean +- 95% CI of `metric` per method, split and demos,
+    with the reference lines for the same environment and policy."""
+    env, kind = _metric_parts(metric)
     demos = [str(n) for n in results["demos"]]
     header = f"{'method':>22} | " + " | ".join(
         f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
@@ -135,44 +176,52 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
                 f"{per['splits'][split][n][metric][0]:6.2f}+-{per['splits'][split][n][metric][1]:4.2f}"
                 for n in demos))
         lines.append(f"{name:>22} | " + " | ".join(cells))
-    suffix = "test" if "test" in metric else "train"
-    if _prior(results, TEST_SPLITS[0], suffix) is not None:
+    if _prior(results, TEST_SPLITS[0], env, kind) is not None:
         cells = []
         for split in TEST_SPLITS:
-            cells.append("  ".join(f"{_prior(results, split, suffix):6.2f}      "
+            cells.append("  ".join(f"{_prior(results, split, env, kind):6.2f}      "
                                    for _ in demos))
         lines.append(f"{'ref: MandRIL prior':>22} | " + " | ".join(cells))
+    missing = []
     for ref in ("zero", "goal_unknown_oracle", "true"):
+        if _ref_key(ref, env, kind) not in results["references"][TEST_SPLITS[0]]:
+            missing.append(ref)
+            continue
         cells = []
         for split in TEST_SPLITS:
-            mean, ci = results["references"][split][f"{ref}_{suffix}"]
+            mean, ci = results["references"][split][_ref_key(ref, env, kind)]
             cells.append("  ".join(f"{mean:6.2f}+-{ci:4.2f}" for _ in demos))
         lines.append(f"{'ref: ' + ref:>22} | " + " | ".join(cells))
+    if missing:  # results written before soft references existed
+        lines.append(f"(no {kind}-policy references ({', '.join(missing)}) in these results; "
+                     "re-run `jmandril evaluate` to get them)")
     return "\n".join(lines)
 
 
-def _prior(results: dict, split: str, env: str) -> float | None:
+def _prior(results: dict, split: str, env: str, kind: str = "hard") -> float | None:
     """MandRIL's EVD before adaptation (step 0), averaged over the demo counts (of the
-    first MandRIL run, where there are several)."""
+    first MandRIL run, where there are several); None where it was not recorded."""
     found = [per for name, per in results["methods"].items()
              if per.get("method", name) == "mandril"]
     if not found:
         return None
     per = found[0]
-    key = f"curve_evd_{env}_hard"
+    key = f"curve_evd_{env}_{kind}"
     curves = [cell[key][0] for cell in per["splits"][split].values() if key in cell]
     return float(np.mean(curves)) if curves else None
 
 
-def plot(results: dict, out: str, metric_env: str = "test") -> None:
+def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") -> None:
     """Draws EVD against the number of demos, one line per method with its 95% CI
-    band, one panel per split, with the reference lines (the paper's Figs. 4/5/7)."""
+    band, one panel per split, with the reference lines (the paper's Figs. 4/5/7;
+    `kind` "hard" is their policy, "soft" the MaxEnt one)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metric = f"evd_{metric_env}_hard"
+    metric = f"evd_{metric_env}_{kind}"
+    _metric_parts(metric)
     demos = results["demos"]
     fig, axes = plt.subplots(1, len(TEST_SPLITS), figsize=(5 * len(TEST_SPLITS), 3.8),
                              sharey=True)
@@ -185,9 +234,10 @@ def plot(results: dict, out: str, metric_env: str = "test") -> None:
             ax.fill_between(demos, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
         refs = results["references"][split]
         for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
-            ax.axhline(refs[f"{ref}_{metric_env}"][0], color="gray", ls=style, lw=1,
-                       label=f"ref: {ref.replace('_', ' ')}")
-        prior = _prior(results, split, metric_env)
+            if _ref_key(ref, metric_env, kind) in refs:  # old results: no soft references
+                ax.axhline(refs[_ref_key(ref, metric_env, kind)][0], color="gray", ls=style,
+                           lw=1, label=f"ref: {ref.replace('_', ' ')}")
+        prior = _prior(results, split, metric_env, kind)
         if prior is not None:
             ax.axhline(prior, color="black", ls="-.", lw=1, label="ref: MandRIL prior")
         ax.set_title(f"{split.replace('test_', '').replace('_', ' ')} ({metric_env} env.)")
@@ -195,7 +245,7 @@ def plot(results: dict, out: str, metric_env: str = "test") -> None:
         ax.set_xscale("log")
         ax.minorticks_off()
         ax.set_xticks(demos, [str(n) for n in demos])
-    axes[0].set_ylabel("expected value difference (hard policy)")
+    axes[0].set_ylabel(f"expected value difference ({kind} policy)")
     axes[-1].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     with atomic_path(out) as tmp:
