@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import subprocess
 import time
 from collections import Counter
@@ -125,8 +126,6 @@ def to_csv(results: dict) -> str:
 
 def load_results(path: str | Path) -> dict:
     """Reads a results.json written by `evaluate_runs`, with clear errors."""
-    import json
-
     path = Path(path)
     if path.is_dir():
         path = path / "results.json"
