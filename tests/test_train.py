@@ -203,6 +203,27 @@ def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():
         evaluate.reward_gaps(cost[0], cost[0])
 
 
+def test_hard_policy_steps_add_up_to_the_horizon_and_to_the_hard_evd(data_dir):
+    split = sw.load_split(data_dir, "meta_val")
+    cost, init = split.cost[:, 1], split.init[:, 1]
+    n = len(cost)
+    rng = np.random.default_rng(0)
+    rewards = np.concatenate([-cost, rng.normal(size=cost.shape), np.full_like(cost, np.nan)])
+    steps = evaluate.hard_policy_steps(rewards, np.tile(cost, (3, 1)), np.tile(init, (3, 1)))
+    total = sum(steps.values())
+    np.testing.assert_allclose(total[: 2 * n], sw.task.HORIZON, rtol=1e-5)
+    assert np.isnan(total[2 * n:]).all()
+    # The steps' true cost minus the true reward's is the hard EVD (from values instead).
+    spent = sum(steps[k] * c for k, c in (("goal", 0.0), ("obstacle", 8.0), ("grass", 2.0),
+                                          ("dirt", 1.0)))
+    mdp = sw.task.spriteworld_mdp()
+    for i in range(n):
+        evd = irl.evd_of_reward(mdp.replace(init=init[i]), -cost[i], rewards[n + i])
+        np.testing.assert_allclose(spent[n + i] - spent[i], evd, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"\[N, S\]"):
+        evaluate.hard_policy_steps(cost[0], cost[0], init[0])
+
+
 def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     data = methods.to_device(sw.load_split(data_dir, "meta_val"))
     cfg = _cfg(adapt_steps=2)
@@ -214,6 +235,7 @@ def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     assert r["best_step"] == evaluate.pick_step(curve)
     np.testing.assert_allclose(r["evd_best_step"], evaluate.mean_ci(curve[:, r["best_step"]]))
     assert set(r["gaps_prior"]) == {"goal", "obstacle", "grass", "obstacle_above_dirt"}
+    assert sum(r["steps_best_step"].values()) == pytest.approx(sw.task.HORIZON, rel=1e-5)
 
 
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):

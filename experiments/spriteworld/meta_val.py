@@ -1,7 +1,8 @@
 """Scores MandRIL runs on meta-val (for choosing hyper-parameters without touching the
 meta-test splits): hard EVD in the held-out environment after adapting each run's best
 checkpoint on 1 and 5 demos, at the best step count, after the meta-trained inner
-steps, and of the prior (`--gaps`: and how those rewards rank the cell classes).
+steps, and of the prior (`--gaps`: and how those rewards rank the cell classes, and
+where their hard-optimal policies spend their steps).
 
     .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5] [--gaps]
 """
@@ -39,6 +40,10 @@ def main() -> None:
                           f"  obstacle {g['obstacle']:+.2f}  grass {g['grass']:+.2f}"
                           f"  (true +1 / -7 / -1); an obstacle cell above dirt in"
                           f" {g['obstacle_above_dirt']:.0%} of tasks", flush=True)
+                    st = r[f"steps_{when}"]
+                    print(f"    {'':>9}  its hard policy's steps on goal {st['goal']:.2f}"
+                          f"  obstacle {st['obstacle']:.2f}  grass {st['grass']:.2f}"
+                          f"  dirt {st['dirt']:.2f} (of 15)", flush=True)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jmandril import irl, maml, methods
+from jmandril import irl, maml, methods, planning
 from jmandril.config import Config
 from jmandril.envs.spriteworld import task as task_lib
 from jmandril.envs.spriteworld import terrain as terrain_lib
@@ -141,6 +141,40 @@ def reward_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, np.ndarray]:
             "obstacle_above_dirt": (np.where(obstacle, reward, -np.inf).max(1) > dirt)}
 
 
+def hard_policy_steps(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
+                      ) -> dict[str, np.ndarray]:
+    """Where the hard-optimal policy of a learned reward spends its T steps.
+
+    The hard EVD is the true cost of those steps minus the optimum's, so this says
+    what a bad EVD is made of: parking on an obstacle, or never finding the goal.
+
+    Args:
+      reward: [N, S] learned rewards; cost: [N, S] the true costs of the same cells;
+      init: [N, S] the start distributions.
+
+    Returns:
+      goal, obstacle, grass, dirt: [N], the expected number of steps t = 0 .. T-1 on
+      each class of cell (they sum to T); NaN for a non-finite reward.
+    """
+    reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
+    if not reward.shape == cost.shape == init.shape or reward.ndim != 2:
+        raise ValueError(f"reward, cost and init must all be [N, S], got {reward.shape}, "
+                         f"{cost.shape} and {init.shape}.")
+    mdp = task_lib.spriteworld_mdp()
+
+    def one(r, d0):
+        task_mdp = mdp.replace(init=d0)
+        _, log_policy = planning.hard_value_iteration(task_mdp, r)
+        visits = planning.state_visitations(task_mdp, log_policy)[:-1].sum(0)
+        return jnp.where(jnp.isfinite(r).all(), visits, jnp.nan)
+
+    visits = np.asarray(jax.jit(jax.vmap(one))(reward, init))  # [N, S]
+    grass_cost, dirt_cost = terrain_lib.CATEGORY_COST
+    return {name: (visits * np.isclose(cost, c)).sum(1)
+            for name, c in (("goal", task_lib.GOAL_COST), ("obstacle", task_lib.OBSTACLE_COST),
+                            ("grass", grass_cost), ("dirt", dirt_cost))}
+
+
 @functools.cache
 def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.SimpleNamespace:
     """Jitted adaptation and scoring functions, built once per (method, config, rule).
@@ -261,23 +295,26 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
                     num_demos: int) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
-    and the `reward_gaps` of the prior's and the best step's rewards there, averaged
-    over tasks (floats: the result is JSON-serialisable).
+    and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
+    rewards there, averaged over tasks (floats: the result is JSON-serialisable).
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
     evd = scores["evd_test_hard"]  # [tasks, steps + 1]
     best = pick_step(evd)
-    cost = np.asarray(val.cost[:, 1])
-    return {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
-            "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
-            "evd_prior": mean_ci(evd[:, 0]),
-            "gaps_prior": _mean_gaps(scores["reward_test"][:, 0], cost),
-            "gaps_best_step": _mean_gaps(scores["reward_test"][:, best], cost)}
+    cost, init = np.asarray(val.cost[:, 1]), np.asarray(val.init[:, 1])
+    out = {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
+           "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
+           "evd_prior": mean_ci(evd[:, 0])}
+    for when, step in (("prior", 0), ("best_step", best)):
+        reward = scores["reward_test"][:, step]
+        out[f"gaps_{when}"] = _means(reward_gaps(reward, cost))
+        out[f"steps_{when}"] = _means(hard_policy_steps(reward, cost, init))
+    return out
 
 
-def _mean_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, float]:
-    return {k: float(v.mean()) for k, v in reward_gaps(reward, cost).items()}
+def _means(per_task: dict[str, np.ndarray]) -> dict[str, float]:
+    return {k: float(v.mean()) for k, v in per_task.items()}
 
 
 def mean_ci(x: np.ndarray) -> tuple[float, float]:
