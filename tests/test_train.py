@@ -224,6 +224,22 @@ def test_hard_policy_steps_add_up_to_the_horizon_and_to_the_hard_evd(data_dir):
         evaluate.hard_policy_steps(cost[0], cost[0], init[0])
 
 
+def test_capping_obstacles_removes_a_parked_obstacle_and_leaves_the_true_reward(data_dir):
+    split = sw.load_split(data_dir, "meta_val")
+    cost, init = split.cost[:, 1], split.init[:, 1]
+    obstacle = np.isclose(cost, 8.0)
+    np.testing.assert_allclose(evaluate.evd_obstacles_capped(-cost, cost, init), 0.0,
+                               atol=1e-4)  # obstacles already lowest: unchanged
+    parked = np.where(obstacle, 5.0, -cost)  # the hard policy parks on an obstacle
+    mdp = sw.task.spriteworld_mdp()
+    evd = lambda r: np.array([irl.evd_of_reward(mdp.replace(init=init[i]), -cost[i], r[i])  # noqa: E731
+                              for i in range(len(cost))])
+    capped = evaluate.evd_obstacles_capped(parked, cost, init)
+    # by hand: obstacles one unit below grass's -2
+    np.testing.assert_allclose(capped, evd(np.where(obstacle, -3.0, -cost)), atol=1e-4)
+    assert (capped < evd(parked) - 1.0).all()
+
+
 def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     data = methods.to_device(sw.load_split(data_dir, "meta_val"))
     cfg = _cfg(adapt_steps=2)
@@ -236,6 +252,7 @@ def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     np.testing.assert_allclose(r["evd_best_step"], evaluate.mean_ci(curve[:, r["best_step"]]))
     assert set(r["gaps_prior"]) == {"goal", "obstacle", "grass", "obstacle_above_dirt"}
     assert sum(r["steps_best_step"].values()) == pytest.approx(sw.task.HORIZON, rel=1e-5)
+    assert np.isfinite(r["evd_best_step_obstacles_capped"][0])
 
 
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):

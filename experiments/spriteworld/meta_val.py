@@ -44,6 +44,9 @@ def main() -> None:
                     print(f"    {'':>9}  its hard policy's steps on goal {st['goal']:.2f}"
                           f"  obstacle {st['obstacle']:.2f}  grass {st['grass']:.2f}"
                           f"  dirt {st['dirt']:.2f} (of 15)", flush=True)
+                print(f"    best step with every obstacle cell capped below the reward's "
+                      f"lowest other cell: {fmt(*r['evd_best_step_obstacles_capped'])}",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -175,6 +175,29 @@ def hard_policy_steps(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
                             ("grass", grass_cost), ("dirt", dirt_cost))}
 
 
+def evd_obstacles_capped(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
+                         ) -> np.ndarray:
+    """Hard EVD [N] of learned rewards after capping every obstacle cell one unit below
+    the reward's lowest non-obstacle cell: what the reward would score if it never
+    preferred an obstacle, everything else (the goal it found, the terrain) unchanged.
+    (One unit below, not at, the lowest cell: a tie would let argmax walk onto it.)
+
+    Args:
+      reward: [N, S] learned rewards; cost: [N, S] the true costs; init: [N, S] the
+        start distributions.
+    """
+    reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
+    if not reward.shape == cost.shape == init.shape or reward.ndim != 2:
+        raise ValueError(f"reward, cost and init must all be [N, S], got {reward.shape}, "
+                         f"{cost.shape} and {init.shape}.")
+    obstacle = np.isclose(cost, task_lib.OBSTACLE_COST)
+    floor = np.where(obstacle, np.inf, reward).min(1, keepdims=True) - 1.0
+    capped = np.where(obstacle, np.minimum(reward, floor), reward)
+    mdp = task_lib.spriteworld_mdp()
+    one = lambda r, c, d0: irl.evd_of_reward(mdp.replace(init=d0), -c, r)  # noqa: E731
+    return np.asarray(jax.jit(jax.vmap(one))(capped, cost, init))
+
+
 @functools.cache
 def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.SimpleNamespace:
     """Jitted adaptation and scoring functions, built once per (method, config, rule).
@@ -296,7 +319,8 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
     and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
-    rewards there, averaged over tasks (floats: the result is JSON-serialisable).
+    rewards there, averaged over tasks, and the best step's `evd_obstacles_capped`
+    (floats: the result is JSON-serialisable).
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
@@ -310,6 +334,8 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
         reward = scores["reward_test"][:, step]
         out[f"gaps_{when}"] = _means(reward_gaps(reward, cost))
         out[f"steps_{when}"] = _means(hard_policy_steps(reward, cost, init))
+    out["evd_best_step_obstacles_capped"] = mean_ci(
+        evd_obstacles_capped(scores["reward_test"][:, best], cost, init))
     return out
 
 
