@@ -52,6 +52,18 @@ def test_every_method_trains_checkpoints_and_logs(method, data_dir, tmp_path):
     assert all(np.isfinite(x).all() for x in _leaves(params))
 
 
+def test_the_paper_config_trains_unchanged_on_a_cpu(tmp_path):
+    # The GPU config's code path (Table 2 widths, task_map vmap, no task chunks, batch
+    # 16) must build and step here too; only the step counts are shortened.
+    sizes = {"meta_train": 16, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
+    sw.generate(tmp_path / "data", seed=11, sizes=sizes, num_demos=4, progress=False)
+    cfg = config.load("paper", meta_steps=1, eval_every=1, checkpoint_every=1)
+    assert (cfg.widths, cfg.batch_size, cfg.task_map) == ((256, 128, 64, 64), 16, "vmap")
+    summary = train.train("mandril", cfg, data_dir=str(tmp_path / "data"),
+                          out=str(tmp_path / "run"), progress=False)
+    assert summary["finished_step"] == 1 and np.isfinite(summary["best_val_evd_test_hard"])
+
+
 def test_a_resumed_run_equals_an_uninterrupted_one(data_dir, tmp_path):
     cfg = _cfg()
     train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "a"), progress=False)
