@@ -333,6 +333,9 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     with pytest.raises(ValueError, match="not a SpriteWorld results file"):
         (tmp_path / "h.json").write_text('{"methods": {}}')
         report.load_results(tmp_path / "h.json")
+    (tmp_path / "r.json").write_text('{"methods": {}, "demos": [1], "references": {}}')
+    with pytest.raises(ValueError, match="no references for test_new_positions"):
+        report.load_results(tmp_path / "r.json")
     # Two runs of one method (e.g. two seeds) are kept apart, not overwritten; a copy
     # of a run scores exactly what the run scores.
     shutil.copytree(tmp_path / "m", tmp_path / "m2")

@@ -9,27 +9,16 @@ which unit it is; the hard-optimal policy's time on the goal is the geometric li
 
 import argparse
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from jmandril import planning
+from jmandril import evaluate
 from jmandril.envs.spriteworld import dataset
-from jmandril.envs.spriteworld import task as task_lib
 
 
 def hard_steps_on_goal(split: dataset.Split) -> np.ndarray:
     """The hard-optimal policy's expected steps on the goal over t = 0..T-1, [N]."""
-    mdp = task_lib.spriteworld_mdp()
-
-    def one(init, cost):
-        task_mdp = mdp.replace(init=init)
-        _, log_policy = planning.hard_value_iteration(task_mdp, -cost)
-        visits = planning.state_visitations(task_mdp, log_policy)[:-1]
-        return (visits * (cost == task_lib.GOAL_COST)).sum()
-
-    return np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(split.init[:, 0]),
-                                             jnp.asarray(split.cost[:, 0])))
+    cost = split.cost[:, 0]
+    return evaluate.hard_policy_steps(-cost, cost, split.init[:, 0])["goal"]
 
 
 def main() -> None:

@@ -141,6 +141,36 @@ def reward_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, np.ndarray]:
             "obstacle_above_dirt": (np.where(obstacle, reward, -np.inf).max(1) > dirt)}
 
 
+def _check_per_cell(reward, cost, init) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
+    if not reward.shape == cost.shape == init.shape or reward.ndim != 2:
+        raise ValueError(f"reward, cost and init must all be [N, S], got {reward.shape}, "
+                         f"{cost.shape} and {init.shape}.")
+    return reward, cost, init
+
+
+@jax.jit
+def _hard_policy_visits(reward: jax.Array, init: jax.Array) -> jax.Array:
+    """[N, S] expected steps t = 0 .. T-1 per cell under each reward's hard policy
+    (jitted once at module level: the diagnostics below call it many times)."""
+    mdp = task_lib.spriteworld_mdp()
+
+    def one(r, d0):
+        task_mdp = mdp.replace(init=d0)
+        _, log_policy = planning.hard_value_iteration(task_mdp, r)
+        visits = planning.state_visitations(task_mdp, log_policy)[:-1].sum(0)
+        return jnp.where(jnp.isfinite(r).all(), visits, jnp.nan)
+
+    return jax.vmap(one)(reward, init)
+
+
+@jax.jit
+def _hard_evds(reward: jax.Array, cost: jax.Array, init: jax.Array) -> jax.Array:
+    mdp = task_lib.spriteworld_mdp()
+    return jax.vmap(lambda r, c, d0: irl.evd_of_reward(mdp.replace(init=d0), -c, r))(
+        reward, cost, init)
+
+
 def hard_policy_steps(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
                       ) -> dict[str, np.ndarray]:
     """Where the hard-optimal policy of a learned reward spends its T steps.
@@ -156,19 +186,8 @@ def hard_policy_steps(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
       goal, obstacle, grass, dirt: [N], the expected number of steps t = 0 .. T-1 on
       each class of cell (they sum to T); NaN for a non-finite reward.
     """
-    reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
-    if not reward.shape == cost.shape == init.shape or reward.ndim != 2:
-        raise ValueError(f"reward, cost and init must all be [N, S], got {reward.shape}, "
-                         f"{cost.shape} and {init.shape}.")
-    mdp = task_lib.spriteworld_mdp()
-
-    def one(r, d0):
-        task_mdp = mdp.replace(init=d0)
-        _, log_policy = planning.hard_value_iteration(task_mdp, r)
-        visits = planning.state_visitations(task_mdp, log_policy)[:-1].sum(0)
-        return jnp.where(jnp.isfinite(r).all(), visits, jnp.nan)
-
-    visits = np.asarray(jax.jit(jax.vmap(one))(reward, init))  # [N, S]
+    reward, cost, init = _check_per_cell(reward, cost, init)
+    visits = np.asarray(_hard_policy_visits(reward, init))
     grass_cost, dirt_cost = terrain_lib.CATEGORY_COST
     return {name: (visits * np.isclose(cost, c)).sum(1)
             for name, c in (("goal", task_lib.GOAL_COST), ("obstacle", task_lib.OBSTACLE_COST),
@@ -186,16 +205,11 @@ def evd_obstacles_capped(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
       reward: [N, S] learned rewards; cost: [N, S] the true costs; init: [N, S] the
         start distributions.
     """
-    reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
-    if not reward.shape == cost.shape == init.shape or reward.ndim != 2:
-        raise ValueError(f"reward, cost and init must all be [N, S], got {reward.shape}, "
-                         f"{cost.shape} and {init.shape}.")
+    reward, cost, init = _check_per_cell(reward, cost, init)
     obstacle = np.isclose(cost, task_lib.OBSTACLE_COST)
     floor = np.where(obstacle, np.inf, reward).min(1, keepdims=True) - 1.0
     capped = np.where(obstacle, np.minimum(reward, floor), reward)
-    mdp = task_lib.spriteworld_mdp()
-    one = lambda r, c, d0: irl.evd_of_reward(mdp.replace(init=d0), -c, r)  # noqa: E731
-    return np.asarray(jax.jit(jax.vmap(one))(capped, cost, init))
+    return np.asarray(_hard_evds(capped, cost, init))
 
 
 @functools.cache

@@ -139,6 +139,8 @@ def load_results(path: str | Path) -> dict:
             from err
     missing = [k for k in ("methods", "references", "demos") if k not in results] \
         if isinstance(results, dict) else ["methods", "references", "demos"]
+    if not missing:
+        missing = [f"references for {s}" for s in TEST_SPLITS if s not in results["references"]]
     if missing:
         raise ValueError(f"{path} is not a SpriteWorld results file (no {', '.join(missing)}); "
                          "Houses results are printed by `jmandril evaluate` itself.")
