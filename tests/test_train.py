@@ -306,8 +306,23 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     refs = results["references"]["test_new_positions"]
     assert f"{refs['true_test_soft'][0]:6.2f}" in soft and refs["true_test_soft"][0] > 0
     prior = cell["curve_evd_test_soft"][0]
-    step = results["methods"]["mandril"]["chosen_steps"]["2"]
-    assert cell["curve_evd_test_soft"][step] == pytest.approx(cell["evd_test_soft"][0])
+    # Each policy's figures are at the step count picked on meta-val for that policy.
+    for kind in ("hard", "soft"):
+        picked = results["methods"]["mandril"]["chosen_steps" + ("_soft" if kind == "soft"
+                                                                 else "")]["2"]
+        assert cell[f"curve_evd_test_{kind}"][picked] == pytest.approx(
+            cell[f"evd_test_{kind}"][0])
+        assert np.mean(cell[f"tasks_evd_test_{kind}"]) == pytest.approx(
+            cell[f"evd_test_{kind}"][0])
+    # Paired differences, checked by hand on one cell; a method against itself is 0.
+    paired = report.paired_table(results)
+    other = results["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
+    diff = np.subtract(other["tasks_evd_test_hard"], cell["tasks_evd_test_hard"])
+    mean, ci = diff.mean(), 1.96 * diff.std(ddof=1) / np.sqrt(len(diff))
+    assert f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}" in \
+        paired.splitlines()[-1].split(" | ")[2]
+    with pytest.raises(ValueError, match="no method 'lstm'"):
+        report.paired_table(results, against="lstm")
     assert report._prior(results, "test_new_sprites", "test", "soft") == pytest.approx(prior)
     with pytest.raises(ValueError, match="unknown metric"):
         report.table(results, "evd_test")
@@ -317,6 +332,13 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
         for k in [k for k in per_split if k.endswith("_soft")]:
             del per_split[k]
     assert "no soft-policy references" in report.table(old, "evd_test_soft")
+    for per_method in old["methods"].values():
+        for cells in per_method["splits"].values():
+            for c in cells.values():
+                for k in [k for k in c if k.startswith("tasks_")]:
+                    del c[k]
+    with pytest.raises(ValueError, match="no per-task EVDs"):
+        report.paired_table(old)
     assert "no soft-policy references" not in report.table(old)
     for kind in ("hard", "soft"):
         report.plot(results, str(tmp_path / "eval" / f"plot_{kind}.png"), kind=kind)
@@ -326,7 +348,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     from jmandril import cli
 
     assert cli.main(["table", str(tmp_path / "eval"), "--metric",
-                     "evd_test_hard,evd_test_soft"]) == 0
+                     "evd_test_hard,evd_test_soft", "--paired"]) == 0
     (tmp_path / "bad.json").write_text('{"methods": {}')
     assert cli.main(["table", str(tmp_path / "bad.json")]) == 2
     assert cli.main(["table", str(tmp_path / "none.json")]) == 2
@@ -346,5 +368,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     first, second = (both["methods"][f"mandril:{r}"]["splits"] for r in runs)
     assert first == second == results["methods"]["mandril"]["splits"]
     assert report._prior(both, "test_new_sprites", "test") is not None
+    self_paired = report.paired_table(both, against=f"mandril:{runs[0]}").splitlines()[-1]
+    assert self_paired.count("+0.00+-0.00 ") == 2 and "*" not in self_paired
     with pytest.raises(ValueError, match="more than once"):
         report.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2], out=str(tmp_path))

@@ -45,6 +45,7 @@ def main() -> None:
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
     print(report.table(results))
+    print(report.paired_table(results))
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")

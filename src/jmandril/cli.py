@@ -195,6 +195,8 @@ def _evaluate(args: argparse.Namespace) -> None:
                                    demos=demos, out=args.out,
                                    scratch=not args.no_scratch, scratch_config=scratch_cfg)
     print(report.table(results))
+    if "mandril" in results["methods"]:
+        print(report.paired_table(results))
     print(report.table(results, "evd_train_hard"))
     for env in ("test", "train"):
         report.plot(results, f"{args.out}/evd_{env}_env.png", metric_env=env)
@@ -209,6 +211,8 @@ def _table(args: argparse.Namespace) -> None:
     results = report.load_results(args.results)
     for metric in args.metric.split(","):
         print(report.table(results, metric))
+        if args.paired:
+            print(report.paired_table(results, metric, against=args.paired))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -351,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("results", help="a results.json, or the directory holding it")
     tb.add_argument("--metric", default="evd_test_hard",
                     help="comma-separated, of evd_{train,test}_{hard,soft}")
+    tb.add_argument("--paired", nargs="?", const="mandril", default=None, metavar="METHOD",
+                    help="also print every method minus METHOD (default mandril), "
+                         "paired over tasks, with 95%% CIs")
     tb.set_defaults(func=_table)
 
     demo = commands.add_parser("demo", help="small self-contained demonstrations")

@@ -22,6 +22,7 @@ from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.io import atomic_path, write_json, write_text
 
 TEST_SPLITS = ("test_new_positions", "test_new_sprites")
+KINDS = ("hard", "soft")
 
 
 def _code_version() -> str:
@@ -79,15 +80,21 @@ def evaluate_runs(
     for name, method, cfg, params, run in entries:
         per = {"run": run, "method": "scratch" if run is None else method,
                "config": cfg.to_json(), "splits": {},
-               "chosen_steps": {}}
+               "chosen_steps": {}, "chosen_steps_soft": {}}
         for n in demos:
             val = _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed)
-            step = evaluate.pick_step(val["evd_test_hard"])  # picked on meta-val
+            # Each policy's step count is picked on meta-val by its own test-env EVD.
+            steps = {kind: evaluate.pick_step(val[f"evd_test_{kind}"]) for kind in KINDS}
+            step = steps["hard"]
             per["chosen_steps"][str(n)] = step
+            per["chosen_steps_soft"][str(n)] = steps["soft"]
             for split in TEST_SPLITS:
                 scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1)
                 cell = per["splits"].setdefault(split, {})
-                cell[str(n)] = {k: evaluate.mean_ci(v[:, step]) for k, v in scores.items()}
+                at = {k: v[:, steps[_metric_parts(k)[1]]] for k, v in scores.items()}
+                cell[str(n)] = {k: evaluate.mean_ci(v) for k, v in at.items()}
+                # Per task (same task order for every method): for paired differences.
+                cell[str(n)].update({f"tasks_{k}": v.tolist() for k, v in at.items()})
                 cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
                     scores["evd_test_hard"][:, 0])
                 for env in ("test", "train"):
@@ -196,6 +203,46 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
     if missing:  # results written before soft references existed
         lines.append(f"(no {kind}-policy references ({', '.join(missing)}) in these results; "
                      "re-run `jmandril evaluate` to get them)")
+    return "\n".join(lines)
+
+
+def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "mandril") -> str:
+    """A plain-text table of paired differences: each method's `metric` minus that of
+    `against`, task by task (every method is scored on the same tasks), as mean +- 95%
+    CI; '*' marks a CI that excludes 0. A positive difference means `against` is better.
+
+    Paired CIs are tighter than the two methods' own CIs, which share the tasks'
+    difficulty; the issue's bar asks for the unpaired CIs not to overlap, a stronger test.
+    """
+    _metric_parts(metric)
+    if against not in results["methods"]:
+        raise ValueError(f"no method {against!r} in these results; choose one of "
+                         f"{', '.join(results['methods'])}.")
+    key = f"tasks_{metric}"
+    ref_cells = results["methods"][against]["splits"]
+    if any(key not in cell for split in TEST_SPLITS for cell in ref_cells[split].values()):
+        raise ValueError("these results have no per-task EVDs (written before they were "
+                         "stored); re-run `jmandril evaluate` to get paired differences.")
+    demos = [str(n) for n in results["demos"]]
+    header = f"{'method':>22} | " + " | ".join(
+        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
+    sub = f"{'':>22} | " + " | ".join(
+        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
+    lines = [f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
+             f"* = CI excludes 0; > 0: {against} is better)", header, sub, "-" * len(sub)]
+    for name, per in results["methods"].items():
+        if name == against:
+            continue
+        cells = []
+        for split in TEST_SPLITS:
+            parts = []
+            for n in demos:
+                diff = (np.asarray(per["splits"][split][n][key])
+                        - np.asarray(ref_cells[split][n][key]))
+                mean, ci = evaluate.mean_ci(diff)
+                parts.append(f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}")
+            cells.append(" ".join(parts))
+        lines.append(f"{name:>22} | " + " | ".join(cells))
     return "\n".join(lines)
 
 
