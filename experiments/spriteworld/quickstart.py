@@ -40,6 +40,7 @@ def main() -> None:
                                    out=str(Path(args.out) / "eval"))
     print()
     print(report.table(results))
+    print(report.paired_table(results))
     print(f"\nmake train took {time.perf_counter() - t0:.0f} s; "
           f"results in {Path(args.out) / 'eval'}/results.json")
 
