@@ -167,16 +167,21 @@ def _ref_key(ref: str, env: str, kind: str) -> str:
     return f"{ref}_{env}" + ("_soft" if kind == "soft" else "")
 
 
+def _head(title: str, demos: list[str]) -> list[str]:
+    """The title and the two header rows shared by the text tables."""
+    header = f"{'method':>22} | " + " | ".join(
+        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
+    sub = f"{'':>22} | " + " | ".join(
+        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
+    return [title, header, sub, "-" * len(sub)]
+
+
 def table(results: dict, metric: str = "evd_test_hard") -> str:
     """A plain-text table: mean +- 95% CI of `metric` per method, split and demos,
     with the reference lines for the same environment and policy."""
     env, kind = _metric_parts(metric)
     demos = [str(n) for n in results["demos"]]
-    header = f"{'method':>22} | " + " | ".join(
-        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
-    sub = f"{'':>22} | " + " | ".join(
-        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
-    lines = [f"{metric} (lower is better; mean +- 95% CI)", header, sub, "-" * len(sub)]
+    lines = _head(f"{metric} (lower is better; mean +- 95% CI)", demos)
     for name, per in results["methods"].items():
         cells = []
         for split in TEST_SPLITS:
@@ -220,16 +225,13 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
                          f"{', '.join(results['methods'])}.")
     key = f"tasks_{metric}"
     ref_cells = results["methods"][against]["splits"]
-    if any(key not in cell for split in TEST_SPLITS for cell in ref_cells[split].values()):
+    if any(key not in cell for per in results["methods"].values() for split in TEST_SPLITS
+           for cell in per["splits"][split].values()):
         raise ValueError("these results have no per-task EVDs (written before they were "
                          "stored); re-run `jmandril evaluate` to get paired differences.")
     demos = [str(n) for n in results["demos"]]
-    header = f"{'method':>22} | " + " | ".join(
-        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
-    sub = f"{'':>22} | " + " | ".join(
-        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
-    lines = [f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
-             f"* = CI excludes 0; > 0: {against} is better)", header, sub, "-" * len(sub)]
+    lines = _head(f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
+                  f"* = CI excludes 0; > 0: {against} is better)", demos)
     for name, per in results["methods"].items():
         if name == against:
             continue
