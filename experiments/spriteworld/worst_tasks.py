@@ -1,0 +1,55 @@
+"""What drives a MandRIL mean: its worst tasks on one split, where their adapted
+rewards' hard policies spend their steps, and their EVD with the obstacles capped
+(`evaluate.evd_obstacles_capped`, a diagnosis that uses the true labels); and, from a
+results.json, the per-task comparison with another method at the picked step.
+
+    .venv/bin/python experiments/spriteworld/worst_tasks.py runs/spriteworld-cpu/mandril \
+        --results runs/spriteworld-cpu/eval-all --split test_new_positions --demos 1
+"""
+
+import argparse
+
+import numpy as np
+
+from jmandril import evaluate, methods, report, train
+from jmandril.envs.spriteworld import dataset
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", help="a MandRIL run directory")
+    parser.add_argument("--results", required=True, help="its results.json (or directory)")
+    parser.add_argument("--data", default="data/spriteworld")
+    parser.add_argument("--split", default="test_new_positions", choices=report.TEST_SPLITS)
+    parser.add_argument("--demos", type=int, default=1)
+    parser.add_argument("--against", default="scratch")
+    parser.add_argument("--worst", type=int, default=3)
+    args = parser.parse_args()
+    results = report.load_results(args.results)
+    name = "mandril"
+    step = results["methods"][name]["chosen_steps"][str(args.demos)]
+    cells = {m: np.asarray(results["methods"][m]["splits"][args.split][str(args.demos)]
+                           ["tasks_evd_test_hard"]) for m in (name, args.against)}
+    mine, other = cells[name], cells[args.against]
+    print(f"{args.split}, {args.demos} demo(s), step {step}: {name} median {np.median(mine):.2f}"
+          f", {args.against} median {np.median(other):.2f}; {name} lower on "
+          f"{(mine < other).sum()} of {len(mine)} tasks")
+    method, cfg, params = train.load_params(args.run, "best")
+    split = dataset.load_split(args.data, args.split)
+    scores = evaluate.adapt_and_score(method, cfg, params, methods.to_device(split),
+                                      num_demos=args.demos, steps=step, lr=cfg.inner_lr,
+                                      keep_rewards=True)
+    reward, evd = scores["reward_test"][:, step], scores["evd_test_hard"][:, step]
+    cost, init = np.asarray(split.cost[:, 1]), np.asarray(split.init[:, 1])
+    steps = evaluate.hard_policy_steps(reward, cost, init)
+    capped = evaluate.evd_obstacles_capped(reward, cost, init)
+    print(f"mean hard EVD {evd.mean():.2f} (results.json: {mine.mean():.2f}); "
+          f"with the obstacles capped {capped.mean():.2f}")
+    for i in np.argsort(evd)[::-1][: args.worst]:
+        print(f"  task {i:2d}: EVD {evd[i]:5.1f}; hard policy's steps on goal "
+              f"{steps['goal'][i]:.2f}, on obstacles {steps['obstacle'][i]:.2f}; "
+              f"capped {capped[i]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
