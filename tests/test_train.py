@@ -323,6 +323,12 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
         paired.splitlines()[-1].split(" | ")[2]
     with pytest.raises(ValueError, match="no method 'lstm'"):
         report.paired_table(results, against="lstm")
+    np.testing.assert_array_equal(report.per_task(results, "mandril", "test_new_sprites", 2),
+                                  cell["tasks_evd_test_hard"])
+    with pytest.raises(ValueError, match="no 5-demo results"):
+        report.per_task(results, "mandril", "test_new_sprites", 5)
+    with pytest.raises(ValueError, match="unknown split"):
+        report.per_task(results, "mandril", "meta_val", 2)
     assert report._prior(results, "test_new_sprites", "test", "soft") == pytest.approx(prior)
     with pytest.raises(ValueError, match="unknown metric"):
         report.table(results, "evd_test")

@@ -21,6 +21,13 @@ def main() -> None:
     parser.add_argument("--lr", default="0.01", help="comma-separated SGD step sizes")
     parser.add_argument("--demos", default="1,5")
     args = parser.parse_args()
+    try:
+        rates = [float(x) for x in args.lr.split(",")]
+        counts = [int(x) for x in args.demos.split(",")]
+    except ValueError as err:
+        parser.error(f"--lr and --demos take comma-separated numbers ({err})")
+    if not all(lr > 0 for lr in rates) or not all(n >= 1 for n in counts):
+        parser.error(f"rates must be > 0 and demo counts >= 1, got {rates} and {counts}")
     method, cfg, params = train.load_params(args.run, "best")
     if methods.is_conditional(method):
         raise SystemExit(f"{args.run} is a {method} run, which does not adapt by gradient steps.")
@@ -30,8 +37,8 @@ def main() -> None:
         return evaluate.adapt_and_score(method, cfg, params, data[split], num_demos=n,
                                         steps=cfg.adapt_steps, lr=lr)["evd_test_hard"]
 
-    for lr in (float(x) for x in args.lr.split(",")):
-        for n in (int(x) for x in args.demos.split(",")):
+    for lr in rates:
+        for n in counts:
             val = score("meta_val", n, lr)
             step = evaluate.pick_step(val)
             line = [f"lr {lr:g}  demos={n}  meta-val {evaluate.mean_ci(val[:, step])[0]:6.2f}"

@@ -22,19 +22,27 @@ def main() -> None:
     parser.add_argument("--data", default="data/spriteworld")
     parser.add_argument("--split", default="test_new_positions", choices=report.TEST_SPLITS)
     parser.add_argument("--demos", type=int, default=1)
+    parser.add_argument("--name", default="mandril",
+                        help="the run's name in the results (mandril:RUN for several runs)")
     parser.add_argument("--against", default="scratch")
     parser.add_argument("--worst", type=int, default=3)
     args = parser.parse_args()
-    results = report.load_results(args.results)
-    name = "mandril"
+    if args.worst < 1:
+        parser.error(f"--worst must be at least 1, got {args.worst}")
+    try:
+        results = report.load_results(args.results)
+        mine, other = (report.per_task(results, m, args.split, args.demos)
+                       for m in (args.name, args.against))
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+    method, cfg, params = train.load_params(args.run, "best")
+    if method != "mandril":
+        raise SystemExit(f"error: {args.run} is a {method} run; this looks at MandRIL runs.")
+    name = args.name
     step = results["methods"][name]["chosen_steps"][str(args.demos)]
-    cells = {m: np.asarray(results["methods"][m]["splits"][args.split][str(args.demos)]
-                           ["tasks_evd_test_hard"]) for m in (name, args.against)}
-    mine, other = cells[name], cells[args.against]
     print(f"{args.split}, {args.demos} demo(s), step {step}: {name} median {np.median(mine):.2f}"
           f", {args.against} median {np.median(other):.2f}; {name} lower on "
           f"{(mine < other).sum()} of {len(mine)} tasks")
-    method, cfg, params = train.load_params(args.run, "best")
     split = dataset.load_split(args.data, args.split)
     scores = evaluate.adapt_and_score(method, cfg, params, methods.to_device(split),
                                       num_demos=args.demos, steps=step, lr=cfg.inner_lr,

@@ -211,36 +211,50 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
     return "\n".join(lines)
 
 
+def per_task(results: dict, method: str, split: str, demos: int | str,
+             metric: str = "evd_test_hard") -> np.ndarray:
+    """One method's per-task `metric` [N] at its picked step, with clear errors for a
+    method, split or demo count the results lack, or results without per-task EVDs."""
+    _metric_parts(metric)
+    if method not in results["methods"]:
+        raise ValueError(f"no method {method!r} in these results; choose one of "
+                         f"{', '.join(results['methods'])}.")
+    if split not in TEST_SPLITS:
+        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(TEST_SPLITS)}.")
+    cells = results["methods"][method]["splits"][split]
+    if str(demos) not in cells:
+        raise ValueError(f"no {demos}-demo results for {method!r}; these have "
+                         f"{', '.join(cells)} demos.")
+    cell = cells[str(demos)]
+    if f"tasks_{metric}" not in cell:
+        raise ValueError("these results have no per-task EVDs (written before they were "
+                         "stored); re-run `jmandril evaluate` to get them.")
+    return np.asarray(cell[f"tasks_{metric}"], np.float64)
+
+
 def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "mandril") -> str:
     """A plain-text table of paired differences: each method's `metric` minus that of
     `against`, task by task (every method is scored on the same tasks), as mean +- 95%
     CI; '*' marks a CI that excludes 0. A positive difference means `against` is better.
 
-    Paired CIs are tighter than the two methods' own CIs, which share the tasks'
-    difficulty; the issue's bar asks for the unpaired CIs not to overlap, a stronger test.
+    Paired CIs are tighter than the two methods' own CIs, which both carry the tasks'
+    spread in difficulty; CIs of the means that do not overlap are a stronger test.
     """
-    _metric_parts(metric)
-    if against not in results["methods"]:
-        raise ValueError(f"no method {against!r} in these results; choose one of "
-                         f"{', '.join(results['methods'])}.")
-    key = f"tasks_{metric}"
-    ref_cells = results["methods"][against]["splits"]
-    if any(key not in cell for per in results["methods"].values() for split in TEST_SPLITS
-           for cell in per["splits"][split].values()):
-        raise ValueError("these results have no per-task EVDs (written before they were "
-                         "stored); re-run `jmandril evaluate` to get paired differences.")
     demos = [str(n) for n in results["demos"]]
+    # Every cell is read (and checked) before anything is formatted.
+    ref = {split: [per_task(results, against, split, n, metric) for n in demos]
+           for split in TEST_SPLITS}
+    diffs = {name: {split: [per_task(results, name, split, n, metric) - r
+                            for n, r in zip(demos, ref[split], strict=True)]
+                    for split in TEST_SPLITS}
+             for name in results["methods"] if name != against}
     lines = _head(f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
                   f"* = CI excludes 0; > 0: {against} is better)", demos)
-    for name, per in results["methods"].items():
-        if name == against:
-            continue
+    for name, per_split in diffs.items():
         cells = []
         for split in TEST_SPLITS:
             parts = []
-            for n in demos:
-                diff = (np.asarray(per["splits"][split][n][key])
-                        - np.asarray(ref_cells[split][n][key]))
+            for diff in per_split[split]:
                 mean, ci = evaluate.mean_ci(diff)
                 parts.append(f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}")
             cells.append(" ".join(parts))
