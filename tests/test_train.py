@@ -31,6 +31,14 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"inner_lr": 0.1, "innr_steps": 2})
     with pytest.raises(ValueError, match="d_tr must be"):
         config.from_dict({"d_tr": "videos"})
+    with pytest.raises(ValueError, match="outer_schedule must be"):
+        config.from_dict({"outer_schedule": "linear"})
+    assert config.from_dict({"adapt_lrs": [0.01, 0.1]}).adapt_lrs == (0.01, 0.1)
+    for bad_rates in ([0.01, 0.01], [0.0], [True]):
+        with pytest.raises(ValueError, match="scratch_lrs must be distinct step sizes"):
+            config.from_dict({"scratch_lrs": bad_rates})
+    with pytest.raises(ValueError, match="must be a list of step sizes"):
+        config.from_dict({"adapt_lrs": 0.01})
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     with pytest.raises(ValueError, match="not valid JSON"):
@@ -110,8 +118,10 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
     del meta["config"]["clip_norm"]
     meta["config"]["description"] = "prose edited since"  # not a difference either
     run_file.write_text(json.dumps(meta))
-    summary = train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir),
-                          out=str(tmp_path / "z"), resume=True, progress=False)
+    # Evaluation-only keys (meta-test step-size grids) change no training either.
+    summary = train.train("pretrain", _cfg(meta_steps=1, adapt_lrs=[0.5, 0.1]),
+                          data_dir=str(data_dir), out=str(tmp_path / "z"), resume=True,
+                          progress=False)
     # It was finished: the stored summary comes back and nothing is trained again.
     assert summary == json.loads((tmp_path / "z" / "summary.json").read_text())
     with pytest.raises(ValueError, match="batch_size"):
@@ -200,6 +210,15 @@ def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir)
     assert evaluate.pick_step(evd) == 1  # step 2 has the lowest finite entry, but diverged
     with pytest.raises(ValueError, match="diverged"):
         evaluate.pick_step(np.full((2, 3), np.nan))
+    # Step size and count are picked together; a diverged size is skipped, and a tie
+    # (every size shares step 0) goes to the first size given.
+    assert evaluate.pick_rate_and_step(
+        {0.1: evd, 1.0: np.array([[9.0, 2.0], [9.0, 2.5]]),
+         10.0: np.full((2, 2), np.nan)}) == (1.0, 1)
+    flat = np.array([[1.0, 2.0], [1.0, 3.0]])
+    assert evaluate.pick_rate_and_step({0.3: flat, 0.1: flat + [0, 1]}) == (0.3, 0)
+    with pytest.raises(ValueError, match="every step size"):
+        evaluate.pick_rate_and_step({0.1: np.full((2, 3), np.nan)})
 
 
 def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():
@@ -286,10 +305,33 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
 
     cfg = _cfg(meta_steps=1, adapt_steps=2, scratch_steps=2)
     train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "m"), progress=False)
+    rates = [cfg.inner_lr, 30 * cfg.inner_lr]
     results = report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
-                                   out=str(tmp_path / "eval"), progress=False)
+                                   out=str(tmp_path / "eval"), adapt_lrs=rates,
+                                   scratch_lrs=[cfg.scratch_lr, 3 * cfg.scratch_lr],
+                                   progress=False)
     assert set(results["methods"]) == {"mandril", "scratch"}
     cell = results["methods"]["mandril"]["splits"]["test_new_sprites"]["2"]
+    # The step size and count are the meta-val picks, recomputed here by hand, and the
+    # test figure is the adaptation at that size scored at that count.
+    _, _, params = train.load_params(str(tmp_path / "m"), "best")
+    split = {s: methods.to_device(sw.load_split(data_dir, s))
+             for s in ("meta_val", "test_new_sprites")}
+    val = {lr: evaluate.adapt_and_score("mandril", cfg, params, split["meta_val"], num_demos=2,
+                                        steps=2, lr=lr)["evd_test_hard"] for lr in rates}
+    lr, step = evaluate.pick_rate_and_step(val)
+    per = results["methods"]["mandril"]
+    assert (per["chosen_lr"]["2"], per["chosen_steps"]["2"]) == (lr, step)
+    assert per["rates_tried"] == rates and set(per["meta_val"]["2"]) == {f"{r:g}" for r in rates}
+    test = evaluate.adapt_and_score("mandril", cfg, params, split["test_new_sprites"],
+                                    num_demos=2, steps=2, lr=lr)["evd_test_hard"]
+    np.testing.assert_allclose(cell["tasks_evd_test_hard"], test[:, step], rtol=1e-5, atol=1e-5)
+    assert results["methods"]["scratch"]["chosen_lr"]["2"] in (cfg.scratch_lr,
+                                                               3 * cfg.scratch_lr)
+    assert f"{lr:g}@{step} |" in report.picks(results).splitlines()[2]
+    with pytest.raises(ValueError, match="adapt_lrs must be distinct"):
+        report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
+                             out=str(tmp_path / "x"), adapt_lrs=[], progress=False)
     assert len(cell["curve_evd_test_hard"]) == 3  # before and after each of 2 steps
     mean, ci = cell["evd_test_hard"]
     assert mean >= -1e-3 and ci >= 0
@@ -369,7 +411,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     shutil.copytree(tmp_path / "m", tmp_path / "m2")
     runs = [str(tmp_path / "m"), str(tmp_path / "m2")]
     both = report.evaluate_runs(runs, data_dir=str(data_dir), demos=[2], scratch=False,
-                                out=str(tmp_path / "eval2"), progress=False)
+                                adapt_lrs=rates, out=str(tmp_path / "eval2"), progress=False)
     assert set(both["methods"]) == {f"mandril:{r}" for r in runs}
     first, second = (both["methods"][f"mandril:{r}"]["splits"] for r in runs)
     assert first == second == results["methods"]["mandril"]["splits"]
@@ -378,3 +420,20 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     assert self_paired.count("+0.00+-0.00 ") == 2 and "*" not in self_paired
     with pytest.raises(ValueError, match="more than once"):
         report.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2], out=str(tmp_path))
+
+
+def test_the_cosine_outer_schedule_decays_alpha_to_zero_over_the_run():
+    params = {"w": jnp.ones(3)}
+    grads = {"w": jnp.array([1.0, -2.0, 0.5])}
+    for schedule, last_is_zero in (("constant", False), ("cosine", True)):
+        tx = train.make_optimizer(_cfg(outer_schedule=schedule, meta_steps=4, outer_lr=0.1))
+        state = tx.init(params)
+        sizes = []
+        for _ in range(5):
+            updates, state = tx.update(grads, state, params)
+            sizes.append(float(jnp.abs(updates["w"]).max()))
+        # Adam's first step moves each weight by alpha; cosine's alpha is 0 at step 4.
+        assert sizes[0] == pytest.approx(0.1, rel=1e-4)
+        assert (sizes[4] == 0.0) is last_is_zero
+        if schedule == "cosine":
+            assert sizes[0] > sizes[1] > sizes[2] > sizes[3] > sizes[4]

@@ -32,15 +32,20 @@ def main() -> None:
         print(f"[2/3] {run} is finished; reusing it")
     else:
         print(f"[2/3] meta-training MandRIL ({args.config} config) into {run}")
-    train.train("mandril", config.load(args.config), data_dir=args.data, out=str(run),
+    cfg = config.load(args.config)
+    train.train("mandril", cfg, data_dir=args.data, out=str(run),
                 resume=(run / "run.json").exists(), config_name=args.config)
     print("[3/3] adapting on the meta-test tasks (MandRIL and learning from scratch)")
     demos = [int(n) for n in args.demos.split(",")]
+    # The config's step-size grids, not those stored with a run trained before they existed.
     results = report.evaluate_runs([str(run)], data_dir=args.data, demos=demos,
-                                   out=str(Path(args.out) / "eval"))
+                                   out=str(Path(args.out) / "eval"),
+                                   adapt_lrs=list(cfg.adapt_lrs) or None,
+                                   scratch_lrs=list(cfg.scratch_lrs) or None)
     print()
     print(report.table(results))
     print(report.paired_table(results))
+    print(report.picks(results))
     print(f"\nmake train took {time.perf_counter() - t0:.0f} s; "
           f"results in {Path(args.out) / 'eval'}/results.json")
 

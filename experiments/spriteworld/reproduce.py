@@ -40,12 +40,16 @@ def main() -> None:
                     resume=(run / "run.json").exists(), config_name=args.config)
     demos = [int(n) for n in args.demos.split(",")]
     out = Path(args.out) / "eval-all"
-    results = report.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out))
+    # The config's step-size grids, not those stored with runs trained before they existed.
+    results = report.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out),
+                                   adapt_lrs=list(cfg.adapt_lrs) or None,
+                                   scratch_lrs=list(cfg.scratch_lrs) or None)
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
     print(report.table(results))
     print(report.paired_table(results))
+    print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")

@@ -191,12 +191,22 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     demos = [int(n) for n in args.demos.split(",")]
     scratch_cfg = config.load(args.scratch_config) if args.scratch_config else None
+    rates = {}
+    for flag in ("adapt_lrs", "scratch_lrs"):
+        text = getattr(args, flag)
+        try:
+            rates[flag] = None if text is None else [float(x) for x in text.split(",")]
+        except ValueError:
+            raise SystemExit(f"--{flag.replace('_', '-')} takes comma-separated step sizes, "
+                             f"got {text!r}") from None
     results = report.evaluate_runs(args.runs, data_dir=args.data or "data/spriteworld",
                                    demos=demos, out=args.out,
-                                   scratch=not args.no_scratch, scratch_config=scratch_cfg)
+                                   scratch=not args.no_scratch, scratch_config=scratch_cfg,
+                                   **rates)
     print(report.table(results))
     if "mandril" in results["methods"]:
         print(report.paired_table(results))
+    print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     for env in ("test", "train"):
         report.plot(results, f"{args.out}/evd_{env}_env.png", metric_env=env)
@@ -213,6 +223,8 @@ def _table(args: argparse.Namespace) -> None:
         print(report.table(results, metric))
         if args.paired:
             print(report.paired_table(results, metric, against=args.paired))
+    if args.picks:
+        print(report.picks(results))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -344,6 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True)
     ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")
     ev.add_argument("--scratch-config", default=None, help="config for the scratch baseline")
+    ev.add_argument("--adapt-lrs", default=None, metavar="LR,LR,...",
+                    help="SpriteWorld: SGD step sizes each gradient method's adaptation tries "
+                         "on meta-val (default: the run config's adapt_lrs, else inner_lr)")
+    ev.add_argument("--scratch-lrs", default=None, metavar="LR,LR,...",
+                    help="SpriteWorld: Adam step sizes scratch tries on meta-val (default: "
+                         "the config's scratch_lrs, else scratch_lr)")
     ev.add_argument("--eval-envs", type=int, default=0,
                     help="Houses: the first N environments of each split (0: all)")
     ev.add_argument("--seed", type=int, default=0,
@@ -355,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("results", help="a results.json, or the directory holding it")
     tb.add_argument("--metric", default="evd_test_hard",
                     help="comma-separated, of evd_{train,test}_{hard,soft}")
+    tb.add_argument("--picks", action="store_true",
+                    help="also print each method's meta-val-picked step size and step count")
     tb.add_argument("--paired", nargs="?", const="mandril", default=None, metavar="METHOD",
                     help="also print every method minus METHOD (default mandril), "
                          "paired over tasks, with 95%% CIs")

@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 
 METHODS = ("mandril", "pretrain", "democond", "lstm")
+# Keys that only meta-test evaluation reads: a finished run is reused when they change.
+EVAL_ONLY = ("adapt_lrs", "scratch_lrs")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 
 
@@ -29,6 +31,7 @@ class Config:
     batch_size: int = 16
     meta_steps: int = 1000
     outer_lr: float = 1e-4  # alpha
+    outer_schedule: str = "constant"  # or "cosine": alpha decays to 0 over meta_steps
     inner_lr: float = 1e-3  # beta
     inner_steps: int = 1
     l2: float = 0.0
@@ -40,6 +43,10 @@ class Config:
     adapt_steps: int = 20
     scratch_lr: float = 1e-3
     scratch_steps: int = 20
+    # Meta-test adaptation step sizes tried on meta-val, each method and demo count
+    # picking its own (with its step count); empty: inner_lr (SGD) / scratch_lr (Adam).
+    adapt_lrs: tuple[float, ...] = ()
+    scratch_lrs: tuple[float, ...] = ()
     eval_every: int = 100
     val_tasks: int = 32
     checkpoint_every: int = 100
@@ -66,6 +73,12 @@ class Config:
         for name in ("outer_lr", "inner_lr", "scratch_lr", "bc_lr"):
             if not float(getattr(self, name)) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("adapt_lrs", "scratch_lrs"):
+            rates = getattr(self, name)
+            if not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0
+                       for r in rates) \
+                    or len(set(rates)) != len(rates):
+                problems.append(f"{name} must be distinct step sizes > 0, got {list(rates)}")
         if float(self.clip_norm) < 0:
             problems.append(f"clip_norm must be >= 0, got {self.clip_norm}")
         if float(self.l2) < 0:
@@ -74,6 +87,9 @@ class Config:
             problems.append(f"env must be 'spriteworld' or 'houses', got {self.env!r}")
         if not 0 <= float(self.momentum) < 1:
             problems.append(f"momentum must be in [0, 1), got {self.momentum}")
+        if self.outer_schedule not in ("constant", "cosine"):
+            problems.append(f"outer_schedule must be 'constant' or 'cosine', "
+                            f"got {self.outer_schedule!r}")
         if self.d_tr not in ("demos", "expert"):
             problems.append(f"d_tr must be 'demos' or 'expert', got {self.d_tr!r}")
         if self.d_test not in ("same_env", "other_env"):
@@ -99,6 +115,12 @@ def from_dict(raw: dict, *, source: str = "config") -> Config:
     raw = dict(raw)
     if "widths" in raw:
         raw["widths"] = tuple(int(w) for w in raw["widths"])
+    for name in ("adapt_lrs", "scratch_lrs"):
+        if name in raw:
+            if not isinstance(raw[name], (list, tuple)):
+                raise ValueError(f"{source}: {name} must be a list of step sizes, "
+                                 f"got {raw[name]!r}.")
+            raw[name] = tuple(raw[name])
     return Config(**raw)
 
 

@@ -24,11 +24,12 @@ from jmandril.envs.spriteworld import terrain as terrain_lib
 METRICS = ("evd_train_hard", "evd_test_hard", "evd_train_soft", "evd_test_soft")
 
 
-def _score(fn, params, data: methods.DeviceSplit, i, inputs_for):
-    """EVDs of one task's learned rewards in both environments, dict of scalars."""
+def _score(fn, params, data: methods.DeviceSplit, i, inputs_for, test_only=False):
+    """EVDs of one task's learned rewards in both environments (or only the test
+    environment), dict of scalars."""
     mdp = task_lib.spriteworld_mdp()
     out = {}
-    for env, name in ((0, "train"), (1, "test")):
+    for env, name in ((1, "test"),) if test_only else ((0, "train"), (1, "test")):
         task_mdp = mdp.replace(init=data.init[i, env])
         reward = fn(params, inputs_for(env))
         true = -data.cost[i, env]
@@ -50,6 +51,25 @@ def pick_step(evd: np.ndarray) -> int:
     return int(np.nanargmin(means))
 
 
+def pick_rate_and_step(evds: dict[float, np.ndarray]) -> tuple[float, int]:
+    """Returns the (step size, step count) with the lowest mean EVD over tasks, from
+    {step size: evd [N, steps + 1]}; ties go to the first step size given (all share
+    step 0, the unadapted net). Step sizes that diverged at every count are skipped.
+    """
+    best = None
+    for lr, evd in evds.items():
+        means = np.asarray(evd, np.float64).mean(0)
+        if not np.isfinite(means).any():
+            continue
+        step = int(np.nanargmin(means))
+        if best is None or means[step] < best[0]:
+            best = (means[step], lr, step)
+    if best is None:
+        raise ValueError(f"the adaptation diverged (non-finite rewards) at every step count "
+                         f"and every step size {list(evds)}; lower the step sizes.")
+    return best[1], best[2]
+
+
 def adapt_and_score(
     method: str,
     cfg: Config,
@@ -62,6 +82,7 @@ def adapt_and_score(
     optimizer: str = "sgd",
     key: jax.Array | None = None,
     keep_rewards: bool = False,
+    test_only: bool = False,
 ) -> dict[str, np.ndarray]:
     """Adapts on each task's first `num_demos` training-environment demos.
 
@@ -77,7 +98,8 @@ def adapt_and_score(
       lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
 
     Returns:
-      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]); with
+      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]; with
+      `test_only`, only the test environment's metrics: half the scoring); with
       `keep_rewards` (non-conditional methods), also "reward_test" [N, steps + 1, S],
       the test environment's learned reward before and after each step.
     """
@@ -89,7 +111,7 @@ def adapt_and_score(
     compiled = _compiled(method, cfg, float(lr), optimizer)
 
     if methods.is_conditional(method):
-        out = compiled.score_conditional(params, data, demos)
+        out = compiled.score_conditional(params, data, demos, test_only)
         return {k: np.asarray(v)[:, None] for k, v in out.items()}
 
     if params is None:
@@ -98,11 +120,12 @@ def adapt_and_score(
         params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
     targets = compiled.targets(data, demos)
     opt_state = jax.vmap(compiled.tx.init)(params)
-    history = {k: [] for k in METRICS + (("reward_test",) if keep_rewards else ())}
+    metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
+    history = {k: [] for k in metrics + (("reward_test",) if keep_rewards else ())}
     for t in range(steps + 1):
         if t:
             params, opt_state = compiled.step(params, opt_state, targets)
-        for k, v in compiled.score(params, data).items():
+        for k, v in compiled.score(params, data, test_only).items():
             history[k].append(np.asarray(v))
         if keep_rewards:
             history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
@@ -231,15 +254,15 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.Simp
             return optax.apply_updates(p, upd), s
         return jax.vmap(one)(params, opt_state, targets)
 
-    @jax.jit
-    def score(params, data):
-        return jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e]))(
-            params, jnp.arange(data.num_tasks))
+    @functools.partial(jax.jit, static_argnums=2)
+    def score(params, data, test_only):
+        return jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e],
+                                            test_only))(params, jnp.arange(data.num_tasks))
 
-    @jax.jit
-    def score_conditional(params, data, demos):
+    @functools.partial(jax.jit, static_argnums=3)
+    def score_conditional(params, data, demos, test_only):
         return jax.vmap(lambda i: _score(
-            fn, params, data, i, lambda e: (data.image[i, e], demos[i])))(
+            fn, params, data, i, lambda e: (data.image[i, e], demos[i]), test_only))(
             jnp.arange(data.num_tasks))
 
     @jax.jit

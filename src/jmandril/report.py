@@ -34,13 +34,22 @@ def _code_version() -> str:
         return __version__
 
 
-def _adapt(name, method, cfg: Config, params, data, n, seed):
+def _adapt(name, method, cfg: Config, params, data, n, seed, lr, test_only=False):
     if name == "scratch":
         return evaluate.adapt_and_score(method, cfg, None, data, num_demos=n,
-                                        steps=cfg.scratch_steps, lr=cfg.scratch_lr,
-                                        optimizer="adam", key=jax.random.key(seed))
+                                        steps=cfg.scratch_steps, lr=lr, optimizer="adam",
+                                        key=jax.random.key(seed), test_only=test_only)
     return evaluate.adapt_and_score(method, cfg, params, data, num_demos=n,
-                                    steps=cfg.adapt_steps, lr=cfg.inner_lr)
+                                    steps=cfg.adapt_steps, lr=lr, test_only=test_only)
+
+
+def _rates(name: str, method: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[float]:
+    """The step sizes one method's adaptation tries on meta-val."""
+    if methods.is_conditional(method):
+        return [cfg.inner_lr]  # not used: the demos are an input
+    if name == "scratch":
+        return list(scratch_lrs or cfg.scratch_lrs or (cfg.scratch_lr,))
+    return list(adapt_lrs or cfg.adapt_lrs or (cfg.inner_lr,))
 
 
 def evaluate_runs(
@@ -51,14 +60,25 @@ def evaluate_runs(
     out: str,
     scratch: bool = True,
     scratch_config: Config | None = None,
+    adapt_lrs: list[float] | None = None,
+    scratch_lrs: list[float] | None = None,
     progress: bool = True,
 ) -> dict:
-    """Evaluates runs (and learning from scratch) on both test splits; writes results."""
+    """Evaluates runs (and learning from scratch) on both test splits; writes results.
+
+    For each method and demo count, the adaptation's step size (from `adapt_lrs`, or
+    `scratch_lrs` for scratch; None: the config's grid) and step count are picked on
+    meta-val, separately for the hard and the soft policy.
+    """
     t0 = time.perf_counter()
     manifest = dataset_lib.read_manifest(data_dir)
     twice = sorted(run for run, k in Counter(map(str, run_dirs)).items() if k > 1)
     if twice:
         raise ValueError(f"run directories given more than once: {twice}.")
+    for name, rates in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs)):
+        if rates is not None and (not rates or not all(r > 0 for r in rates)
+                                  or len(set(rates)) != len(rates)):
+            raise ValueError(f"{name} must be distinct step sizes > 0, got {rates}.")
     loaded = [(run, *train_lib.load_params(run, "best")) for run in run_dirs]
     repeated = Counter(method for _, method, _, _ in loaded)
     # Results are keyed by name: several runs of one method (seeds, variants) are
@@ -78,31 +98,53 @@ def evaluate_runs(
         ref = evaluate.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
     for name, method, cfg, params, run in entries:
+        rates = _rates(name, method, cfg, adapt_lrs, scratch_lrs)
         per = {"run": run, "method": "scratch" if run is None else method,
                "config": cfg.to_json(), "splits": {},
-               "chosen_steps": {}, "chosen_steps_soft": {}}
+               "rates_tried": [] if methods.is_conditional(method) else rates,
+               "chosen_steps": {}, "chosen_steps_soft": {}, "chosen_lr": {},
+               "chosen_lr_soft": {}, "meta_val": {}}
         for n in demos:
-            val = _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed)
-            # Each policy's step count is picked on meta-val by its own test-env EVD.
-            steps = {kind: evaluate.pick_step(val[f"evd_test_{kind}"]) for kind in KINDS}
-            step = steps["hard"]
-            per["chosen_steps"][str(n)] = step
-            per["chosen_steps_soft"][str(n)] = steps["soft"]
+            # Only the test environment's EVDs pick, so meta-val scores only it.
+            val = {lr: _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed, lr,
+                              test_only=True) for lr in rates}
+            # Each policy's step size and count are picked on meta-val by its own
+            # test-env EVD.
+            picked = {kind: evaluate.pick_rate_and_step(
+                {lr: v[f"evd_test_{kind}"] for lr, v in val.items()}) for kind in KINDS}
+            per["meta_val"][str(n)] = {
+                f"{lr:g}": {kind: evaluate.mean_ci(v[f"evd_test_{kind}"][
+                    :, evaluate.pick_step(v[f"evd_test_{kind}"])]) for kind in KINDS}
+                for lr, v in val.items()}
+            conditional = methods.is_conditional(method)
+            if conditional:  # no adaptation: no step size to report
+                per["meta_val"][str(n)] = {}
+            for kind, suffix in (("hard", ""), ("soft", "_soft")):
+                lr, step = picked[kind]
+                per["chosen_lr" + suffix][str(n)] = None if conditional else lr
+                per["chosen_steps" + suffix][str(n)] = step
             for split in TEST_SPLITS:
-                scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1)
+                scores = {lr: _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1,
+                                     lr) for lr in {lr for lr, _ in picked.values()}}
                 cell = per["splits"].setdefault(split, {})
-                at = {k: v[:, steps[_metric_parts(k)[1]]] for k, v in scores.items()}
+                at = {}
+                for k in evaluate.METRICS:
+                    lr, step = picked[_metric_parts(k)[1]]
+                    at[k] = scores[lr][k][:, step]
                 cell[str(n)] = {k: evaluate.mean_ci(v) for k, v in at.items()}
                 # Per task (same task order for every method): for paired differences.
                 cell[str(n)].update({f"tasks_{k}": v.tolist() for k, v in at.items()})
+                hard = scores[picked["hard"][0]]
                 cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
-                    scores["evd_test_hard"][:, 0])
+                    hard["evd_test_hard"][:, 0])
                 for env in ("test", "train"):
-                    for kind in ("hard", "soft"):
+                    for kind in KINDS:
                         cell[str(n)][f"curve_evd_{env}_{kind}"] = (
-                            scores[f"evd_{env}_{kind}"].mean(0).tolist())
+                            scores[picked[kind][0]][f"evd_{env}_{kind}"].mean(0).tolist())
             if progress:
-                print(f"  {name:>9} demos={n:<3} step={step:<3} " + "  ".join(
+                lr, step = picked["hard"]
+                print(f"  {name:>9} demos={n:<3} " +
+                      (" " * 20 if conditional else f"lr={lr:<6g} step={step:<3} ") + "  ".join(
                     f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
                     for s in TEST_SPLITS), flush=True)
         results["methods"][name] = per
@@ -259,6 +301,28 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
                 parts.append(f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}")
             cells.append(" ".join(parts))
         lines.append(f"{name:>22} | " + " | ".join(cells))
+    return "\n".join(lines)
+
+
+def picks(results: dict) -> str:
+    """A plain-text table of what meta-val picked for each method and demo count:
+    the adaptation's step size and step count, for the hard and the soft policy."""
+    demos = [str(n) for n in results["demos"]]
+    lines = ["adaptation picked on meta-val (step size @ step count; hard | soft policy)",
+             f"{'method':>22} | " + "  ".join(f"{n + ' demos':>21}" for n in demos)]
+    for name, per in results["methods"].items():
+        # Results written before the step size was picked used the config's.
+        fixed = None if methods.is_conditional(per.get("method", name)) else \
+            per["config"]["scratch_lr" if per.get("method") == "scratch" else "inner_lr"]
+        cells = []
+        for n in demos:
+            parts = []
+            for suffix in ("", "_soft"):
+                lr = per.get("chosen_lr" + suffix, {n: fixed})[n]  # None: conditional
+                step = per["chosen_steps" + suffix][n]
+                parts.append(f"{'-' if lr is None else f'{lr:g}'}@{step}")
+            cells.append(f"{' | '.join(parts):>21}")
+        lines.append(f"{name:>22} | " + "  ".join(cells))
     return "\n".join(lines)
 
 

@@ -34,10 +34,13 @@ class TrainingError(RuntimeError):
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam at alpha with optional global-norm clipping and l2 weight decay."""
+    """Adam at alpha (constant, or cosine-decayed to 0 over meta_steps) with optional
+    global-norm clipping and l2 weight decay."""
     parts = [optax.clip_by_global_norm(cfg.clip_norm)] if cfg.clip_norm else []
     parts += [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
-    return optax.chain(*parts, optax.adam(cfg.outer_lr))
+    lr = (optax.cosine_decay_schedule(cfg.outer_lr, cfg.meta_steps)
+          if cfg.outer_schedule == "cosine" else cfg.outer_lr)
+    return optax.chain(*parts, optax.adam(lr))
 
 
 def _run_differences(stored: dict, meta: dict) -> list[str]:
@@ -45,7 +48,8 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
 
     Config keys added to jmandril after the run was started count as their defaults,
     so an older run directory still resumes when nothing it used has changed; the
-    free-text `description` does not count (editing a config's prose changes no run).
+    free-text `description` and the evaluation-only keys (config.EVAL_ONLY) do not
+    count (they change no training).
     """
     out = []
     for key in sorted(set(stored) | set(meta)):
@@ -60,7 +64,7 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
         return out + [f"config: {raw!r} is not a valid config"]
     now = meta["config"]
     out += [f"{k}: {old.get(k)!r} vs {now.get(k)!r}" for k in sorted(set(old) | set(now))
-            if k != "description" and old.get(k) != now.get(k)]
+            if k not in ("description",) + config_lib.EVAL_ONLY and old.get(k) != now.get(k)]
     return out
 
 
