@@ -326,13 +326,21 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     test = evaluate.adapt_and_score("mandril", cfg, params, split["test_new_sprites"],
                                     num_demos=2, steps=2, lr=lr)["evd_test_hard"]
     np.testing.assert_allclose(cell["tasks_evd_test_hard"], test[:, step], rtol=1e-5, atol=1e-5)
+    full = evaluate.adapt_and_score("mandril", cfg, params, split["test_new_sprites"],
+                                    num_demos=2, steps=2, lr=lr)
+    some = evaluate.adapt_and_score("mandril", cfg, params, split["test_new_sprites"],
+                                    num_demos=2, steps=2, lr=lr, score_steps=[0, 2])
+    for k in evaluate.METRICS:
+        np.testing.assert_allclose(some[k], full[k][:, [0, 2]], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="score_steps must be increasing"):
+        evaluate.adapt_and_score("mandril", cfg, params, split["meta_val"], num_demos=2,
+                                 steps=2, lr=lr, score_steps=[2, 0])
     assert results["methods"]["scratch"]["chosen_lr"]["2"] in (cfg.scratch_lr,
                                                                3 * cfg.scratch_lr)
     assert f"{lr:g}@{step} |" in report.picks(results).splitlines()[2]
     with pytest.raises(ValueError, match="adapt_lrs must be distinct"):
         report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
                              out=str(tmp_path / "x"), adapt_lrs=[], progress=False)
-    assert len(cell["curve_evd_test_hard"]) == 3  # before and after each of 2 steps
     mean, ci = cell["evd_test_hard"]
     assert mean >= -1e-3 and ci >= 0
     saved = json.loads((tmp_path / "eval" / "results.json").read_text())
@@ -347,13 +355,16 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     soft = report.table(results, "evd_test_soft")
     refs = results["references"]["test_new_positions"]
     assert f"{refs['true_test_soft'][0]:6.2f}" in soft and refs["true_test_soft"][0] > 0
-    prior = cell["curve_evd_test_soft"][0]
-    # Each policy's figures are at the step count picked on meta-val for that policy.
+    prior = cell["prior_evd_test_soft"][0]
+    # Each policy's figures are at the step size and count picked on meta-val for that
+    # policy, and the prior's are before the first step.
     for kind in ("hard", "soft"):
-        picked = results["methods"]["mandril"]["chosen_steps" + ("_soft" if kind == "soft"
-                                                                 else "")]["2"]
-        assert cell[f"curve_evd_test_{kind}"][picked] == pytest.approx(
-            cell[f"evd_test_{kind}"][0])
+        suffix = "_soft" if kind == "soft" else ""
+        lr, picked = per["chosen_lr" + suffix]["2"], per["chosen_steps" + suffix]["2"]
+        curve = evaluate.adapt_and_score("mandril", cfg, params, split["test_new_sprites"],
+                                         num_demos=2, steps=2, lr=lr)[f"evd_test_{kind}"]
+        assert cell[f"evd_test_{kind}"][0] == pytest.approx(curve[:, picked].mean(), rel=1e-5)
+        assert cell[f"prior_evd_test_{kind}"][0] == pytest.approx(curve[:, 0].mean(), rel=1e-5)
         assert np.mean(cell[f"tasks_evd_test_{kind}"]) == pytest.approx(
             cell[f"evd_test_{kind}"][0])
     # Paired differences, checked by hand on one cell; a method against itself is 0.
@@ -380,6 +391,10 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
         for k in [k for k in per_split if k.endswith("_soft")]:
             del per_split[k]
     assert "no soft-policy references" in report.table(old, "evd_test_soft")
+    # Results written before session 9 kept the prior as the step curve's first entry.
+    for c in old["methods"]["mandril"]["splits"]["test_new_sprites"].values():
+        c["curve_evd_test_soft"] = [c.pop("prior_evd_test_soft")[0], 99.0]
+    assert report._prior(old, "test_new_sprites", "test", "soft") == pytest.approx(prior)
     for per_method in old["methods"].values():
         for cells in per_method["splits"].values():
             for c in cells.values():

@@ -1,7 +1,7 @@
 """Scores a run's adaptation at other step sizes: for each rate and demo count, the
 step count is picked on meta-val (hard EVD in the held-out environment) and the
-meta-test splits are scored at it. For checking a baseline's fine-tuning rate (e.g.
-pre-training's, which `evaluate` runs at the config's inner rate).
+meta-test splits are scored at it, rate by rate. (`jmandril evaluate` picks the rate
+itself on meta-val from the config's adapt_lrs; this prints every rate's figures.)
 
     .venv/bin/python experiments/spriteworld/finetune_rate.py RUN --lr 0.01,0.003 --demos 1,5
 """

@@ -39,13 +39,16 @@ def main() -> None:
     if method != "mandril":
         raise SystemExit(f"error: {args.run} is a {method} run; this looks at MandRIL runs.")
     name = args.name
-    step = results["methods"][name]["chosen_steps"][str(args.demos)]
-    print(f"{args.split}, {args.demos} demo(s), step {step}: {name} median {np.median(mine):.2f}"
+    picks = results["methods"][name]
+    step = picks["chosen_steps"][str(args.demos)]
+    lr = picks.get("chosen_lr", {}).get(str(args.demos), cfg.inner_lr)  # older: inner_lr
+    print(f"{args.split}, {args.demos} demo(s), step size {lr:g}, step {step}: "
+          f"{name} median {np.median(mine):.2f}"
           f", {args.against} median {np.median(other):.2f}; {name} lower on "
           f"{(mine < other).sum()} of {len(mine)} tasks")
     split = dataset.load_split(args.data, args.split)
     scores = evaluate.adapt_and_score(method, cfg, params, methods.to_device(split),
-                                      num_demos=args.demos, steps=step, lr=cfg.inner_lr,
+                                      num_demos=args.demos, steps=step, lr=lr,
                                       keep_rewards=True)
     reward, evd = scores["reward_test"][:, step], scores["evd_test_hard"][:, step]
     cost, init = np.asarray(split.cost[:, 1]), np.asarray(split.init[:, 1])

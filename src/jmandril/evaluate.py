@@ -83,6 +83,7 @@ def adapt_and_score(
     key: jax.Array | None = None,
     keep_rewards: bool = False,
     test_only: bool = False,
+    score_steps: list[int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Adapts on each task's first `num_demos` training-environment demos.
 
@@ -99,7 +100,9 @@ def adapt_and_score(
 
     Returns:
       dict metric -> [N, steps + 1] array (for conditional methods [N, 1]; with
-      `test_only`, only the test environment's metrics: half the scoring); with
+      `test_only`, only the test environment's metrics: half the scoring; with
+      `score_steps` (increasing), only after those step counts, [N, len(score_steps)]);
+      with
       `keep_rewards` (non-conditional methods), also "reward_test" [N, steps + 1, S],
       the test environment's learned reward before and after each step.
     """
@@ -122,9 +125,15 @@ def adapt_and_score(
     opt_state = jax.vmap(compiled.tx.init)(params)
     metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
     history = {k: [] for k in metrics + (("reward_test",) if keep_rewards else ())}
-    for t in range(steps + 1):
+    at = range(steps + 1) if score_steps is None else list(score_steps)
+    if not at or list(at) != sorted(set(at)) or not 0 <= at[0] <= at[-1] <= steps:
+        raise ValueError(f"score_steps must be increasing step counts in [0, {steps}], "
+                         f"got {list(at)}.")
+    for t in range(at[-1] + 1):
         if t:
             params, opt_state = compiled.step(params, opt_state, targets)
+        if t not in at:
+            continue
         for k, v in compiled.score(params, data, test_only).items():
             history[k].append(np.asarray(v))
         if keep_rewards:

@@ -34,13 +34,13 @@ def _code_version() -> str:
         return __version__
 
 
-def _adapt(name, method, cfg: Config, params, data, n, seed, lr, test_only=False):
+def _adapt(name, method, cfg: Config, params, data, n, seed, lr, **kw):
     if name == "scratch":
         return evaluate.adapt_and_score(method, cfg, None, data, num_demos=n,
                                         steps=cfg.scratch_steps, lr=lr, optimizer="adam",
-                                        key=jax.random.key(seed), test_only=test_only)
+                                        key=jax.random.key(seed), **kw)
     return evaluate.adapt_and_score(method, cfg, params, data, num_demos=n,
-                                    steps=cfg.adapt_steps, lr=lr, test_only=test_only)
+                                    steps=cfg.adapt_steps, lr=lr, **kw)
 
 
 def _rates(name: str, method: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[float]:
@@ -124,23 +124,22 @@ def evaluate_runs(
                 per["chosen_lr" + suffix][str(n)] = None if conditional else lr
                 per["chosen_steps" + suffix][str(n)] = step
             for split in TEST_SPLITS:
-                scores = {lr: _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1,
-                                     lr) for lr in {lr for lr, _ in picked.values()}}
+                # Meta-test is scored only before adapting and at the picked counts.
+                columns = {}  # (step size, step count) -> {metric: [N]}
+                for lr in dict.fromkeys(lr for lr, _ in picked.values()):
+                    steps_at = sorted({0} | {t for r, t in picked.values() if r == lr})
+                    scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1,
+                                    lr, score_steps=steps_at)
+                    for j, t in enumerate(steps_at):
+                        columns[lr, t] = {k: v[:, j] for k, v in scores.items()}
+                at = {k: columns[picked[_metric_parts(k)[1]]][k] for k in evaluate.METRICS}
                 cell = per["splits"].setdefault(split, {})
-                at = {}
-                for k in evaluate.METRICS:
-                    lr, step = picked[_metric_parts(k)[1]]
-                    at[k] = scores[lr][k][:, step]
                 cell[str(n)] = {k: evaluate.mean_ci(v) for k, v in at.items()}
                 # Per task (same task order for every method): for paired differences.
                 cell[str(n)].update({f"tasks_{k}": v.tolist() for k, v in at.items()})
-                hard = scores[picked["hard"][0]]
-                cell[str(n)]["prior_evd_test_hard"] = evaluate.mean_ci(
-                    hard["evd_test_hard"][:, 0])
-                for env in ("test", "train"):
-                    for kind in KINDS:
-                        cell[str(n)][f"curve_evd_{env}_{kind}"] = (
-                            scores[picked[kind][0]][f"evd_{env}_{kind}"].mean(0).tolist())
+                prior = columns[picked["hard"][0], 0]  # step 0: the same at every size
+                cell[str(n)].update({f"prior_{k}": evaluate.mean_ci(prior[k])
+                                     for k in evaluate.METRICS})
             if progress:
                 lr, step = picked["hard"]
                 print(f"  {name:>9} demos={n:<3} " +
@@ -334,9 +333,13 @@ def _prior(results: dict, split: str, env: str, kind: str = "hard") -> float | N
     if not found:
         return None
     per = found[0]
-    key = f"curve_evd_{env}_{kind}"
-    curves = [cell[key][0] for cell in per["splits"][split].values() if key in cell]
-    return float(np.mean(curves)) if curves else None
+    values = []
+    for cell in per["splits"][split].values():
+        if f"prior_evd_{env}_{kind}" in cell:
+            values.append(cell[f"prior_evd_{env}_{kind}"][0])
+        elif f"curve_evd_{env}_{kind}" in cell:  # results written before session 9
+            values.append(cell[f"curve_evd_{env}_{kind}"][0])
+    return float(np.mean(values)) if values else None
 
 
 def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") -> None:
