@@ -338,6 +338,9 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     assert results["methods"]["scratch"]["chosen_lr"]["2"] in (cfg.scratch_lr,
                                                                3 * cfg.scratch_lr)
     assert f"{lr:g}@{step} |" in report.picks(results).splitlines()[2]
+    best = per["meta_val"]["2"][f"{lr:g}"]["hard"][0]
+    assert best == pytest.approx(val[lr][:, step].mean())
+    assert f"{lr:g} {best:.2f}" in report.picks(results)
     with pytest.raises(ValueError, match="adapt_lrs must be distinct"):
         report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
                              out=str(tmp_path / "x"), adapt_lrs=[], progress=False)

@@ -322,6 +322,13 @@ def picks(results: dict) -> str:
                 parts.append(f"{'-' if lr is None else f'{lr:g}'}@{step}")
             cells.append(f"{' | '.join(parts):>21}")
         lines.append(f"{name:>22} | " + "  ".join(cells))
+    # Why: each step size's meta-val hard EVD at its own best step count.
+    for name, per in results["methods"].items():
+        for n in demos:
+            by_rate = per.get("meta_val", {}).get(n)
+            if by_rate and len(by_rate) > 1:
+                lines.append(f"  {name} {n} demo(s), meta-val hard EVD by step size: " + ", ".join(
+                    f"{lr} {v['hard'][0]:.2f}" for lr, v in by_rate.items()))
     return "\n".join(lines)
 
 
