@@ -394,6 +394,12 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
         for k in [k for k in per_split if k.endswith("_soft")]:
             del per_split[k]
     assert "no soft-policy references" in report.table(old, "evd_test_soft")
+    # A task whose adaptation diverged makes the mean NaN; the table says how many did.
+    broken = json.loads(json.dumps(results))
+    c = broken["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
+    c["tasks_evd_test_hard"][0] = float("nan")
+    c["evd_test_hard"] = evaluate.mean_ci(c["tasks_evd_test_hard"])
+    assert f"NaN (1/{len(c['tasks_evd_test_hard'])})" in report.table(broken)
     # Results written before session 9 kept the prior as the step curve's first entry.
     for c in old["methods"]["mandril"]["splits"]["test_new_sprites"].values():
         c["curve_evd_test_soft"] = [c.pop("prior_evd_test_soft")[0], 99.0]

@@ -217,6 +217,15 @@ def _head(title: str, demos: list[str]) -> list[str]:
     return [title, header, sub, "-" * len(sub)]
 
 
+def _cell(cell: dict, metric: str) -> str:
+    """"mean+-ci", or how many tasks' adaptations diverged (NaN) where any did."""
+    mean, ci = cell[metric]
+    tasks = np.asarray(cell.get(f"tasks_{metric}", []), np.float64)
+    if not np.isfinite(mean) and len(tasks):
+        return f"{f'NaN ({np.isnan(tasks).sum()}/{len(tasks)})':>13}"
+    return f"{mean:6.2f}+-{ci:4.2f}"
+
+
 def table(results: dict, metric: str = "evd_test_hard") -> str:
     """A plain-text table: mean +- 95% CI of `metric` per method, split and demos,
     with the reference lines for the same environment and policy."""
@@ -226,9 +235,7 @@ def table(results: dict, metric: str = "evd_test_hard") -> str:
     for name, per in results["methods"].items():
         cells = []
         for split in TEST_SPLITS:
-            cells.append("  ".join(
-                f"{per['splits'][split][n][metric][0]:6.2f}+-{per['splits'][split][n][metric][1]:4.2f}"
-                for n in demos))
+            cells.append("  ".join(_cell(per["splits"][split][n], metric) for n in demos))
         lines.append(f"{name:>22} | " + " | ".join(cells))
     if _prior(results, TEST_SPLITS[0], env, kind) is not None:
         cells = []
