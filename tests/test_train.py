@@ -219,6 +219,11 @@ def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir)
     assert evaluate.pick_rate_and_step({0.3: flat, 0.1: flat + [0, 1]}) == (0.3, 0)
     with pytest.raises(ValueError, match="every step size"):
         evaluate.pick_rate_and_step({0.1: np.full((2, 3), np.nan)})
+    # A step size that diverged everywhere is reported as NaN, not an error.
+    from jmandril import report
+
+    assert np.isnan(report._best_mean_ci(np.full((2, 3), np.nan))).all()
+    assert report._best_mean_ci(evd) == evaluate.mean_ci(evd[:, 1])
 
 
 def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():

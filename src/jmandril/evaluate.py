@@ -99,12 +99,11 @@ def adapt_and_score(
       lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
 
     Returns:
-      dict metric -> [N, steps + 1] array (for conditional methods [N, 1]; with
-      `test_only`, only the test environment's metrics: half the scoring; with
-      `score_steps` (increasing), only after those step counts, [N, len(score_steps)]);
-      with
-      `keep_rewards` (non-conditional methods), also "reward_test" [N, steps + 1, S],
-      the test environment's learned reward before and after each step.
+      dict metric -> [N, K] array, K = steps + 1 (before and after each step) or, with
+      `score_steps` (increasing step counts), len(score_steps); conditional methods
+      give [N, 1]. With `test_only`, only the test environment's metrics (half the
+      scoring). With `keep_rewards` (non-conditional methods), also "reward_test"
+      [N, K, S], the test environment's learned reward at the same step counts.
     """
     half = data.num_demos // 2
     if not 1 <= num_demos <= half:

@@ -52,6 +52,15 @@ def _rates(name: str, method: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[
     return list(adapt_lrs or cfg.adapt_lrs or (cfg.inner_lr,))
 
 
+def _best_mean_ci(evd: np.ndarray) -> tuple[float, float]:
+    """Mean +- 95% CI over tasks at the best step count of evd [N, steps + 1]; NaN
+    where the adaptation diverged at every count."""
+    try:
+        return evaluate.mean_ci(evd[:, evaluate.pick_step(evd)])
+    except ValueError:
+        return float("nan"), float("nan")
+
+
 def evaluate_runs(
     run_dirs: list[str],
     *,
@@ -112,13 +121,11 @@ def evaluate_runs(
             # test-env EVD.
             picked = {kind: evaluate.pick_rate_and_step(
                 {lr: v[f"evd_test_{kind}"] for lr, v in val.items()}) for kind in KINDS}
-            per["meta_val"][str(n)] = {
-                f"{lr:g}": {kind: evaluate.mean_ci(v[f"evd_test_{kind}"][
-                    :, evaluate.pick_step(v[f"evd_test_{kind}"])]) for kind in KINDS}
-                for lr, v in val.items()}
             conditional = methods.is_conditional(method)
-            if conditional:  # no adaptation: no step size to report
-                per["meta_val"][str(n)] = {}
+            # Each step size's meta-val EVD at its own best count (none: no adaptation).
+            per["meta_val"][str(n)] = {} if conditional else {
+                f"{lr:g}": {kind: _best_mean_ci(v[f"evd_test_{kind}"]) for kind in KINDS}
+                for lr, v in val.items()}
             for kind, suffix in (("hard", ""), ("soft", "_soft")):
                 lr, step = picked[kind]
                 per["chosen_lr" + suffix][str(n)] = None if conditional else lr
