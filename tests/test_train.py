@@ -305,7 +305,7 @@ def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_
     np.testing.assert_allclose(out["evd_hard"][2], ref["goal_unknown_oracle_test"], atol=1e-4)
 
 
-def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
+def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsys):
     from jmandril import report
 
     cfg = _cfg(meta_steps=1, adapt_steps=2, scratch_steps=2)
@@ -447,6 +447,16 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path):
     assert report._prior(both, "test_new_sprites", "test") is not None
     self_paired = report.paired_table(both, against=f"mandril:{runs[0]}").splitlines()[-1]
     assert self_paired.count("+0.00+-0.00 ") == 2 and "*" not in self_paired
+    # The command line pairs against the first MandRIL run when there are several, and
+    # rejects step sizes it cannot read with one line.
+    capsys.readouterr()
+    assert cli.main(["evaluate", *runs, "--data", str(data_dir), "--demos", "2",
+                     "--no-scratch", "--adapt-lrs", f"{rates[0]},{rates[1]}",
+                     "--out", str(tmp_path / "eval3")]) == 0
+    assert f"method minus mandril:{runs[0]}" in capsys.readouterr().out
+    assert cli.main(["evaluate", *runs, "--data", str(data_dir), "--adapt-lrs", "1e-3,x",
+                     "--out", str(tmp_path / "eval4")]) == 2
+    assert "--adapt-lrs takes comma-separated step sizes" in capsys.readouterr().err
     with pytest.raises(ValueError, match="more than once"):
         report.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2], out=str(tmp_path))
 

@@ -197,15 +197,18 @@ def _evaluate(args: argparse.Namespace) -> None:
         try:
             rates[flag] = None if text is None else [float(x) for x in text.split(",")]
         except ValueError:
-            raise SystemExit(f"--{flag.replace('_', '-')} takes comma-separated step sizes, "
+            raise ValueError(f"--{flag.replace('_', '-')} takes comma-separated step sizes, "
                              f"got {text!r}") from None
     results = report.evaluate_runs(args.runs, data_dir=args.data or "data/spriteworld",
                                    demos=demos, out=args.out,
                                    scratch=not args.no_scratch, scratch_config=scratch_cfg,
                                    **rates)
     print(report.table(results))
-    if "mandril" in results["methods"]:
-        print(report.paired_table(results))
+    # Paired against the first MandRIL run (named "mandril:RUN" where there are several).
+    mandril = next((name for name, per in results["methods"].items()
+                    if per["method"] == "mandril"), None)
+    if mandril is not None and len(results["methods"]) > 1:
+        print(report.paired_table(results, against=mandril))
     print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     for env in ("test", "train"):
