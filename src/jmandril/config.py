@@ -74,11 +74,9 @@ class Config:
             if not float(getattr(self, name)) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("adapt_lrs", "scratch_lrs"):
-            rates = getattr(self, name)
-            if not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0
-                       for r in rates) \
-                    or len(set(rates)) != len(rates):
-                problems.append(f"{name} must be distinct step sizes > 0, got {list(rates)}")
+            if bad_step_sizes(getattr(self, name)):
+                problems.append(f"{name} must be distinct step sizes > 0, "
+                                f"got {list(getattr(self, name))}")
         if float(self.clip_norm) < 0:
             problems.append(f"clip_norm must be >= 0, got {self.clip_norm}")
         if float(self.l2) < 0:
@@ -104,6 +102,12 @@ class Config:
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def bad_step_sizes(rates) -> bool:
+    """Whether a step-size grid holds a non-number, a size <= 0 (or NaN) or a repeat."""
+    return (not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0
+                    for r in rates) or len(set(rates)) != len(rates))
 
 
 def from_dict(raw: dict, *, source: str = "config") -> Config:

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from jmandril import __version__, evaluate, methods
+from jmandril import config as config_lib
 from jmandril import train as train_lib
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
@@ -43,10 +44,8 @@ def _adapt(name, method, cfg: Config, params, data, n, seed, lr, **kw):
                                     steps=cfg.adapt_steps, lr=lr, **kw)
 
 
-def _rates(name: str, method: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[float]:
-    """The step sizes one method's adaptation tries on meta-val."""
-    if methods.is_conditional(method):
-        return [cfg.inner_lr]  # not used: the demos are an input
+def _rates(name: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[float]:
+    """The step sizes one gradient method's adaptation tries on meta-val."""
     if name == "scratch":
         return list(scratch_lrs or cfg.scratch_lrs or (cfg.scratch_lr,))
     return list(adapt_lrs or cfg.adapt_lrs or (cfg.inner_lr,))
@@ -85,8 +84,7 @@ def evaluate_runs(
     if twice:
         raise ValueError(f"run directories given more than once: {twice}.")
     for name, rates in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs)):
-        if rates is not None and (not rates or not all(r > 0 for r in rates)
-                                  or len(set(rates)) != len(rates)):
+        if rates is not None and (not rates or config_lib.bad_step_sizes(rates)):
             raise ValueError(f"{name} must be distinct step sizes > 0, got {rates}.")
     loaded = [(run, *train_lib.load_params(run, "best")) for run in run_dirs]
     repeated = Counter(method for _, method, _, _ in loaded)
@@ -107,25 +105,28 @@ def evaluate_runs(
         ref = evaluate.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
     for name, method, cfg, params, run in entries:
-        rates = _rates(name, method, cfg, adapt_lrs, scratch_lrs)
+        conditional = methods.is_conditional(method)
+        rates = [] if conditional else _rates(name, cfg, adapt_lrs, scratch_lrs)
         per = {"run": run, "method": "scratch" if run is None else method,
-               "config": cfg.to_json(), "splits": {},
-               "rates_tried": [] if methods.is_conditional(method) else rates,
+               "config": cfg.to_json(), "splits": {}, "rates_tried": rates,
                "chosen_steps": {}, "chosen_steps_soft": {}, "chosen_lr": {},
                "chosen_lr_soft": {}, "meta_val": {}}
         for n in demos:
-            # Only the test environment's EVDs pick, so meta-val scores only it.
-            val = {lr: _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed, lr,
-                              test_only=True) for lr in rates}
-            # Each policy's step size and count are picked on meta-val by its own
-            # test-env EVD.
-            picked = {kind: evaluate.pick_rate_and_step(
-                {lr: v[f"evd_test_{kind}"] for lr, v in val.items()}) for kind in KINDS}
-            conditional = methods.is_conditional(method)
-            # Each step size's meta-val EVD at its own best count (none: no adaptation).
-            per["meta_val"][str(n)] = {} if conditional else {
-                f"{lr:g}": {kind: _best_mean_ci(v[f"evd_test_{kind}"]) for kind in KINDS}
-                for lr, v in val.items()}
+            if conditional:  # the demos are an input: nothing to adapt, nothing to pick
+                picked = {kind: (cfg.inner_lr, 0) for kind in KINDS}
+                per["meta_val"][str(n)] = {}
+            else:
+                # Only the test environment's EVDs pick, so meta-val scores only it.
+                val = {lr: _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed,
+                                  lr, test_only=True) for lr in rates}
+                # Each policy's step size and count are picked on meta-val by its own
+                # test-env EVD.
+                picked = {kind: evaluate.pick_rate_and_step(
+                    {lr: v[f"evd_test_{kind}"] for lr, v in val.items()}) for kind in KINDS}
+                # Each step size's meta-val EVD at its own best count.
+                per["meta_val"][str(n)] = {
+                    f"{lr:g}": {kind: _best_mean_ci(v[f"evd_test_{kind}"]) for kind in KINDS}
+                    for lr, v in val.items()}
             for kind, suffix in (("hard", ""), ("soft", "_soft")):
                 lr, step = picked[kind]
                 per["chosen_lr" + suffix][str(n)] = None if conditional else lr
