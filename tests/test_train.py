@@ -33,6 +33,10 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"d_tr": "videos"})
     with pytest.raises(ValueError, match="outer_schedule must be"):
         config.from_dict({"outer_schedule": "linear"})
+    with pytest.raises(ValueError, match="augment must be"):
+        config.from_dict({"augment": "rotate"})
+    with pytest.raises(ValueError, match="for SpriteWorld's square grid"):
+        config.from_dict({"augment": "flip", "env": "houses"})
     assert config.from_dict({"adapt_lrs": [0.01, 0.1]}).adapt_lrs == (0.01, 0.1)
     for bad_rates in ([0.01, 0.01], [0.0], [True]):
         with pytest.raises(ValueError, match="scratch_lrs must be distinct step sizes"):
@@ -476,3 +480,33 @@ def test_the_cosine_outer_schedule_decays_alpha_to_zero_over_the_run():
         assert (sizes[4] == 0.0) is last_is_zero
         if schedule == "cosine":
             assert sizes[0] > sizes[1] > sizes[2] > sizes[3] > sizes[4]
+
+
+def test_augmentation_draws_a_symmetry_of_the_same_task_and_demos(data_dir):
+    # Same key: the same task and demos as without augmentation (whose keys it keeps),
+    # moved by one D4 element, the same one in both environments.
+    from jmandril.envs.spriteworld import symmetry
+
+    split = methods.to_device(sw.load_split(data_dir, "meta_train"))
+    plain_cfg, kinds = _cfg(), {"flip": {0, 4}, "dihedral": set(range(8))}
+    drawn = {kind: set() for kind in kinds}
+    for seed in range(24):
+        key = jax.random.key(seed)
+        plain, plain_states = methods.sample_slot(key, split, plain_cfg)
+        for kind in kinds:
+            task, states = methods.sample_slot(key, split, _cfg(augment=kind))
+            matches = []
+            for k in range(8):
+                moved = [symmetry.transform(jnp.int32(k), t.inputs,
+                                            jnp.stack([t.start, t.counts]), plain_states)
+                         for t in (plain.train, plain.test)]
+                if all(np.array_equal(m[0], t.inputs)
+                       and np.allclose(m[1], jnp.stack([t.start, t.counts]))
+                       for m, t in zip(moved, (task.train, task.test), strict=True)):
+                    matches.append(k)
+                    np.testing.assert_array_equal(states, moved[0][2])
+            assert matches, f"seed {seed}, {kind}: not a symmetry of the plain task"
+            drawn[kind].update(matches)
+    for kind, allowed in kinds.items():
+        assert drawn[kind] <= allowed and len(drawn[kind]) >= 2
+    assert len(drawn["dihedral"]) >= 6  # 24 draws reach (nearly) all 8 elements

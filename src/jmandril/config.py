@@ -23,6 +23,10 @@ class Config:
       D_tr) or "other_env" (the cached expert visitations of the task's second
       environment: the same units at new positions, as meta-test is scored).
     task_map: how a meta-batch is batched, see `maml.batch_meta_loss`.
+    augment: training-time augmentation of each drawn task by the grid's symmetries
+      (`envs.spriteworld.symmetry`): "none", "flip" (a mirror, half the time) or
+      "dihedral" (one of the 8 rotations and mirrors); both environments of a task
+      get the same one. Evaluation never augments.
     """
 
     description: str = ""
@@ -51,6 +55,7 @@ class Config:
     val_tasks: int = 32
     checkpoint_every: int = 100
     task_map: str = "unroll"
+    augment: str = "none"
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
@@ -97,6 +102,11 @@ class Config:
                             f"({self.batch_size}), or be 0")
         if self.task_map not in ("unroll", "vmap", "map"):
             problems.append(f"task_map must be 'unroll', 'vmap' or 'map', got {self.task_map!r}")
+        if self.augment not in ("none", "flip", "dihedral"):
+            problems.append(f"augment must be 'none', 'flip' or 'dihedral', got {self.augment!r}")
+        elif self.augment != "none" and self.env != "spriteworld":
+            problems.append(f"augment {self.augment!r} is for SpriteWorld's square grid; "
+                            f"use 'none' with env {self.env!r}")
         if problems:
             raise ValueError("bad config: " + "; ".join(problems) + ".")
 

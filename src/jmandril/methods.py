@@ -22,6 +22,7 @@ from flax import struct
 from jmandril import maml, nets, parallel
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril.envs.spriteworld import symmetry
 from jmandril.envs.spriteworld import task as task_lib
 
 
@@ -118,19 +119,26 @@ def sample_slot(
     mdp = task_lib.spriteworld_mdp()
     key_task, key_demos = jax.random.split(key)
     i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
+    images = [stratum.image[i, env] for env in (0, 1)]
+    maps = [jnp.stack([stratum.init[i, env], stratum.expert_counts[i, env]]) for env in (0, 1)]
+    demo_states = [stratum.demo_states[i, env] for env in (0, 1)]
+    if cfg.augment != "none":  # one symmetry for the whole task (both environments)
+        # fold_in, not a third split: runs without augmentation keep their keys.
+        k = symmetry.draw(jax.random.fold_in(key, 1), cfg.augment)
+        for env in (0, 1):
+            images[env], maps[env], demo_states[env] = symmetry.transform(
+                k, images[env], maps[env], demo_states[env])
     half = stratum.num_demos // 2  # demos [0, half) adapt; [half, K) are disjoint, for D_test
     pick = jax.random.choice(key_demos, half, (cfg.train_demos,), replace=False)
-    states = stratum.demo_states[i, 0, pick]
+    states = demo_states[0][pick]
     if cfg.d_tr == "demos":
-        train = maml.demo_target(mdp, stratum.image[i, 0], states)
+        train = maml.demo_target(mdp, images[0], states)
     else:
-        train = maml.IRLTarget(stratum.image[i, 0], stratum.init[i, 0],
-                               stratum.expert_counts[i, 0])
+        train = maml.IRLTarget(images[0], maps[0][0], maps[0][1])
     if cfg.d_test == "same_env":
-        test = maml.demo_target(mdp, stratum.image[i, 0], stratum.demo_states[i, 0, half:])
+        test = maml.demo_target(mdp, images[0], demo_states[0][half:])
     else:
-        test = maml.IRLTarget(stratum.image[i, 1], stratum.init[i, 1],
-                              stratum.expert_counts[i, 1])
+        test = maml.IRLTarget(images[1], maps[1][0], maps[1][1])
     return maml.MetaTask(train=train, test=test), states
 
 

@@ -2,7 +2,8 @@
 
 Modules: `sprites` (the unit library), `terrain` (tiles and the seamless traversal),
 `task` (placing units, true cost, rendering, the shared grid MDP), `dataset`
-(generation, the versioned on-disk format, loading).
+(generation, the versioned on-disk format, loading), `symmetry` (the grid's 8
+rotations and mirrors, for training-time augmentation).
 """
 
 from jmandril.envs.spriteworld.dataset import (
