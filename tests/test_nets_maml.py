@@ -76,6 +76,37 @@ def test_conditional_nets_take_demos_and_return_rewards():
         assert not np.allclose(out, other)  # the demos matter
 
 
+def test_the_equivariant_cnn_is_the_orbit_average_and_moves_with_the_image():
+    from jmandril.envs.spriteworld import symmetry
+
+    image = jax.random.uniform(jax.random.key(0), (80, 80, 3))
+    plain = nets.RewardCNN((4, 4, 4, 4))
+    eq = nets.RewardCNN((4, 4, 4, 4), equivariant=True)
+    params = plain.init(jax.random.key(1), image)
+    # Same parameters; the reward is the mean of the plain net's rewards on the 8
+    # transformed images, each moved back to the original cells (by a gather here).
+    expected = np.mean([
+        np.asarray(plain.apply(params, symmetry.transform(k, image, jnp.zeros(400), 0)[0]))
+        [np.asarray(symmetry.transform(k, image, jnp.zeros(400), jnp.arange(400))[2])]
+        for k in range(8)], axis=0)
+    reward = eq.apply(params, image)
+    chex.assert_shape(reward, (400,))
+    np.testing.assert_allclose(reward, expected, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(reward, plain.apply(params, image), atol=1e-3)
+    for k in range(8):  # r(T image) = T r(image), exactly
+        moved_image, moved_reward, _ = symmetry.transform(k, image, reward, 0)
+        np.testing.assert_allclose(eq.apply(params, moved_image), moved_reward,
+                                   rtol=1e-5, atol=1e-6)
+    cond = nets.DemoConditionalCNN((4, 4, 4, 4), equivariant=True)
+    demos = jnp.array([[0, 21, 42, 63] + [63] * 12])
+    cond_params = cond.init(jax.random.key(2), image, demos)
+    k = 5
+    moved_image, moved_reward, moved_demos = symmetry.transform(
+        k, image, cond.apply(cond_params, image, demos), demos)
+    np.testing.assert_allclose(cond.apply(cond_params, moved_image, moved_demos), moved_reward,
+                               rtol=1e-5, atol=1e-6)
+
+
 def _tiny_problem():
     mdp = grid_mdp(3, 3, moves=8, horizon=4)
     feats = jax.random.normal(jax.random.key(0), (9, 3))

@@ -37,6 +37,10 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"augment": "rotate"})
     with pytest.raises(ValueError, match="for SpriteWorld's square grid"):
         config.from_dict({"augment": "flip", "env": "houses"})
+    with pytest.raises(ValueError, match="equivariant must be true or false"):
+        config.from_dict({"equivariant": "yes"})
+    with pytest.raises(ValueError, match="equivariant is for SpriteWorld"):
+        config.from_dict({"equivariant": True, "env": "houses"})
     assert config.from_dict({"adapt_lrs": [0.01, 0.1]}).adapt_lrs == (0.01, 0.1)
     for bad_rates in ([0.01, 0.01], [0.0], [True]):
         with pytest.raises(ValueError, match="scratch_lrs must be distinct step sizes"):

@@ -27,6 +27,8 @@ class Config:
       (`envs.spriteworld.symmetry`): "none", "flip" (a mirror, half the time) or
       "dihedral" (one of the 8 rotations and mirrors); both environments of a task
       get the same one. Evaluation never augments.
+    equivariant: the reward CNN averaged over those 8 symmetries (`nets.RewardCNN`),
+      so that its reward map moves with the image exactly; 8x the CNN's cost.
     """
 
     description: str = ""
@@ -56,6 +58,7 @@ class Config:
     checkpoint_every: int = 100
     task_map: str = "unroll"
     augment: str = "none"
+    equivariant: bool = False
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
@@ -107,6 +110,11 @@ class Config:
         elif self.augment != "none" and self.env != "spriteworld":
             problems.append(f"augment {self.augment!r} is for SpriteWorld's square grid; "
                             f"use 'none' with env {self.env!r}")
+        if not isinstance(self.equivariant, bool):
+            problems.append(f"equivariant must be true or false, got {self.equivariant!r}")
+        elif self.equivariant and self.env != "spriteworld":
+            problems.append(f"equivariant is for SpriteWorld's square grid; use false with "
+                            f"env {self.env!r}")
         if problems:
             raise ValueError("bad config: " + "; ".join(problems) + ".")
 

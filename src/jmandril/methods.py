@@ -70,14 +70,14 @@ def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit
 
 
 def make_net(method: str, cfg: Config):
-    widths = tuple(cfg.widths)
+    widths, eq = tuple(cfg.widths), cfg.equivariant
     if method in ("mandril", "pretrain"):
-        return nets.RewardCNN(widths)
+        return nets.RewardCNN(widths, equivariant=eq)
     if method == "democond":
-        return nets.DemoConditionalCNN(widths)
+        return nets.DemoConditionalCNN(widths, equivariant=eq)
     if method == "lstm":
         return nets.LSTMConditionalCNN(widths, hidden=cfg.lstm_hidden,
-                                       embedding=cfg.lstm_embedding)
+                                       embedding=cfg.lstm_embedding, equivariant=eq)
     raise ValueError(f"unknown method {method!r}.")
 
 

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jmandril.envs.spriteworld import symmetry
+
 GLOROT = nn.initializers.glorot_uniform()
 _DN = ("NHWC", "HWIO", "NHWC")
 
@@ -125,16 +127,20 @@ class RewardCNN(nn.Module):
 
     Attributes:
       widths: channels of the four hidden convs.
+      equivariant: average the CNN over the grid's 8 rotations and mirrors (run on
+        each transformed image, mapped back): the reward map then moves with the image
+        exactly (`envs.spriteworld.symmetry`), at 8 times the CNN's cost.
     """
 
     widths: Sequence[int] = (256, 128, 64, 64)
+    equivariant: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400]."""
         chex.assert_rank(image, 3)
         w1, w2, w3, w4 = self.widths
-        x = image[None]
+        x = symmetry.orbit(image) if self.equivariant else image[None]
         x = nn.relu(Conv(w1, 8, stride=2, padding=3)(x))
         x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
         x = nn.relu(Conv(w3, 3, padding=1)(x))
@@ -144,6 +150,8 @@ class RewardCNN(nn.Module):
         # theory and rounding noise in practice, which Adam's normalised steps would
         # turn into a random walk (and runs on different device counts would differ).
         x = Conv(1, 1, use_bias=False)(x)
+        if self.equivariant:
+            return symmetry.pull_back(x.reshape(x.shape[0], -1)).mean(0)
         return x.reshape(-1)
 
 
@@ -163,12 +171,13 @@ class DemoConditionalCNN(nn.Module):
     """The demo-conditional baseline: the visitation map is an extra input channel."""
 
     widths: Sequence[int] = (256, 128, 64, 64)
+    equivariant: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
         """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
         x = jnp.concatenate([image, visitation_channel(demo_states)], axis=-1)
-        return RewardCNN(self.widths)(x)
+        return RewardCNN(self.widths, self.equivariant)(x)
 
 
 class LSTMConditionalCNN(nn.Module):
@@ -183,6 +192,7 @@ class LSTMConditionalCNN(nn.Module):
     hidden: int = 128
     embedding: int = 64
     grid: int = 20
+    equivariant: bool = False  # of the base CNN (the LSTM's map is an input channel)
 
     @nn.compact
     def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
@@ -198,7 +208,8 @@ class LSTMConditionalCNN(nn.Module):
         spatial = to_map(summary)
         spatial = spatial.reshape(self.grid, self.grid, 1)
         channel = jax.image.resize(spatial, image.shape[:2] + (1,), method="bilinear")
-        return RewardCNN(self.widths)(jnp.concatenate([image, channel], axis=-1))
+        return RewardCNN(self.widths, self.equivariant)(
+            jnp.concatenate([image, channel], axis=-1))
 
 
 def image_to_input(image: jax.Array) -> jax.Array:

@@ -66,6 +66,21 @@ def transform(
     return image, maps, states
 
 
+def orbit(image: jax.Array) -> jax.Array:
+    """All 8 transforms of an image [80, 80, C], stacked: [8, 80, 80, C] (identity first)."""
+    px = GRID * CELL_PX
+    if image.shape[:2] != (px, px):
+        raise ValueError(f"image must be [{px}, {px}, C], got {image.shape}.")
+    return image.reshape(px * px, -1)[jnp.asarray(_PIXELS)].reshape(NUM_ELEMENTS, px, px, -1)
+
+
+def pull_back(maps: jax.Array) -> jax.Array:
+    """Undoes element k on row k of per-cell maps [8, 400] (e.g. rewards of `orbit`)."""
+    if maps.shape != (NUM_ELEMENTS, GRID * GRID):
+        raise ValueError(f"maps must be [{NUM_ELEMENTS}, {GRID * GRID}], got {maps.shape}.")
+    return jnp.take_along_axis(maps, jnp.asarray(_NEW_STATE), axis=1)
+
+
 def draw(key: jax.Array, kind: str) -> jax.Array:
     """Draws an element for augmentation `kind`: "none" (0), "flip" ({0, 4}), "dihedral"."""
     if kind == "none":
