@@ -293,6 +293,10 @@ def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     curve = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=2,
                                      lr=cfg.inner_lr)["evd_test_hard"]
     assert r["best_step"] == evaluate.pick_step(curve)
+    best = curve[:, r["best_step"]]
+    assert r["evd_best_step_median"] == pytest.approx(float(np.median(best)))
+    assert r["evd_best_step_max"] == pytest.approx(float(best.max()))
+    assert r["tail_best_step"] == pytest.approx(float((best > evaluate.TAIL_EVD).mean()))
     np.testing.assert_allclose(r["evd_best_step"], evaluate.mean_ci(curve[:, r["best_step"]]))
     assert set(r["gaps_prior"]) == {"goal", "obstacle", "grass", "obstacle_above_dirt"}
     assert sum(r["steps_best_step"].values()) == pytest.approx(sw.task.HORIZON, rel=1e-5)

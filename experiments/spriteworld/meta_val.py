@@ -5,6 +5,10 @@ steps, and of the prior (`--gaps`: and how those rewards rank the cell classes, 
 where their hard-optimal policies spend their steps).
 
     .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5] [--gaps]
+
+`--data` may name a larger validation set made for this (e.g. `jmandril data spriteworld
+--out data/spriteworld-val160 --seed 1 --val-tasks 160 ...`: a different seed, so none
+of its tasks is a meta-test task), to see the tail that 32 tasks hide.
 """
 
 import argparse
@@ -33,6 +37,9 @@ def main() -> None:
             print(f"{run}  demos={n}  best step {fmt(*r['evd_best_step'])} @{r['best_step']:<2}"
                   f"  after {cfg.inner_steps} step(s) {fmt(*r['evd_inner_steps'])}"
                   f"  prior {fmt(*r['evd_prior'])}", flush=True)
+            print(f"{'':>{len(run)}}  tasks={val.num_tasks}  best step: median "
+                  f"{r['evd_best_step_median']:.2f}  worst {r['evd_best_step_max']:.2f}  "
+                  f"above {evaluate.TAIL_EVD:g}: {r['tail_best_step']:.1%}", flush=True)
             if args.gaps:
                 for when in ("prior", "best_step"):
                     g = r[f"gaps_{when}"]

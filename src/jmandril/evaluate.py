@@ -359,13 +359,20 @@ def unit_value_sweep(data: methods.DeviceSplit, unit_cells: np.ndarray,
             "nll_true": np.asarray(nll_true)}
 
 
+# A task "in the tail": above twice the goal-unknown oracle's ~7, where a hard policy
+# parks on an obstacle for a few steps (each such step costs 7 more than dirt).
+TAIL_EVD = 15.0
+
+
 def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
                     num_demos: int) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
     and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
-    rewards there, averaged over tasks, and the best step's `evd_obstacles_capped`
-    (floats: the result is JSON-serialisable).
+    rewards there, averaged over tasks, and the best step's `evd_obstacles_capped`;
+    and the tail at the best step, which a mean and CI over 32 tasks hide: the median,
+    the worst task and the fraction of tasks above `TAIL_EVD` (floats: the result is
+    JSON-serialisable).
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
@@ -374,7 +381,10 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     cost, init = np.asarray(val.cost[:, 1]), np.asarray(val.init[:, 1])
     out = {"demos": num_demos, "best_step": best, "evd_best_step": mean_ci(evd[:, best]),
            "evd_inner_steps": mean_ci(evd[:, cfg.inner_steps]),
-           "evd_prior": mean_ci(evd[:, 0])}
+           "evd_prior": mean_ci(evd[:, 0]),
+           "evd_best_step_median": float(np.median(evd[:, best])),
+           "evd_best_step_max": float(evd[:, best].max()),
+           "tail_best_step": float((evd[:, best] > TAIL_EVD).mean())}
     for when, step in (("prior", 0), ("best_step", best)):
         reward = scores["reward_test"][:, step]
         out[f"gaps_{when}"] = _means(reward_gaps(reward, cost))
