@@ -297,6 +297,13 @@ def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     assert r["evd_best_step_median"] == pytest.approx(float(np.median(best)))
     assert r["evd_best_step_max"] == pytest.approx(float(best.max()))
     assert r["tail_best_step"] == pytest.approx(float((best > evaluate.TAIL_EVD).mean()))
+    np.testing.assert_allclose(r["per_task"]["evd_best_step"], best)
+    np.testing.assert_allclose(r["per_task"]["evd_prior"], curve[:, 0])
+    # the demo's states on the goal, counted by hand from the goal footprints
+    goal = np.asarray(data.cost[:, 0]) == 0
+    demo = np.asarray(data.demo_states[:, 0, 0])
+    assert r["per_task"]["demo_goal_steps"] == [int(goal[i, demo[i]].sum())
+                                                for i in range(data.num_tasks)]
     np.testing.assert_allclose(r["evd_best_step"], evaluate.mean_ci(curve[:, r["best_step"]]))
     assert set(r["gaps_prior"]) == {"goal", "obstacle", "grass", "obstacle_above_dirt"}
     assert sum(r["steps_best_step"].values()) == pytest.approx(sw.task.HORIZON, rel=1e-5)

@@ -25,7 +25,13 @@ def main() -> None:
     parser.add_argument("--gaps", action="store_true",
                         help="also print how the test environment's learned reward ranks "
                              "goal, obstacle and grass cells against dirt")
+    parser.add_argument("--worst", type=int, default=0,
+                        help="also print the N worst tasks at the best step: EVD before "
+                             "and after, the demos' states on the goal, where the hard "
+                             "policy goes, and the goal's and obstacles' reward minus dirt's")
     args = parser.parse_args()
+    if args.worst < 0:
+        parser.error(f"--worst must be >= 0, got {args.worst}")
     val = methods.to_device(dataset.load_split(args.data, "meta_val"))
     fmt = "{:6.2f}+-{:4.2f}".format
     for run in args.runs:
@@ -40,6 +46,15 @@ def main() -> None:
             print(f"{'':>{len(run)}}  tasks={val.num_tasks}  best step: median "
                   f"{r['evd_best_step_median']:.2f}  worst {r['evd_best_step_max']:.2f}  "
                   f"above {evaluate.TAIL_EVD:g}: {r['tail_best_step']:.1%}", flush=True)
+            t = r["per_task"]
+            worst = sorted(range(val.num_tasks), key=lambda i: -t["evd_best_step"][i])
+            for i in worst[:args.worst]:
+                print(f"    task {i:3d}: EVD {t['evd_prior'][i]:5.1f} -> "
+                      f"{t['evd_best_step'][i]:5.1f};"
+                      f" demos on the goal {t['demo_goal_steps'][i]:2d} states; hard policy"
+                      f" on goal {t['goal_steps'][i]:4.1f}, obstacles {t['obstacle_steps'][i]:4.1f}"
+                      f" steps; reward minus dirt's: goal {t['goal_gap'][i]:+.2f},"
+                      f" obstacles {t['obstacle_gap'][i]:+.2f}", flush=True)
             if args.gaps:
                 for when in ("prior", "best_step"):
                     g = r[f"gaps_{when}"]

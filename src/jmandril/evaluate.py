@@ -371,8 +371,10 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
     rewards there, averaged over tasks, and the best step's `evd_obstacles_capped`;
     and the tail at the best step, which a mean and CI over 32 tasks hide: the median,
-    the worst task and the fraction of tasks above `TAIL_EVD` (floats: the result is
-    JSON-serialisable).
+    the worst task, the fraction of tasks above `TAIL_EVD`, and `per_task` lists (EVD
+    before adapting and at the best step, the demos' steps on the goal, the best
+    step's hard policy's steps on goal and obstacles, its goal and obstacle gaps to
+    dirt). Floats and lists: the result is JSON-serialisable.
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
@@ -391,6 +393,19 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
         out[f"steps_{when}"] = _means(hard_policy_steps(reward, cost, init))
     out["evd_best_step_obstacles_capped"] = mean_ci(
         evd_obstacles_capped(scores["reward_test"][:, best], cost, init))
+    # Per task, for looking at the tail: what the demos showed and what the hard policy
+    # of the best step's reward did.
+    goal_train = np.asarray(val.cost[:, 0]) == task_lib.GOAL_COST  # [N, S]
+    demos = np.asarray(val.demo_states[:, 0, :num_demos])  # [N, n, T+1]
+    steps = hard_policy_steps(scores["reward_test"][:, best], cost, init)
+    gaps = reward_gaps(scores["reward_test"][:, best], cost)
+    out["per_task"] = {
+        "evd_prior": evd[:, 0].tolist(), "evd_best_step": evd[:, best].tolist(),
+        "demo_goal_steps": np.take_along_axis(
+            goal_train[:, None], demos, axis=-1).sum((1, 2)).tolist(),
+        "goal_steps": steps["goal"].tolist(), "obstacle_steps": steps["obstacle"].tolist(),
+        "goal_gap": gaps["goal"].tolist(), "obstacle_gap": gaps["obstacle"].tolist(),
+    }
     return out
 
 
