@@ -28,7 +28,9 @@ class Config:
       "dihedral" (one of the 8 rotations and mirrors); both environments of a task
       get the same one. Evaluation never augments.
     equivariant: the reward CNN averaged over those 8 symmetries (`nets.RewardCNN`),
-      so that its reward map moves with the image exactly; 8x the CNN's cost.
+      so that its reward map moves with the image exactly (the demo-conditional net's
+      too, its demo channel moving with them; the LSTM's map is not transformed, so
+      only its CNN is averaged); 8x the CNN's cost.
     """
 
     description: str = ""

@@ -3,7 +3,7 @@
 Modules: `sprites` (the unit library), `terrain` (tiles and the seamless traversal),
 `task` (placing units, true cost, rendering, the shared grid MDP), `dataset`
 (generation, the versioned on-disk format, loading), `symmetry` (the grid's 8
-rotations and mirrors, for training-time augmentation).
+rotations and mirrors: training-time augmentation, the equivariant CNN).
 """
 
 from jmandril.envs.spriteworld.dataset import (

@@ -1,11 +1,12 @@
-"""The grid's symmetries, for data augmentation in training.
+"""The grid's symmetries: training-time augmentation and the equivariant reward CNN.
 
 SpriteWorld's dynamics (a square grid, 8 moves, clipped at the border) and its uniform
 start over free cells are invariant under the 8 symmetries of the square (the dihedral
 group D4). Rotating or mirroring a task's image, start distribution, visitations and
 demos together therefore gives another valid task, whose expert is the transformed
 expert exactly. `transform` applies one of the 8 by index, with gathers from static
-tables, so it can be drawn inside `jit` and `vmap`ped.
+tables, so it can be drawn inside `jit` and `vmap`ped; `orbit` and `pull_back` give
+`nets.RewardCNN(equivariant=True)` its average over all 8.
 
 Element k: k % 4 quarter turns (counter-clockwise, `np.rot90`), after a transpose when
 k >= 4. Element 0 is the identity; "flip" augmentation uses {0, 4}.
@@ -38,6 +39,13 @@ _PIXELS = _gather_tables(GRID * CELL_PX)  # [8, 6400]
 _NEW_STATE = np.argsort(_CELLS, axis=1).astype(np.int32)  # [8, 400]: old state -> new
 
 
+def _check_image(image: jax.Array) -> int:
+    px = GRID * CELL_PX
+    if image.shape[:2] != (px, px):
+        raise ValueError(f"image must be [{px}, {px}, C], got {image.shape}.")
+    return px
+
+
 def transform(
     k: jax.Array,
     image: jax.Array,
@@ -55,9 +63,7 @@ def transform(
     Returns:
       The transformed (image, maps, states), with the same shapes.
     """
-    px = GRID * CELL_PX
-    if image.shape[:2] != (px, px):
-        raise ValueError(f"image must be [{px}, {px}, C], got {image.shape}.")
+    px = _check_image(image)
     if maps.shape[-1] != GRID * GRID:
         raise ValueError(f"maps must end in {GRID * GRID} cells, got {maps.shape}.")
     image = image.reshape(px * px, -1)[jnp.asarray(_PIXELS)[k]].reshape(px, px, -1)
@@ -68,9 +74,7 @@ def transform(
 
 def orbit(image: jax.Array) -> jax.Array:
     """All 8 transforms of an image [80, 80, C], stacked: [8, 80, 80, C] (identity first)."""
-    px = GRID * CELL_PX
-    if image.shape[:2] != (px, px):
-        raise ValueError(f"image must be [{px}, {px}, C], got {image.shape}.")
+    px = _check_image(image)
     return image.reshape(px * px, -1)[jnp.asarray(_PIXELS)].reshape(NUM_ELEMENTS, px, px, -1)
 
 
