@@ -389,16 +389,15 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
            "tail_best_step": float((evd[:, best] > TAIL_EVD).mean())}
     for when, step in (("prior", 0), ("best_step", best)):
         reward = scores["reward_test"][:, step]
-        out[f"gaps_{when}"] = _means(reward_gaps(reward, cost))
-        out[f"steps_{when}"] = _means(hard_policy_steps(reward, cost, init))
+        gaps, steps = reward_gaps(reward, cost), hard_policy_steps(reward, cost, init)
+        out[f"gaps_{when}"], out[f"steps_{when}"] = _means(gaps), _means(steps)
+    # (the loop's last gaps and steps are the best step's, kept per task below)
     out["evd_best_step_obstacles_capped"] = mean_ci(
         evd_obstacles_capped(scores["reward_test"][:, best], cost, init))
     # Per task, for looking at the tail: what the demos showed and what the hard policy
     # of the best step's reward did.
     goal_train = np.asarray(val.cost[:, 0]) == task_lib.GOAL_COST  # [N, S]
     demos = np.asarray(val.demo_states[:, 0, :num_demos])  # [N, n, T+1]
-    steps = hard_policy_steps(scores["reward_test"][:, best], cost, init)
-    gaps = reward_gaps(scores["reward_test"][:, best], cost)
     out["per_task"] = {
         "evd_prior": evd[:, 0].tolist(), "evd_best_step": evd[:, best].tolist(),
         "demo_goal_steps": np.take_along_axis(
