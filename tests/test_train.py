@@ -310,6 +310,20 @@ def test_meta_val_scores_are_json_and_match_their_curve(data_dir):
     assert np.isfinite(r["evd_best_step_obstacles_capped"][0])
 
 
+def test_meta_val_scores_adapt_at_the_given_step_size(data_dir):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"), limit=4)
+    cfg = _cfg(adapt_steps=2)
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    lr = 30 * cfg.inner_lr
+    r = evaluate.meta_val_scores("mandril", cfg, params, data, 1, lr)
+    curve = evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=2,
+                                     lr=lr)["evd_test_hard"]
+    np.testing.assert_allclose(r["per_task"]["evd_best_step"], curve[:, r["best_step"]])
+    np.testing.assert_allclose(r["evd_inner_steps"], evaluate.mean_ci(curve[:, 1]))
+    default = evaluate.meta_val_scores("mandril", cfg, params, data, 1)
+    assert default["evd_inner_steps"] != r["evd_inner_steps"]  # the rate was used
+
+
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):
     split = sw.load_split(data_dir, "meta_val")
     data = methods.to_device(split)

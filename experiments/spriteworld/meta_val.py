@@ -5,6 +5,7 @@ steps, and of the prior (`--gaps`: and how those rewards rank the cell classes, 
 where their hard-optimal policies spend their steps).
 
     .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5] [--gaps]
+        [--lr 3e-4,1e-3] [--worst 8] [--data DIR]
 
 `--data` may name a larger validation set made for this (e.g. `jmandril data spriteworld
 --out data/spriteworld-val160 --seed 1 --val-tasks 160 ...`: a different seed, so none
@@ -29,18 +30,29 @@ def main() -> None:
                         help="also print the N worst tasks at the best step: EVD before "
                              "and after, the demos' states on the goal, where the hard "
                              "policy goes, and the goal's and obstacles' reward minus dirt's")
+    parser.add_argument("--lr", default="",
+                        help="comma-separated SGD step sizes to adapt at (default: each "
+                             "run's inner_lr)")
     args = parser.parse_args()
     if args.worst < 0:
         parser.error(f"--worst must be >= 0, got {args.worst}")
+    try:
+        rates = [float(x) for x in args.lr.split(",")] if args.lr else [None]
+    except ValueError as err:
+        parser.error(f"--lr takes comma-separated numbers ({err})")
+    if any(lr is not None and lr <= 0 for lr in rates):
+        parser.error(f"--lr rates must be > 0, got {args.lr}")
     val = methods.to_device(dataset.load_split(args.data, "meta_val"))
     fmt = "{:6.2f}+-{:4.2f}".format
     for run in args.runs:
         method, cfg, params = train.load_params(run, "best")
         if method != "mandril":
             raise SystemExit(f"{run} is a {method} run; this scores MandRIL runs.")
-        for n in (int(x) for x in args.demos.split(",")):
-            r = evaluate.meta_val_scores(method, cfg, params, val, n)
-            print(f"{run}  demos={n}  best step {fmt(*r['evd_best_step'])} @{r['best_step']:<2}"
+        for n, lr in ((int(x), lr) for x in args.demos.split(",") for lr in rates):
+            r = evaluate.meta_val_scores(method, cfg, params, val, n, lr)
+            rate = f"  lr={lr:g}" if lr is not None else ""
+            print(f"{run}  demos={n}{rate}  best step {fmt(*r['evd_best_step'])}"
+                  f" @{r['best_step']:<2}"
                   f"  after {cfg.inner_steps} step(s) {fmt(*r['evd_inner_steps'])}"
                   f"  prior {fmt(*r['evd_prior'])}", flush=True)
             print(f"{'':>{len(run)}}  tasks={val.num_tasks}  best step: median "

@@ -365,7 +365,7 @@ TAIL_EVD = 15.0
 
 
 def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
-                    num_demos: int) -> dict:
+                    num_demos: int, lr: float | None = None) -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
     and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
@@ -374,10 +374,12 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     the worst task, the fraction of tasks above `TAIL_EVD`, and `per_task` lists (EVD
     before adapting and at the best step, the demos' steps on the goal, the best
     step's hard policy's steps on goal and obstacles, its goal and obstacle gaps to
-    dirt). Floats and lists: the result is JSON-serialisable.
+    dirt). Floats and lists: the result is JSON-serialisable. The SGD step size is
+    `lr`, or cfg.inner_lr when None.
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
-                             steps=cfg.adapt_steps, lr=cfg.inner_lr, keep_rewards=True)
+                             steps=cfg.adapt_steps, lr=cfg.inner_lr if lr is None else lr,
+                             keep_rewards=True)
     evd = scores["evd_test_hard"]  # [tasks, steps + 1]
     best = pick_step(evd)
     cost, init = np.asarray(val.cost[:, 1]), np.asarray(val.init[:, 1])
