@@ -14,7 +14,7 @@ of its tasks is a meta-test task), to see the tail that 32 tasks hide.
 
 import argparse
 
-from jmandril import evaluate, methods, train
+from jmandril import config, evaluate, methods, train
 from jmandril.envs.spriteworld import dataset
 
 
@@ -40,8 +40,8 @@ def main() -> None:
         rates = [float(x) for x in args.lr.split(",")] if args.lr else [None]
     except ValueError as err:
         parser.error(f"--lr takes comma-separated numbers ({err})")
-    if any(lr is not None and lr <= 0 for lr in rates):
-        parser.error(f"--lr rates must be > 0, got {args.lr}")
+    if args.lr and config.bad_step_sizes(rates):
+        parser.error(f"--lr takes distinct step sizes > 0, got {args.lr}")
     val = methods.to_device(dataset.load_split(args.data, "meta_val"))
     fmt = "{:6.2f}+-{:4.2f}".format
     for run in args.runs:
