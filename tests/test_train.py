@@ -247,6 +247,20 @@ def test_reward_gaps_of_the_true_reward_and_a_parked_obstacle():
         evaluate.reward_gaps(cost[0], cost[0])
 
 
+def test_units_above_dirt_compares_each_units_best_cell_with_the_mean_dirt_cell():
+    # Cells: goal, goal, dirt, dirt, obstacle A, obstacle B, grass; dirt's mean is 0.5.
+    cost = np.array([[0.0, 0.0, 1.0, 1.0, 8.0, 8.0, 2.0],
+                     [0.0, 2.0, 2.0, 2.0, 8.0, 8.0, 2.0]])  # the second has no dirt
+    reward = np.array([[0.2, 0.9, 0.0, 1.0, 0.5, 0.6, 5.0], [1.0] * 7])
+    cells = np.zeros((2, 3, 7), bool)
+    cells[:, 0, :2], cells[:, 1, 4], cells[:, 2, 5] = True, True, True
+    above = evaluate.units_above_dirt(reward, cost, cells)
+    np.testing.assert_array_equal(above[0], [1.0, 0.0, 1.0])  # a tie (0.5) is not above
+    assert np.isnan(above[1]).all()
+    with pytest.raises(ValueError, match=r"unit_cells \[N, 3, S\]"):
+        evaluate.units_above_dirt(reward, cost, cells[:, :2])
+
+
 def test_hard_policy_steps_add_up_to_the_horizon_and_to_the_hard_evd(data_dir):
     split = sw.load_split(data_dir, "meta_val")
     cost, init = split.cost[:, 1], split.init[:, 1]
@@ -539,3 +553,45 @@ def test_augmentation_draws_a_symmetry_of_the_same_task_and_demos(data_dir):
     for kind, allowed in kinds.items():
         assert drawn[kind] <= allowed and len(drawn[kind]) >= 2
     assert len(drawn["dihedral"]) >= 6  # 24 draws reach (nearly) all 8 elements
+
+
+def test_expert_starts_target_is_the_demos_in_expectation(data_dir):
+    # Visitations are linear in the start distribution: from every free cell at once
+    # (the data's own start distribution) they must be the cached expert counts, which
+    # the data generator computed on its own.
+    split = methods.to_device(sw.load_split(data_dir, "meta_train"))
+    mdp = sw.spriteworld_mdp()
+    sample = jax.jit(methods.sample_slot, static_argnums=2)
+    for i in range(3):
+        free = jnp.flatnonzero(split.init[i, 0] > 0)
+        target = methods.expert_target_from_starts(
+            mdp, split.image[i, 0], split.cost[i, 0], free)
+        np.testing.assert_allclose(target.start, split.init[i, 0], atol=1e-7)
+        np.testing.assert_allclose(target.counts, split.expert_counts[i, 0], atol=1e-5)
+    # In a drawn slot: the sampled demo's start, the expert's counts from it; the same
+    # task and demo as with d_tr "demos" (same key), and the test target unchanged.
+    for seed in range(4):
+        key = jax.random.key(seed)
+        task, states = sample(key, split, _cfg(d_tr="expert_starts"))
+        plain, plain_states = sample(key, split, _cfg(d_tr="demos"))
+        np.testing.assert_array_equal(states, plain_states)
+        np.testing.assert_array_equal(task.train.start, plain.train.start)
+        np.testing.assert_array_equal(task.test.counts, plain.test.counts)
+        assert float(task.train.counts.sum()) == pytest.approx(mdp.horizon, abs=1e-4)
+        assert not np.allclose(task.train.counts, plain.train.counts)  # expectation, not the demo
+    # Augmented, the cost moves with the image: the target is the plain one, moved.
+    from jmandril.envs.spriteworld import symmetry
+
+    moved_any = False
+    for seed in range(8):
+        key = jax.random.key(seed)
+        plain, _ = sample(key, split, _cfg(d_tr="expert_starts"))
+        task, _ = sample(key, split, _cfg(d_tr="expert_starts", augment="dihedral"))
+        maps = jnp.stack([plain.train.start, plain.train.counts])
+        ok = [k for k in range(8)
+              if np.allclose(symmetry.transform(jnp.int32(k), plain.train.inputs, maps,
+                                                jnp.zeros(1, jnp.int32))[1],
+                             jnp.stack([task.train.start, task.train.counts]), atol=1e-5)]
+        assert ok, f"seed {seed}: the augmented target is not a symmetry of the plain one"
+        moved_any |= 0 not in ok
+    assert moved_any

@@ -9,6 +9,7 @@ from pathlib import Path
 METHODS = ("mandril", "pretrain", "democond", "lstm")
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
 EVAL_ONLY = ("adapt_lrs", "scratch_lrs")
+D_TR = ("demos", "expert", "expert_starts")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 
 
@@ -16,9 +17,12 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 class Config:
     """Hyper-parameters of a SpriteWorld training run (Table 2 names in brackets).
 
-    d_tr: MandRIL's inner loss: "demos" (sampled demos of the training environment)
-      or "expert" (its cached exact expert visitations). The conditional models
-      always take `train_demos` sampled demos as their input.
+    d_tr: MandRIL's inner loss: "demos" (sampled demos of the training environment),
+      "expert" (its cached exact expert visitations, from the whole start
+      distribution) or "expert_starts" (the expert's exact visitations from the
+      start states of `train_demos` sampled demos: those demos in expectation, so
+      the inner step sees what a few demos cover, without their sampling noise).
+      The conditional models always take `train_demos` sampled demos as their input.
     d_test: "same_env" (20 other demos of the training environment, disjoint from
       D_tr) or "other_env" (the cached expert visitations of the task's second
       environment: the same units at new positions, as meta-test is scored).
@@ -98,8 +102,9 @@ class Config:
         if self.outer_schedule not in ("constant", "cosine"):
             problems.append(f"outer_schedule must be 'constant' or 'cosine', "
                             f"got {self.outer_schedule!r}")
-        if self.d_tr not in ("demos", "expert"):
-            problems.append(f"d_tr must be 'demos' or 'expert', got {self.d_tr!r}")
+        if self.d_tr not in D_TR:
+            problems.append(f"d_tr must be one of {', '.join(map(repr, D_TR))}, got "
+                            f"{self.d_tr!r}")
         if self.d_test not in ("same_env", "other_env"):
             problems.append(f"d_test must be 'same_env' or 'other_env', got {self.d_test!r}")
         if int(self.task_chunk) < 0 or (self.task_chunk and self.batch_size % self.task_chunk):

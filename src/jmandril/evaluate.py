@@ -172,6 +172,30 @@ def reward_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, np.ndarray]:
             "obstacle_above_dirt": (np.where(obstacle, reward, -np.inf).max(1) > dirt)}
 
 
+def units_above_dirt(reward: np.ndarray, cost: np.ndarray, unit_cells: np.ndarray
+                     ) -> np.ndarray:
+    """Whether each unit's best cell beats the image's mean dirt cell, [N, 3] float.
+
+    A unit ranked above dirt is one the hard policy may park on (see `reward_gaps`).
+
+    Args:
+      reward: [N, S] learned rewards; cost: [N, S] the true costs (to find dirt);
+      unit_cells: [N, 3, S] bool footprints (goal, obstacle, obstacle).
+
+    Returns:
+      1.0 or 0.0 per unit; NaN for a task without dirt.
+    """
+    reward, cost, unit_cells = np.asarray(reward), np.asarray(cost), np.asarray(unit_cells)
+    if reward.shape != cost.shape or unit_cells.shape != reward.shape[:1] + (3,) + reward.shape[1:]:
+        raise ValueError(f"need reward and cost [N, S] and unit_cells [N, 3, S], got "
+                         f"{reward.shape}, {cost.shape} and {unit_cells.shape}.")
+    dirt = np.isclose(cost, terrain_lib.CATEGORY_COST[1])
+    dirt_mean = (reward * dirt).sum(1) / np.where(dirt.any(1), dirt.sum(1), np.nan)
+    best = np.where(unit_cells, reward[:, None], -np.inf).max(-1)  # [N, 3]
+    return np.where(np.isnan(dirt_mean)[:, None], np.nan,
+                    (best > dirt_mean[:, None]).astype(np.float64))
+
+
 def _check_per_cell(reward, cost, init) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     reward, cost, init = (np.asarray(x, np.float32) for x in (reward, cost, init))
     if not reward.shape == cost.shape == init.shape or reward.ndim != 2:

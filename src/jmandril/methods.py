@@ -14,12 +14,13 @@ so no host round trip happens per step.
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jmandril import maml, nets, parallel
+from jmandril import maml, nets, parallel, planning
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import symmetry
@@ -120,7 +121,9 @@ def sample_slot(
     key_task, key_demos = jax.random.split(key)
     i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
     images = [stratum.image[i, env] for env in (0, 1)]
-    maps = [jnp.stack([stratum.init[i, env], stratum.expert_counts[i, env]]) for env in (0, 1)]
+    # Per-cell maps move with the augmentation: start, expert counts, true cost.
+    maps = [jnp.stack([stratum.init[i, env], stratum.expert_counts[i, env],
+                       stratum.cost[i, env]]) for env in (0, 1)]
     demo_states = [stratum.demo_states[i, env] for env in (0, 1)]
     if cfg.augment != "none":  # one symmetry for the whole task (both environments)
         # fold_in, not a third split: runs without augmentation keep their keys.
@@ -133,6 +136,8 @@ def sample_slot(
     states = demo_states[0][pick]
     if cfg.d_tr == "demos":
         train = maml.demo_target(mdp, images[0], states)
+    elif cfg.d_tr == "expert_starts":
+        train = expert_target_from_starts(mdp, images[0], maps[0][2], states[:, 0])
     else:
         train = maml.IRLTarget(images[0], maps[0][0], maps[0][1])
     if cfg.d_test == "same_env":
@@ -140,6 +145,24 @@ def sample_slot(
     else:
         test = maml.IRLTarget(images[1], maps[1][0], maps[1][1])
     return maml.MetaTask(train=train, test=test), states
+
+
+def expert_target_from_starts(mdp, inputs, cost: jax.Array, starts: jax.Array
+                              ) -> maml.IRLTarget:
+    """The demos of `starts` in expectation: the expert's exact counts from them.
+
+    What `maml.demo_target` of demos sampled from these start states estimates, without
+    the sampling noise: the expert (the soft-optimal policy of the true reward, as the
+    data's demos are drawn) is planned here and pushed forward from the starts.
+
+    Args:
+      cost: [S] the environment's true cost; starts: [n] int start states.
+    """
+    chex.assert_rank(starts, 1)
+    start = jax.nn.one_hot(starts, mdp.num_states, dtype=cost.dtype).mean(0)
+    task_mdp = mdp.replace(init=start)
+    _, log_policy = planning.soft_value_iteration(task_mdp, -cost)
+    return maml.IRLTarget(inputs, start, planning.visitation_counts(task_mdp, log_policy))
 
 
 def task_loss(method: str, cfg: Config):
