@@ -1,7 +1,9 @@
 """What drives a MandRIL mean: its worst tasks on one split, where their adapted
 rewards' hard policies spend their steps, and their EVD with the obstacles capped
-(`evaluate.evd_obstacles_capped`, a diagnosis that uses the true labels); and, from a
-results.json, the per-task comparison with another method at the picked step.
+(`evaluate.evd_obstacles_capped`, a diagnosis that uses the true labels), what their
+demos showed (states on the goal) and whether an obstacle's best cell beats dirt before
+and after adapting; and, from a results.json, the per-task comparison with another
+method at the picked step.
 
     .venv/bin/python experiments/spriteworld/worst_tasks.py runs/spriteworld-cpu/mandril \
         --results runs/spriteworld-cpu/eval-all --split test_new_positions --demos 1
@@ -54,12 +56,31 @@ def main() -> None:
     cost, init = np.asarray(split.cost[:, 1]), np.asarray(split.init[:, 1])
     steps = evaluate.hard_policy_steps(reward, cost, init)
     capped = evaluate.evd_obstacles_capped(reward, cost, init)
+    # What the demos showed (states on the goal) and whether an obstacle's best cell
+    # beat dirt before and after adapting (test environment).
+    goal_train = np.asarray(split.unit_cells[:, 0, 0])  # [N, S]
+    demos = np.asarray(split.demo_states[:, 0, : args.demos])  # [N, n, T+1]
+    demo_goal = np.take_along_axis(goal_train[:, None], demos, axis=-1).sum((1, 2))
+    cells = np.asarray(split.unit_cells[:, 1])
+    above = {when: evaluate.units_above_dirt(r, cost, cells)[:, 1:].max(1)
+             for when, r in (("prior", scores["reward_test"][:, 0]), ("adapted", reward))}
     print(f"mean hard EVD {evd.mean():.2f} (results.json: {mine.mean():.2f}); "
           f"with the obstacles capped {capped.mean():.2f}")
+    # The prior's best obstacle (test environment): its unit, size and margin over dirt.
+    prior = np.asarray(scores["reward_test"][:, 0], np.float64)
+    dirt = np.isclose(cost, 1.0)
+    dirt_mean = (prior * dirt).sum(1) / np.where(dirt.any(1), dirt.sum(1), np.nan)
+    margin = np.where(cells, prior[:, None], -np.inf).max(-1) - dirt_mean[:, None]  # [N, 3]
     for i in np.argsort(evd)[::-1][: args.worst]:
         print(f"  task {i:2d}: EVD {evd[i]:5.1f}; hard policy's steps on goal "
               f"{steps['goal'][i]:.2f}, on obstacles {steps['obstacle'][i]:.2f}; "
-              f"capped {capped[i]:.1f}")
+              f"capped {capped[i]:.1f}; demos' states on the goal {demo_goal[i]}; an "
+              f"obstacle above dirt: prior {above['prior'][i] == 1}, adapted "
+              f"{above['adapted'][i] == 1}")
+        k = 1 + int(np.argmax(margin[i, 1:]))
+        print(f"           the prior's best obstacle: unit {split.units[i, k]} "
+              f"({cells[i, k].sum()} cells), its best cell {margin[i, k]:+.2f} against "
+              f"the mean dirt cell")
 
 
 if __name__ == "__main__":
