@@ -256,6 +256,7 @@ def test_units_above_dirt_compares_each_units_best_cell_with_the_mean_dirt_cell(
     cells[:, 0, :2], cells[:, 1, 4], cells[:, 2, 5] = True, True, True
     above = evaluate.units_above_dirt(reward, cost, cells)
     np.testing.assert_array_equal(above[0], [1.0, 0.0, 1.0])  # a tie (0.5) is not above
+    np.testing.assert_allclose(evaluate.unit_margins(reward, cost, cells)[0], [0.4, 0.0, 0.1])
     assert np.isnan(above[1]).all()
     with pytest.raises(ValueError, match=r"unit_cells \[N, 3, S\]"):
         evaluate.units_above_dirt(reward, cost, cells[:, :2])

@@ -21,7 +21,7 @@ import numpy as np
 from jmandril import evaluate, methods, report, train
 from jmandril.envs.spriteworld import dataset
 
-SPLITS = ("meta_train",) + ("meta_val",) + report.TEST_SPLITS
+SPLITS = ("meta_train", "meta_val", *report.TEST_SPLITS)
 
 
 def main() -> None:

@@ -67,10 +67,7 @@ def main() -> None:
     print(f"mean hard EVD {evd.mean():.2f} (results.json: {mine.mean():.2f}); "
           f"with the obstacles capped {capped.mean():.2f}")
     # The prior's best obstacle (test environment): its unit, size and margin over dirt.
-    prior = np.asarray(scores["reward_test"][:, 0], np.float64)
-    dirt = np.isclose(cost, 1.0)
-    dirt_mean = (prior * dirt).sum(1) / np.where(dirt.any(1), dirt.sum(1), np.nan)
-    margin = np.where(cells, prior[:, None], -np.inf).max(-1) - dirt_mean[:, None]  # [N, 3]
+    margin = evaluate.unit_margins(scores["reward_test"][:, 0], cost, cells)  # [N, 3]
     for i in np.argsort(evd)[::-1][: args.worst]:
         print(f"  task {i:2d}: EVD {evd[i]:5.1f}; hard policy's steps on goal "
               f"{steps['goal'][i]:.2f}, on obstacles {steps['obstacle'][i]:.2f}; "

@@ -172,28 +172,36 @@ def reward_gaps(reward: np.ndarray, cost: np.ndarray) -> dict[str, np.ndarray]:
             "obstacle_above_dirt": (np.where(obstacle, reward, -np.inf).max(1) > dirt)}
 
 
-def units_above_dirt(reward: np.ndarray, cost: np.ndarray, unit_cells: np.ndarray
-                     ) -> np.ndarray:
-    """Whether each unit's best cell beats the image's mean dirt cell, [N, 3] float.
+def unit_margins(reward: np.ndarray, cost: np.ndarray, unit_cells: np.ndarray
+                 ) -> np.ndarray:
+    """Each unit's best cell minus the image's mean dirt cell, [N, 3].
 
-    A unit ranked above dirt is one the hard policy may park on (see `reward_gaps`).
+    A unit with a positive margin is one the hard policy may park on (see
+    `reward_gaps`).
 
     Args:
       reward: [N, S] learned rewards; cost: [N, S] the true costs (to find dirt);
       unit_cells: [N, 3, S] bool footprints (goal, obstacle, obstacle).
 
     Returns:
-      1.0 or 0.0 per unit; NaN for a task without dirt.
+      The margins; NaN for a task without dirt.
     """
-    reward, cost, unit_cells = np.asarray(reward), np.asarray(cost), np.asarray(unit_cells)
+    reward, cost = np.asarray(reward, np.float64), np.asarray(cost)
+    unit_cells = np.asarray(unit_cells)
     if reward.shape != cost.shape or unit_cells.shape != reward.shape[:1] + (3,) + reward.shape[1:]:
         raise ValueError(f"need reward and cost [N, S] and unit_cells [N, 3, S], got "
                          f"{reward.shape}, {cost.shape} and {unit_cells.shape}.")
     dirt = np.isclose(cost, terrain_lib.CATEGORY_COST[1])
     dirt_mean = (reward * dirt).sum(1) / np.where(dirt.any(1), dirt.sum(1), np.nan)
-    best = np.where(unit_cells, reward[:, None], -np.inf).max(-1)  # [N, 3]
-    return np.where(np.isnan(dirt_mean)[:, None], np.nan,
-                    (best > dirt_mean[:, None]).astype(np.float64))
+    return np.where(unit_cells, reward[:, None], -np.inf).max(-1) - dirt_mean[:, None]
+
+
+def units_above_dirt(reward: np.ndarray, cost: np.ndarray, unit_cells: np.ndarray
+                     ) -> np.ndarray:
+    """Whether each unit's best cell beats the image's mean dirt cell, [N, 3]: 1.0 or
+    0.0, NaN for a task without dirt (arguments as `unit_margins`)."""
+    margin = unit_margins(reward, cost, unit_cells)
+    return np.where(np.isnan(margin), np.nan, (margin > 0).astype(np.float64))
 
 
 def _check_per_cell(reward, cost, init) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
