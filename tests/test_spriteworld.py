@@ -322,3 +322,14 @@ def test_a_transformed_task_is_a_valid_task_with_the_transformed_expert(data_dir
         y, x = divmod(int(states[0, 0]), 20)
         oy, ox = divmod(int(d.demo_states[0, 0, 0, 0]), 20)
         np.testing.assert_array_equal(new[y, :, x], _reference_symmetry(k, old[oy, :, ox]))
+
+
+def test_show_units_draws_a_png_and_rejects_an_empty_selection(tmp_path):
+    from jmandril.envs.spriteworld import show
+
+    out = tmp_path / "units.png"
+    show.show_units(out, {"a": [(0, "first"), (72, "small")], "b": [(3, "")]})
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="at least one unit"):
+        show.show_units(tmp_path / "none.png", {"a": []})
+    assert not (tmp_path / "none.png").exists()

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from jmandril import evaluate, methods, report, train
-from jmandril.envs.spriteworld import dataset
+from jmandril.envs.spriteworld import dataset, show
 
 SPLITS = ("meta_train", "meta_val", *report.TEST_SPLITS)
 
@@ -28,6 +28,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", help="a MandRIL or pre-training run directory (its best checkpoint)")
     parser.add_argument("--data", default="data/spriteworld")
+    parser.add_argument("--out", help="also draw meta-train's small units (at most 6 "
+                        "cells) most and least often above dirt into this PNG")
     parser.add_argument("--env", type=int, default=0, choices=(0, 1),
                         help="0: each task's training environment, 1: its test environment")
     args = parser.parse_args()
@@ -64,6 +66,16 @@ def main() -> None:
                 totals[int(unit)] += 1
                 counts[int(unit)] += int(a)
         worst = sorted(totals, key=lambda u: (-counts[u] / totals[u], -totals[u]))[:5]
+        if name == "meta_train" and args.out:
+            unit_size = {int(u): int(n) for u, n in zip(split.units.ravel(), size.ravel(),
+                                                        strict=True)}
+            small = [u for u in sorted(totals, key=lambda u: -counts[u] / totals[u])
+                     if unit_size[u] <= 6]
+            caption = {u: f"{counts[u]}/{totals[u]} above dirt" for u in small}
+            show.show_units(args.out, {
+                "most often\nabove dirt": [(u, caption[u]) for u in small[:8]],
+                "least often\nabove dirt": [(u, caption[u]) for u in small[::-1][:8]]})
+            print(f"wrote {args.out}")
         print(f"  {name:>18}: {'; '.join(parts)}; tasks with an obstacle above dirt "
               f"{obstacle_task.sum()}/{len(above)}; most often above dirt (unit: times/seen) "
               + ", ".join(f"{u}: {counts[u]}/{totals[u]}" for u in worst if counts[u]))

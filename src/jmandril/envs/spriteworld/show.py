@@ -132,3 +132,32 @@ def show_rewards(
     fig.tight_layout()
     _save(fig, out)
     plt.close(fig)
+
+
+def show_units(out: str | os.PathLike, rows: dict[str, list[tuple[int, str]]]) -> None:
+    """Draws chosen units (every pose, on the checker), one labelled row per group.
+
+    Args:
+      rows: group label -> [(unit id, caption), ...].
+    """
+    if not rows or not any(rows.values()):
+        raise ValueError("show_units needs at least one unit to draw.")
+    plt = _pyplot()
+    lib = sprites_lib.build_library()
+    cols = max(len(units) for units in rows.values())
+    fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.5, len(rows) * 1.1),
+                             squeeze=False)
+    checker = (np.indices((16, 48)).sum(0) // 2 % 2)[..., None] * 40 + 180
+    for ax in axes.ravel():
+        ax.axis("off")
+    for r, (label, units) in enumerate(rows.items()):
+        axes[r, 0].text(-0.1, 0.5, label, transform=axes[r, 0].transAxes, ha="right",
+                        va="center", fontsize=7)
+        for c, (u, caption) in enumerate(units):
+            strip = np.concatenate(list(lib.rgba[u]), axis=1).astype(float)
+            alpha = strip[..., 3:] / 255
+            axes[r, c].imshow((alpha * strip[..., :3] + (1 - alpha) * checker).astype(np.uint8))
+            axes[r, c].set_title(f"{u} {lib.names[u]}\n{caption}", fontsize=6)
+    fig.tight_layout()
+    _save(fig, out)
+    plt.close(fig)
