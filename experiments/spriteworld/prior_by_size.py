@@ -14,6 +14,7 @@ above dirt. A diagnosis: it uses the true labels of the cells and chooses nothin
 
 import argparse
 import collections
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -33,6 +34,8 @@ def main() -> None:
     parser.add_argument("--env", type=int, default=0, choices=(0, 1),
                         help="0: each task's training environment, 1: its test environment")
     args = parser.parse_args()
+    if args.out and Path(args.out).is_dir():
+        parser.error(f"--out must be a PNG file's path, and {args.out} is a directory")
     try:
         method, cfg, params = train.load_params(args.run, "best")
     except (OSError, ValueError) as err:

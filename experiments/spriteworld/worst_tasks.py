@@ -62,22 +62,21 @@ def main() -> None:
     demos = np.asarray(split.demo_states[:, 0, : args.demos])  # [N, n, T+1]
     demo_goal = np.take_along_axis(goal_train[:, None], demos, axis=-1).sum((1, 2))
     cells = np.asarray(split.unit_cells[:, 1])
-    above = {when: evaluate.units_above_dirt(r, cost, cells)[:, 1:].max(1)
-             for when, r in (("prior", scores["reward_test"][:, 0]), ("adapted", reward))}
+    margin = {when: evaluate.unit_margins(r, cost, cells)  # [N, 3]
+              for when, r in (("prior", scores["reward_test"][:, 0]), ("adapted", reward))}
     print(f"mean hard EVD {evd.mean():.2f} (results.json: {mine.mean():.2f}); "
           f"with the obstacles capped {capped.mean():.2f}")
-    # The prior's best obstacle (test environment): its unit, size and margin over dirt.
-    margin = evaluate.unit_margins(scores["reward_test"][:, 0], cost, cells)  # [N, 3]
     for i in np.argsort(evd)[::-1][: args.worst]:
         print(f"  task {i:2d}: EVD {evd[i]:5.1f}; hard policy's steps on goal "
               f"{steps['goal'][i]:.2f}, on obstacles {steps['obstacle'][i]:.2f}; "
               f"capped {capped[i]:.1f}; demos' states on the goal {demo_goal[i]}; an "
-              f"obstacle above dirt: prior {above['prior'][i] == 1}, adapted "
-              f"{above['adapted'][i] == 1}")
-        k = 1 + int(np.argmax(margin[i, 1:]))
+              f"obstacle above dirt: prior {margin['prior'][i, 1:].max() > 0}, adapted "
+              f"{margin['adapted'][i, 1:].max() > 0}")
+        # The prior's best obstacle: its unit, size and margin over dirt.
+        k = 1 + int(np.argmax(margin["prior"][i, 1:]))
         print(f"           the prior's best obstacle: unit {split.units[i, k]} "
-              f"({cells[i, k].sum()} cells), its best cell {margin[i, k]:+.2f} against "
-              f"the mean dirt cell")
+              f"({cells[i, k].sum()} cells), its best cell {margin['prior'][i, k]:+.2f} "
+              f"against the mean dirt cell")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,14 @@ def _save(fig, out: str | os.PathLike) -> None:
         fig.savefig(tmp, dpi=110, format="png")
 
 
+def _poses_on_checker(lib: sprites_lib.SpriteLibrary, unit: int) -> np.ndarray:
+    """Unit `unit`'s poses side by side over a grey checker, uint8 [16, 16 * P, 3]."""
+    strip = np.concatenate(list(lib.rgba[unit]), axis=1).astype(float)
+    checker = (np.indices(strip.shape[:2]).sum(0) // 2 % 2)[..., None] * 40 + 180
+    alpha = strip[..., 3:] / 255
+    return (alpha * strip[..., :3] + (1 - alpha) * checker).astype(np.uint8)
+
+
 def show_sprites(out: str | os.PathLike) -> None:
     """Draws every unit and pose on a checker background, held-out units in red."""
     plt = _pyplot()
@@ -32,14 +40,11 @@ def show_sprites(out: str | os.PathLike) -> None:
     cols = 12
     rows = -(-len(lib.names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.3, rows * 0.75))
-    checker = (np.indices((16, 48)).sum(0) // 2 % 2)[..., None] * 40 + 180
     for ax in axes.ravel():
         ax.axis("off")
     for u, name in enumerate(lib.names):
         ax = axes.ravel()[u]
-        strip = np.concatenate(list(lib.rgba[u]), axis=1).astype(float)
-        alpha = strip[..., 3:] / 255
-        ax.imshow((alpha * strip[..., :3] + (1 - alpha) * checker).astype(np.uint8))
+        ax.imshow(_poses_on_checker(lib, u))
         colour = "red" if name in sprites_lib.HELD_OUT else "black"
         kind = "B" if lib.is_building[u] else "C"
         ax.set_title(f"{name} ({kind})", fontsize=6, color=colour)
@@ -147,16 +152,13 @@ def show_units(out: str | os.PathLike, rows: dict[str, list[tuple[int, str]]]) -
     cols = max(len(units) for units in rows.values())
     fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.5, len(rows) * 1.1),
                              squeeze=False)
-    checker = (np.indices((16, 48)).sum(0) // 2 % 2)[..., None] * 40 + 180
     for ax in axes.ravel():
         ax.axis("off")
     for r, (label, units) in enumerate(rows.items()):
         axes[r, 0].text(-0.1, 0.5, label, transform=axes[r, 0].transAxes, ha="right",
                         va="center", fontsize=7)
         for c, (u, caption) in enumerate(units):
-            strip = np.concatenate(list(lib.rgba[u]), axis=1).astype(float)
-            alpha = strip[..., 3:] / 255
-            axes[r, c].imshow((alpha * strip[..., :3] + (1 - alpha) * checker).astype(np.uint8))
+            axes[r, c].imshow(_poses_on_checker(lib, u))
             axes[r, c].set_title(f"{u} {lib.names[u]}\n{caption}", fontsize=6)
     fig.tight_layout()
     _save(fig, out)
