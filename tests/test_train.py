@@ -4,6 +4,7 @@ import shutil
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jmandril import config, evaluate, irl, methods, planning, train
@@ -35,6 +36,8 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"outer_schedule": "linear"})
     with pytest.raises(ValueError, match="augment must be"):
         config.from_dict({"augment": "rotate"})
+    with pytest.raises(ValueError, match=r"param_ema must be in \[0, 1\)"):
+        config.from_dict({"param_ema": 1.0})
     with pytest.raises(ValueError, match="for SpriteWorld's square grid"):
         config.from_dict({"augment": "flip", "env": "houses"})
     with pytest.raises(ValueError, match="equivariant must be true or false"):
@@ -524,6 +527,47 @@ def test_the_cosine_outer_schedule_decays_alpha_to_zero_over_the_run():
         assert (sizes[4] == 0.0) is last_is_zero
         if schedule == "cosine":
             assert sizes[0] > sizes[1] > sizes[2] > sizes[3] > sizes[4]
+
+
+def test_param_ema_tracks_the_average_of_the_parameters_by_hand():
+    tx = optax.chain(optax.sgd(0.5), train.track_param_ema(0.9))
+    params, grads = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([1.0, -2.0])}
+    state = tx.init(params)
+    emas = []
+    for _ in range(2):
+        updates, state = tx.update(grads, state, params)
+        params = optax.apply_updates(params, updates)
+        emas.append(np.asarray(state[-1].ema["w"]))
+    # w: 1 -> 0.5 -> 0; ema: 0.9 * 1 + 0.1 * 0.5 = 0.95, then 0.9 * 0.95 + 0.1 * 0 = 0.855.
+    # w: 2 -> 3 -> 4;   ema: 0.9 * 2 + 0.1 * 3 = 2.1,    then 0.9 * 2.1 + 0.1 * 4 = 2.29.
+    np.testing.assert_allclose(emas, [[0.95, 2.1], [0.855, 2.29]], rtol=1e-6)
+    np.testing.assert_allclose(params["w"], [0.0, 4.0])
+    with pytest.raises(ValueError, match="needs the params"):
+        tx.update(grads, state)
+
+
+def test_a_param_ema_run_validates_and_keeps_the_average_and_trains_the_same(
+        data_dir, tmp_path):
+    plain, ema = _cfg(meta_steps=3), _cfg(meta_steps=3, param_ema=0.5)
+    for name, cfg in (("plain", plain), ("ema", ema)):
+        train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / name),
+                    progress=False)
+    # The average is only watched: the raw parameters follow the same path.
+    _, _, raw_plain = train.load_params(str(tmp_path / "plain"), "latest")
+    _, _, latest = train.load_state(str(tmp_path / "ema"), "latest")
+    for x, y in zip(_leaves(raw_plain), _leaves(latest["params"]), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # "best" (step 3, the only validation) holds the average, which is what was scored.
+    _, _, best = train.load_params(str(tmp_path / "ema"), "best")
+    average = train.scored_params(ema, latest["params"], latest["opt_state"])
+    for x, y in zip(_leaves(best), _leaves(average), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in zip(
+        _leaves(best), _leaves(latest["params"]), strict=True))
+    val = methods.to_device(sw.load_split(data_dir, "meta_val"), ema.val_tasks)
+    logged = json.loads((tmp_path / "ema" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert logged["val_evd_test_hard"] == pytest.approx(
+        train._validation("mandril", ema, best, val), rel=1e-5)
 
 
 def test_augmentation_draws_a_symmetry_of_the_same_task_and_demos(data_dir):

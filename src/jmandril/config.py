@@ -44,6 +44,9 @@ class Config:
     meta_steps: int = 1000
     outer_lr: float = 1e-4  # alpha
     outer_schedule: str = "constant"  # or "cosine": alpha decays to 0 over meta_steps
+    # Validate (and save as best) the parameters' moving average with this decay
+    # (Polyak averaging, `train.track_param_ema`); 0: the raw parameters.
+    param_ema: float = 0.0
     inner_lr: float = 1e-3  # beta
     inner_steps: int = 1
     l2: float = 0.0
@@ -97,6 +100,8 @@ class Config:
             problems.append(f"l2 must be >= 0, got {self.l2}")
         if self.env not in ("spriteworld", "houses"):
             problems.append(f"env must be 'spriteworld' or 'houses', got {self.env!r}")
+        if not 0 <= float(self.param_ema) < 1:
+            problems.append(f"param_ema must be in [0, 1), got {self.param_ema}")
         if not 0 <= float(self.momentum) < 1:
             problems.append(f"momentum must be in [0, 1), got {self.momentum}")
         if self.outer_schedule not in ("constant", "cosine"):

@@ -14,6 +14,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,14 +34,49 @@ class TrainingError(RuntimeError):
     """A run stopped: NaN loss or gradients, or an inconsistent run directory."""
 
 
+class ParamEmaState(NamedTuple):
+    """The exponential moving average of the parameters after each update."""
+
+    ema: optax.Params
+
+
+def track_param_ema(decay: float) -> optax.GradientTransformation:
+    """Leaves the updates alone and keeps, in its state, the moving average of the
+    parameters they lead to: ema <- decay * ema + (1 - decay) * (params + updates),
+    from ema = the initial parameters. Chain it last, after the optimiser, so that
+    `updates` are the ones applied. (Polyak averaging; no debiasing, so after n steps
+    the initial parameters keep a weight of decay ** n.)"""
+
+    def init(params):
+        return ParamEmaState(ema=jax.tree.map(jnp.array, params))
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("track_param_ema needs the params: call tx.update(g, s, params).")
+        new = optax.apply_updates(params, updates)
+        ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema, new)
+        return updates, ParamEmaState(ema=ema)
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     """Adam at alpha (constant, or cosine-decayed to 0 over meta_steps) with optional
-    global-norm clipping and l2 weight decay."""
+    global-norm clipping and l2 weight decay, and (cfg.param_ema > 0) the parameters'
+    moving average tracked in the optimiser state (`track_param_ema`)."""
     parts = [optax.clip_by_global_norm(cfg.clip_norm)] if cfg.clip_norm else []
     parts += [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
     lr = (optax.cosine_decay_schedule(cfg.outer_lr, cfg.meta_steps)
           if cfg.outer_schedule == "cosine" else cfg.outer_lr)
-    return optax.chain(*parts, optax.adam(lr))
+    parts.append(optax.adam(lr))
+    parts += [track_param_ema(cfg.param_ema)] if cfg.param_ema else []
+    return optax.chain(*parts)
+
+
+def scored_params(cfg: Config, params, opt_state):
+    """The parameters a run validates and saves as its best: the moving average when
+    cfg.param_ema > 0 (the last part of `make_optimizer`'s chain), else `params`."""
+    return opt_state[-1].ema if cfg.param_ema else params
 
 
 def _run_differences(stored: dict, meta: dict) -> list[str]:
@@ -226,7 +262,8 @@ def train(
         if done % cfg.eval_every == 0 or done == cfg.meta_steps:
             # Every process validates (on its own first device) and gets the same EVD,
             # so all of them agree on when to save the best checkpoint.
-            val = fam.validate(method, cfg, parallel.to_host(params), val_data)
+            scored = scored_params(cfg, params, opt_state)
+            val = fam.validate(method, cfg, parallel.to_host(scored), val_data)
             row[fam.val_key] = val
             if not math.isfinite(val) and primary:
                 # NaN never compares below the best, so this step cannot become "best".
@@ -234,8 +271,10 @@ def train(
                           "on a validation task); not a best-checkpoint candidate.")
             if val < best_evd:
                 best_evd = val
+                # "best" holds the validated parameters (the average, with param_ema);
+                # "latest" holds the raw ones, from which a run resumes.
                 best.save(done, args=ocp.args.StandardSave(
-                    _state(params, opt_state, best_evd, mesh)), force=True)
+                    _state(scored, opt_state, best_evd, mesh)), force=True)
         if done % cfg.checkpoint_every == 0 or done == end:
             latest.save(done, args=ocp.args.StandardSave(
                 _state(params, opt_state, best_evd, mesh)), force=True)
@@ -325,6 +364,10 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
 
 
 def load_params(run_dir: str, which: str = "best"):
-    """Restores a run's parameters ('best' or 'latest') with its method and config."""
+    """Restores a run's parameters ('best' or 'latest') with its method and config.
+
+    With cfg.param_ema > 0, 'best' holds the moving average that was validated, and
+    'latest' the raw parameters the run resumes from (their average is in its
+    opt_state; see `scored_params`)."""
     method, cfg, state = load_state(run_dir, which)
     return method, cfg, state["params"]
