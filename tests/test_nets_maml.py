@@ -107,6 +107,76 @@ def test_the_equivariant_cnn_is_the_orbit_average_and_moves_with_the_image():
                                rtol=1e-5, atol=1e-6)
 
 
+def test_layer_scales_multiply_each_layer_and_are_its_sgd_step_size():
+    widths = (4, 4, 4, 4)
+    net, plain = nets.RewardCNN(widths, layer_scales=True), nets.RewardCNN(widths)
+    image = jax.random.uniform(jax.random.key(0), (80, 80, 3), jnp.float64)
+    params = jax.tree.map(lambda x: x.astype(jnp.float64), net.init(jax.random.key(1), image))
+    layers = params["params"]
+    assert sorted(layers) == [f"Conv_{i}" for i in range(5)]
+    assert all(float(v["log_scale"]) == 0.0 for v in layers.values())  # starts as the plain net
+    raw = {"params": {k: {n: x for n, x in v.items() if n != "log_scale"}
+                      for k, v in layers.items()}}
+    np.testing.assert_allclose(net.apply(params, image), plain.apply(raw, image), rtol=1e-12)
+
+    c = {f"Conv_{i}": 0.2 * (i - 2) for i in range(5)}
+    params = {"params": {k: {**v, "log_scale": jnp.asarray(c[k])} for k, v in layers.items()}}
+    used = {"params": {k: {n: np.exp(c[k]) * x for n, x in v.items()}
+                       for k, v in raw["params"].items()}}  # every layer times e^c, by hand
+    np.testing.assert_allclose(net.apply(params, image), plain.apply(used, image), rtol=1e-10)
+
+    def loss(net_, p):  # a nonlinear scalar of the reward map
+        return jax.nn.logsumexp(3.0 * net_.apply(p, image))
+
+    # One SGD step of beta on the raw parameters moves the used ones (e^c times them) by
+    # beta e^{2c} times the used parameters' gradient: a step size per layer.
+    beta = 0.05
+    g_raw = jax.grad(lambda p: loss(net, p))(params)["params"]
+    g_used = jax.grad(lambda p: loss(plain, p))(used)["params"]
+    for k, v in raw["params"].items():
+        for n, x in v.items():
+            stepped = np.exp(c[k]) * (x - beta * g_raw[k][n])
+            np.testing.assert_allclose(
+                stepped, used["params"][k][n] - beta * np.exp(2 * c[k]) * g_used[k][n],
+                rtol=1e-9, atol=1e-12)
+
+
+def test_the_meta_gradient_of_the_layer_scales_matches_finite_differences():
+    from jmandril import config, methods
+    from jmandril.envs.spriteworld import task as task_lib
+
+    cfg = config.from_dict({"widths": [4, 4, 4, 4], "layer_scales": True})
+    params = jax.tree.map(lambda x: x.astype(jnp.float64),
+                          methods.init_params("mandril", cfg, jax.random.key(0)))
+    assert "log_scale" not in str(jax.tree_util.tree_structure(
+        methods.init_params("pretrain", cfg, jax.random.key(0))))  # MandRIL's only
+    # Nonzero biases: with zero ones the ReLU net is homogeneous, and every layer's
+    # scale would move the reward alike (d r / d c_i = r for each i).
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: 0.1 + 0.0 * x if "bias" in jax.tree_util.keystr(path) else x, params)
+    mdp = task_lib.spriteworld_mdp().replace(init=jnp.full(400, 1 / 400))
+    net = methods.make_net("mandril", cfg)
+    fn = net.apply  # on float64 images (reward_fn's uint8 input is cast to float32)
+    keys = jax.random.split(jax.random.key(1), 3)
+    images = jax.random.uniform(keys[0], (2, 80, 80, 3), jnp.float64)
+    counts = [15.0 * jax.random.dirichlet(k, jnp.ones(400)) for k in keys[1:]]
+    task = maml.MetaTask(train=maml.IRLTarget(images[0], mdp.init, counts[0]),
+                         test=maml.IRLTarget(images[1], mdp.init, counts[1]))
+
+    @jax.jit
+    def f(c):  # the meta-loss as a function of the 5 log-scales
+        p = {"params": {k: {**v, "log_scale": c[i]}
+                        for i, (k, v) in enumerate(sorted(params["params"].items()))}}
+        return maml.meta_loss(p, mdp, fn, task, inner_steps=1, inner_lr=0.5)
+
+    c = jnp.linspace(-0.3, 0.3, 5)
+    grad = jax.grad(f)(c)
+    eps = 1e-5
+    fd = np.array([(f(c + eps * e) - f(c - eps * e)) / (2 * eps) for e in np.eye(5)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
+    assert np.abs(fd).min() > 1e-6  # every layer's scale moves the meta-loss
+
+
 def _tiny_problem():
     mdp = grid_mdp(3, 3, moves=8, horizon=4)
     feats = jax.random.normal(jax.random.key(0), (9, 3))

@@ -40,6 +40,10 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"param_ema": 1.0})
     with pytest.raises(ValueError, match="for SpriteWorld's square grid"):
         config.from_dict({"augment": "flip", "env": "houses"})
+    with pytest.raises(ValueError, match="layer_scales must be true or false"):
+        config.from_dict({"layer_scales": 1})
+    with pytest.raises(ValueError, match="layer_scales is for SpriteWorld"):
+        config.from_dict({"layer_scales": True, "env": "houses"})
     with pytest.raises(ValueError, match="equivariant must be true or false"):
         config.from_dict({"equivariant": "yes"})
     with pytest.raises(ValueError, match="equivariant is for SpriteWorld"):

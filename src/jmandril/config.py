@@ -35,6 +35,10 @@ class Config:
       so that its reward map moves with the image exactly (the demo-conditional net's
       too, its demo channel moving with them; the LSTM's map is not transformed, so
       only its CNN is averaged); 8x the CNN's cost.
+    layer_scales: MandRIL's CNN gets a learned scalar scale per layer (`nets.Conv`),
+      which is a per-layer step size of its inner SGD, so that meta-training learns
+      how far one inner step moves each layer (Meta-SGD / MAML++ style, one rate per
+      layer). The baselines learn no adaptation rule, so their nets are unchanged.
     """
 
     description: str = ""
@@ -68,6 +72,7 @@ class Config:
     task_map: str = "unroll"
     augment: str = "none"
     equivariant: bool = False
+    layer_scales: bool = False
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
@@ -122,6 +127,11 @@ class Config:
         elif self.augment != "none" and self.env != "spriteworld":
             problems.append(f"augment {self.augment!r} is for SpriteWorld's square grid; "
                             f"use 'none' with env {self.env!r}")
+        if not isinstance(self.layer_scales, bool):
+            problems.append(f"layer_scales must be true or false, got {self.layer_scales!r}")
+        elif self.layer_scales and self.env != "spriteworld":
+            problems.append("layer_scales is for SpriteWorld's MandRIL CNN; use false with "
+                            f"env {self.env!r}")
         if not isinstance(self.equivariant, bool):
             problems.append(f"equivariant must be true or false, got {self.equivariant!r}")
         elif self.equivariant and self.env != "spriteworld":

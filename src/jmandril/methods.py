@@ -73,7 +73,8 @@ def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit
 def make_net(method: str, cfg: Config):
     widths, eq = tuple(cfg.widths), cfg.equivariant
     if method in ("mandril", "pretrain"):
-        return nets.RewardCNN(widths, equivariant=eq)
+        scales = cfg.layer_scales and method == "mandril"  # a learned inner rate per layer
+        return nets.RewardCNN(widths, equivariant=eq, layer_scales=scales)
     if method == "democond":
         return nets.DemoConditionalCNN(widths, equivariant=eq)
     if method == "lstm":

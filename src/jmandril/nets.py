@@ -99,6 +99,12 @@ class Conv(nn.Module):
       stride: stride in both directions.
       padding: zero padding on each side.
       use_bias: whether to add a learned bias.
+      scaled: multiply the layer (kernel and bias) by exp(log_scale), a learned scalar
+        from 0. Under plain SGD this sets the layer's effective step size: a step of
+        beta on the raw kernel U moves the used kernel exp(c) U by beta exp(2c) times
+        its gradient. So MAML, which meta-learns c, learns a step size per layer for
+        its inner SGD rule (as Meta-SGD and MAML++ learn theirs), with the inner rule
+        and its evaluation unchanged.
     """
 
     features: int
@@ -106,16 +112,19 @@ class Conv(nn.Module):
     stride: int = 1
     padding: int = 0
     use_bias: bool = True
+    scaled: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k = self.kernel_size
         kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features), jnp.float32)
-        y = conv2d(x, kernel.astype(x.dtype), self.stride, self.padding)
+        scale = (jnp.exp(self.param("log_scale", nn.initializers.zeros, (), jnp.float32))
+                 if self.scaled else 1.0)
+        y = conv2d(x, (scale * kernel).astype(x.dtype), self.stride, self.padding)
         if not self.use_bias:
             return y
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
-        return y + bias.astype(x.dtype)
+        return y + (scale * bias).astype(x.dtype)
 
 
 class RewardCNN(nn.Module):
@@ -130,26 +139,30 @@ class RewardCNN(nn.Module):
       equivariant: average the CNN over the grid's 8 rotations and mirrors (run on
         each transformed image, mapped back): the reward map then moves with the image
         exactly (`envs.spriteworld.symmetry`), at 8 times the CNN's cost.
+      layer_scales: a learned scale per layer (`Conv.scaled`), i.e. a per-layer step
+        size of the SGD that adapts it.
     """
 
     widths: Sequence[int] = (256, 128, 64, 64)
     equivariant: bool = False
+    layer_scales: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400]."""
         chex.assert_rank(image, 3)
         w1, w2, w3, w4 = self.widths
+        conv = functools.partial(Conv, scaled=self.layer_scales)
         x = symmetry.orbit(image) if self.equivariant else image[None]
-        x = nn.relu(Conv(w1, 8, stride=2, padding=3)(x))
-        x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
-        x = nn.relu(Conv(w3, 3, padding=1)(x))
-        x = nn.relu(Conv(w4, 3, padding=1)(x))
+        x = nn.relu(conv(w1, 8, stride=2, padding=3)(x))
+        x = nn.relu(conv(w2, 4, stride=2, padding=1)(x))
+        x = nn.relu(conv(w3, 3, padding=1)(x))
+        x = nn.relu(conv(w4, 3, padding=1)(x))
         # No bias on the reward: with a fixed horizon the MaxEnt loss is invariant to a
         # constant shift of the reward, so that bias's gradient is exactly zero in
         # theory and rounding noise in practice, which Adam's normalised steps would
         # turn into a random walk (and runs on different device counts would differ).
-        x = Conv(1, 1, use_bias=False)(x)
+        x = conv(1, 1, use_bias=False)(x)
         if self.equivariant:
             return symmetry.pull_back(x.reshape(x.shape[0], -1)).mean(0)
         return x.reshape(-1)
