@@ -3,6 +3,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax.flatten_util import ravel_pytree
 
@@ -208,6 +209,23 @@ def test_meta_gradient_matches_finite_differences(inner_steps):
     fd = np.array([(f(unravel(flat + eps * e)) - f(unravel(flat - eps * e))) / (2 * eps)
                    for e in np.eye(flat.size)])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_inner_loop_and_meta_test_sgd_leave_the_meta_only_leaves_alone():
+    mdp, reward_fn, theta, task = _tiny_problem()
+    theta = {**theta, "log_scale": jnp.asarray(0.3)}
+    scaled = lambda th, x: jnp.exp(th["log_scale"]) * reward_fn(th, x)  # noqa: E731
+    assert maml.meta_only(theta) == {"w1": False, "w2": False, "log_scale": True}
+    g = jax.grad(maml.irl_loss)(theta, mdp, scaled, task.train)
+    assert abs(float(g["log_scale"])) > 1e-3  # it would move, were it adapted
+    phi = maml.adapt(theta, mdp, scaled, task.train, inner_steps=1, inner_lr=0.2)
+    assert float(phi["log_scale"]) == 0.3
+    for k in ("w1", "w2"):
+        np.testing.assert_allclose(phi[k], theta[k] - 0.2 * g[k], rtol=1e-12)
+    tx = maml.inner_sgd(0.2)  # what meta-test adaptation runs: the same step
+    updates, _ = tx.update(g, tx.init(theta), theta)
+    for k, v in optax.apply_updates(theta, updates).items():
+        np.testing.assert_allclose(v, phi[k], rtol=1e-12)
 
 
 def test_first_and_second_order_meta_gradients_differ():

@@ -44,6 +44,10 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"layer_scales": 1})
     with pytest.raises(ValueError, match="layer_scales is for SpriteWorld"):
         config.from_dict({"layer_scales": True, "env": "houses"})
+    with pytest.raises(ValueError, match="layer_scale_lr must be >= 0"):
+        config.from_dict({"layer_scales": True, "layer_scale_lr": -1e-3})
+    with pytest.raises(ValueError, match="set layer_scales to true"):
+        config.from_dict({"layer_scale_lr": 1e-2})
     with pytest.raises(ValueError, match="equivariant must be true or false"):
         config.from_dict({"equivariant": "yes"})
     with pytest.raises(ValueError, match="equivariant is for SpriteWorld"):
@@ -644,3 +648,18 @@ def test_expert_starts_target_is_the_demos_in_expectation(data_dir):
         assert ok, f"seed {seed}: the augmented target is not a symmetry of the plain one"
         moved_any |= 0 not in ok
     assert moved_any
+
+
+def test_a_layer_scales_run_moves_its_log_scales_at_their_own_rate(data_dir, tmp_path):
+    # Adam's first step moves every leaf whose gradient is nonzero by its rate exactly:
+    # the kernels by outer_lr at most, the log-scales by layer_scale_lr.
+    cfg = _cfg(meta_steps=1, eval_every=1, checkpoint_every=1, layer_scales=True,
+               layer_scale_lr=0.1)
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "run"),
+                progress=False)
+    _, _, params = train.load_params(str(tmp_path / "run"), "latest")
+    init = methods.init_params("mandril", cfg, jax.random.fold_in(jax.random.key(cfg.seed), 0))
+    for name, layer in params["params"].items():
+        np.testing.assert_allclose(abs(float(layer["log_scale"])), 0.1, rtol=1e-4)
+        step = np.abs(np.asarray(layer["kernel"]) - np.asarray(init["params"][name]["kernel"]))
+        assert step.max() <= cfg.outer_lr * (1 + 1e-4) and step.max() > 0.5 * cfg.outer_lr

@@ -36,9 +36,11 @@ class Config:
       too, its demo channel moving with them; the LSTM's map is not transformed, so
       only its CNN is averaged); 8x the CNN's cost.
     layer_scales: MandRIL's CNN gets a learned scalar scale per layer (`nets.Conv`),
-      which is a per-layer step size of its inner SGD, so that meta-training learns
-      how far one inner step moves each layer (Meta-SGD / MAML++ style, one rate per
-      layer). The baselines learn no adaptation rule, so their nets are unchanged.
+      which its inner SGD does not adapt and which is then a per-layer step size of
+      it, so that meta-training learns how far one inner step moves each layer
+      (Meta-SGD / MAML++ style, one rate per layer); the outer Adam moves the
+      log-scales at `layer_scale_lr` (0: outer_lr). The baselines learn no
+      adaptation rule, so their nets are unchanged.
     """
 
     description: str = ""
@@ -73,6 +75,7 @@ class Config:
     augment: str = "none"
     equivariant: bool = False
     layer_scales: bool = False
+    layer_scale_lr: float = 0.0
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
@@ -132,6 +135,11 @@ class Config:
         elif self.layer_scales and self.env != "spriteworld":
             problems.append("layer_scales is for SpriteWorld's MandRIL CNN; use false with "
                             f"env {self.env!r}")
+        if not float(self.layer_scale_lr) >= 0:
+            problems.append(f"layer_scale_lr must be >= 0, got {self.layer_scale_lr!r}")
+        elif self.layer_scale_lr and not self.layer_scales:
+            problems.append("layer_scale_lr is the step size of the layer scales; set "
+                            "layer_scales to true, or layer_scale_lr to 0")
         if not isinstance(self.equivariant, bool):
             problems.append(f"equivariant must be true or false, got {self.equivariant!r}")
         elif self.equivariant and self.env != "spriteworld":

@@ -284,7 +284,7 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.Simp
     """
     mdp = task_lib.spriteworld_mdp()
     fn = methods.reward_fn(method, cfg)
-    tx = optax.sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
 
     @jax.jit
     def step(params, opt_state, targets):
@@ -466,7 +466,7 @@ def adapted_rewards(
     if params is None:
         params = methods.init_params(method, cfg, key)
     target = maml.demo_target(mdp, data.image[task, 0], data.demo_states[task, 0, :num_demos])
-    tx = optax.sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
     state = tx.init(params)
     step = jax.jit(lambda p, s: _sgd_step(tx, p, s, mdp, fn, target))
     before = np.asarray(fn(params, data.image[task, 1]))

@@ -21,6 +21,7 @@ from collections.abc import Callable
 import chex
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from jmandril import irl
@@ -53,6 +54,22 @@ class MetaTask:
 
 RewardFn = Callable[[chex.ArrayTree, chex.ArrayTree], jax.Array]  # (params, inputs) -> [S]
 
+# Parameters of this name are meta-learned and never adapted: the per-layer log-scales
+# of `nets.Conv(scaled=True)`, which set each layer's inner step size.
+META_ONLY = "log_scale"
+
+
+def meta_only(params: chex.ArrayTree) -> chex.ArrayTree:
+    """A tree of bools like `params`: True at the leaves the inner loop leaves alone."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: getattr(path[-1], "key", None) == META_ONLY, params)
+
+
+def inner_sgd(lr: float) -> optax.GradientTransformation:
+    """The inner rule as an optax transform: SGD at `lr` on every leaf but the
+    meta-only ones (`meta_only`), which stay put. Meta-test adaptation uses it."""
+    return optax.chain(optax.sgd(lr), optax.masked(optax.set_to_zero(), meta_only))
+
 
 def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array) -> IRLTarget:
     """Builds the target of demos [N, T+1]: their start distribution and counts."""
@@ -83,15 +100,18 @@ def adapt(
 ) -> chex.ArrayTree:
     """Runs `inner_steps` of plain SGD on the MaxEnt loss of `target` (Eq. 10).
 
-    With `first_order`, the inner gradients are treated as constants, so a
-    meta-gradient through this function is FOMAML's.
+    The meta-only leaves (`meta_only`: per-layer step sizes) are not adapted. With
+    `first_order`, the inner gradients are treated as constants, so a meta-gradient
+    through this function is FOMAML's.
     """
     grad_fn = jax.grad(irl_loss)
+    frozen = meta_only(params)
     for _ in range(inner_steps):  # k is small and static: unrolled
         grads = grad_fn(params, mdp, reward_fn, target)
         if first_order:
             grads = jax.lax.stop_gradient(grads)
-        params = jax.tree_util.tree_map(lambda p, g: p - inner_lr * g, params, grads)
+        params = jax.tree_util.tree_map(
+            lambda p, g, f: p if f else p - inner_lr * g, params, grads, frozen)
     return params
 
 
@@ -203,6 +223,9 @@ __all__ = [
     "demo_target",
     "irl_loss",
     "adapt",
+    "inner_sgd",
+    "meta_only",
+    "META_ONLY",
     "meta_loss",
     "batch_meta_loss",
 ]

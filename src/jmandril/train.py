@@ -24,7 +24,7 @@ import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
 from jmandril import config as config_lib
-from jmandril import evaluate, methods, parallel
+from jmandril import evaluate, maml, methods, parallel
 from jmandril.config import METHODS, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.io import DataError, write_json
@@ -62,13 +62,17 @@ def track_param_ema(decay: float) -> optax.GradientTransformation:
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     """Adam at alpha (constant, or cosine-decayed to 0 over meta_steps) with optional
-    global-norm clipping and l2 weight decay, and (cfg.param_ema > 0) the parameters'
+    global-norm clipping and l2 weight decay, the layer scales' own rate
+    (cfg.layer_scale_lr, decayed alike), and (cfg.param_ema > 0) the parameters'
     moving average tracked in the optimiser state (`track_param_ema`)."""
     parts = [optax.clip_by_global_norm(cfg.clip_norm)] if cfg.clip_norm else []
     parts += [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
     lr = (optax.cosine_decay_schedule(cfg.outer_lr, cfg.meta_steps)
           if cfg.outer_schedule == "cosine" else cfg.outer_lr)
     parts.append(optax.adam(lr))
+    if cfg.layer_scale_lr:  # Adam's steps scale with its rate: the log-scales' own rate
+        parts.append(optax.masked(optax.scale(cfg.layer_scale_lr / cfg.outer_lr),
+                                  maml.meta_only))
     parts += [track_param_ema(cfg.param_ema)] if cfg.param_ema else []
     return optax.chain(*parts)
 
