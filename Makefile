@@ -46,4 +46,4 @@ bench-houses: $(STAMP)
 	$(BIN)/jmandril bench houses --json
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .ruff_cache
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache .cache

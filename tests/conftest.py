@@ -2,10 +2,21 @@
 float32 behaviour is tested by building MDPs and rewards with dtype=float32."""
 
 import itertools
+import os
+from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# XLA compiles dominate the suite's time, and many tests compile the same programs (the
+# tiny training config, the planners). JAX's persistent compilation cache lets later
+# tests, the other xdist worker and the subprocess checks reuse them; set before jax is
+# imported so that subprocesses inherit it. An entry's key holds the program, the
+# compile options and the jax version, so a stale one is never used.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(__file__).resolve().parents[1] / ".cache" / "jax-tests"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
