@@ -99,12 +99,12 @@ class Conv(nn.Module):
       stride: stride in both directions.
       padding: zero padding on each side.
       use_bias: whether to add a learned bias.
-      scaled: multiply the layer (kernel and bias) by exp(c), c = "log_scale" a learned
-        scalar from 0. Under SGD that leaves c alone (`maml.META_ONLY`), c is the
-        layer's step size: a step of beta on the raw kernel U moves the used kernel
-        exp(c) U by beta exp(2c) times its gradient. So MAML, which meta-learns c,
-        learns a step size per layer for its inner rule (as Meta-SGD and MAML++ learn
-        theirs).
+      scaled: multiply the layer (kernel and bias) by exp(c), with c ("log_scale") a
+        learned scalar from 0. Under an SGD that leaves c alone (`maml.inner_sgd`,
+        `maml.adapt`), c sets the layer's step size: a step of beta on the raw kernel
+        U moves the used kernel exp(c) U by beta exp(2c) times its gradient. So MAML,
+        which meta-learns c, learns a step size per layer for its inner rule (as
+        Meta-SGD and MAML++ learn theirs).
     """
 
     features: int
