@@ -105,13 +105,14 @@ def adapt(
     through this function is FOMAML's.
     """
     grad_fn = jax.grad(irl_loss)
-    frozen = meta_only(params)
+    tx = inner_sgd(inner_lr)  # stateless: one rule for training and meta-test
+    state = tx.init(params)
     for _ in range(inner_steps):  # k is small and static: unrolled
         grads = grad_fn(params, mdp, reward_fn, target)
         if first_order:
             grads = jax.lax.stop_gradient(grads)
-        params = jax.tree_util.tree_map(
-            lambda p, g, f: p if f else p - inner_lr * g, params, grads, frozen)
+        updates, _ = tx.update(grads, state, params)
+        params = optax.apply_updates(params, updates)
     return params
 
 
