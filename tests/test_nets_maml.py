@@ -142,6 +142,47 @@ def test_layer_scales_multiply_each_layer_and_are_its_sgd_step_size():
                 rtol=1e-9, atol=1e-12)
 
 
+def test_the_terrain_input_norm_standardises_the_terrain_and_is_an_affine_first_layer():
+    from jmandril import config, methods
+    from jmandril.envs.spriteworld import terrain
+
+    tiles = terrain.TILE_RGB.reshape(-1, 3).astype(np.float64) / 255  # every terrain pixel
+    x = np.asarray(nets.image_to_input(jnp.asarray(terrain.TILE_RGB), "terrain")).reshape(-1, 3)
+    np.testing.assert_allclose(x.mean(0), 0, atol=1e-5)
+    np.testing.assert_allclose(x.std(0), 1, rtol=1e-5)
+    dirt_sand = np.array([165, 130, 85]) / 255  # a hand-picked pixel colour
+    np.testing.assert_allclose(
+        nets.image_to_input(jnp.array([[[165, 130, 85]]], jnp.uint8), "terrain")[0, 0],
+        (dirt_sand - tiles.mean(0)) / tiles.std(0), rtol=1e-5)
+    with pytest.raises(ValueError, match="input norm must be one of"):
+        nets.image_to_input(jnp.zeros((2, 2, 3), jnp.uint8), "imagenet")
+
+    # The config routes it to every method's net.
+    image = jax.random.randint(jax.random.key(0), (80, 80, 3), 0, 256).astype(jnp.uint8)
+    cfg = config.Config(widths=(4, 4, 4, 4), input_norm="terrain")
+    params = methods.init_params("mandril", cfg, jax.random.key(1))
+    standardised = (image / 255 - tiles.mean(0)) / tiles.std(0)
+    np.testing.assert_allclose(
+        methods.reward_fn("mandril", cfg)(params, image),
+        nets.RewardCNN((4, 4, 4, 4)).apply(params, jnp.asarray(standardised, jnp.float32)),
+        rtol=1e-4, atol=1e-5)
+
+    # Away from the zero padding, the first layer on the standardised image is a first
+    # layer on the [0, 1] image with kernel K / std and bias b - sum(K mean / std).
+    layer = nets.Conv(5, 8, stride=2, padding=3)
+    unit = nets.image_to_input(image[None], "unit").astype(jnp.float64)
+    p = jax.tree.map(lambda a: a.astype(jnp.float64), layer.init(jax.random.key(2), unit))
+    p = {"params": {**p["params"], "bias": jnp.arange(5.0)}}
+    k, b = p["params"]["kernel"], p["params"]["bias"]
+    k_unit = k / tiles.std(0)[None, None, :, None]
+    b_unit = b - jnp.einsum("hwcf,c->f", k_unit, tiles.mean(0))
+    ours = layer.apply(p, (unit - tiles.mean(0)) / tiles.std(0))
+    theirs = layer.apply({"params": {"kernel": k_unit, "bias": b_unit}}, unit)
+    # Output i reads input rows 2i - 3 ... 2i + 4: inside the 80 px for i in 2 ... 37.
+    np.testing.assert_allclose(ours[:, 2:38, 2:38], theirs[:, 2:38, 2:38], rtol=1e-9)
+    assert not np.allclose(ours[:, 0], theirs[:, 0])  # the padding is where they differ
+
+
 def test_the_meta_gradient_of_the_layer_scales_matches_finite_differences():
     from jmandril import config, methods
     from jmandril.envs.spriteworld import task as task_lib

@@ -48,6 +48,10 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"layer_scales": True, "layer_scale_lr": -1e-3})
     with pytest.raises(ValueError, match="set layer_scales to true"):
         config.from_dict({"layer_scale_lr": 1e-2})
+    with pytest.raises(ValueError, match="input_norm must be 'unit' or 'terrain'"):
+        config.from_dict({"input_norm": "imagenet"})
+    with pytest.raises(ValueError, match="is for SpriteWorld's images"):
+        config.from_dict({"input_norm": "terrain", "env": "houses"})
     with pytest.raises(ValueError, match="equivariant must be true or false"):
         config.from_dict({"equivariant": "yes"})
     with pytest.raises(ValueError, match="equivariant is for SpriteWorld"):

@@ -41,6 +41,9 @@ class Config:
       (Meta-SGD / MAML++ style, one rate per layer); the outer Adam moves the
       log-scales at `layer_scale_lr` (0: outer_lr). The baselines learn no
       adaptation rule, so their nets are unchanged.
+    input_norm: how every method's net sees the image (`nets.image_to_input`):
+      "unit" (pixels in [0, 1]) or "terrain" (each channel standardised by the
+      terrain tiles' mean and spread, so the terrain is near 0).
     """
 
     description: str = ""
@@ -76,6 +79,7 @@ class Config:
     equivariant: bool = False
     layer_scales: bool = False
     layer_scale_lr: float = 0.0
+    input_norm: str = "unit"
     task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
     lstm_hidden: int = 128
     lstm_embedding: int = 64
@@ -140,6 +144,11 @@ class Config:
         elif self.layer_scale_lr and not self.layer_scales:
             problems.append("layer_scale_lr is the step size of the layer scales; set "
                             "layer_scales to true, or layer_scale_lr to 0")
+        if self.input_norm not in ("unit", "terrain"):
+            problems.append(f"input_norm must be 'unit' or 'terrain', got {self.input_norm!r}")
+        elif self.input_norm != "unit" and self.env != "spriteworld":
+            problems.append(f"input_norm {self.input_norm!r} is for SpriteWorld's images; "
+                            f"use 'unit' with env {self.env!r}")
         if not isinstance(self.equivariant, bool):
             problems.append(f"equivariant must be true or false, got {self.equivariant!r}")
         elif self.equivariant and self.env != "spriteworld":

@@ -89,11 +89,11 @@ def is_conditional(method: str) -> bool:
 
 def reward_fn(method: str, cfg: Config):
     """Returns (params, inputs) -> reward [S] for the method's net."""
-    net = make_net(method, cfg)
+    net, norm = make_net(method, cfg), cfg.input_norm
     if is_conditional(method):
-        return lambda params, inputs: net.apply(params, nets.image_to_input(inputs[0]),
-                                                inputs[1])
-    return lambda params, image: net.apply(params, nets.image_to_input(image))
+        return lambda params, inputs: net.apply(
+            params, nets.image_to_input(inputs[0], norm), inputs[1])
+    return lambda params, image: net.apply(params, nets.image_to_input(image, norm))
 
 
 def init_params(method: str, cfg: Config, key: jax.Array):

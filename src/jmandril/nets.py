@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jmandril.envs.spriteworld import symmetry
+from jmandril.envs.spriteworld import symmetry, terrain
 
 GLOROT = nn.initializers.glorot_uniform()
 _DN = ("NHWC", "HWIO", "NHWC")
@@ -225,9 +225,30 @@ class LSTMConditionalCNN(nn.Module):
             jnp.concatenate([image, channel], axis=-1))
 
 
-def image_to_input(image: jax.Array) -> jax.Array:
-    """Maps a uint8 image [..., 80, 80, 3] to float32 in [0, 1]."""
-    return image.astype(jnp.float32) / 255.0
+# The terrain tiles' per-channel pixel mean and standard deviation, in [0, 1] units.
+TERRAIN_MEAN = terrain.TILE_RGB.reshape(-1, 3).mean(0) / 255.0
+TERRAIN_STD = terrain.TILE_RGB.reshape(-1, 3).std(0) / 255.0
+INPUT_NORMS = ("unit", "terrain")
+
+
+def image_to_input(image: jax.Array, norm: str = "unit") -> jax.Array:
+    """Maps a uint8 image [..., 80, 80, 3] to float32.
+
+    norm: "unit" scales to [0, 1]; "terrain" then standardises each channel by the
+      terrain tiles' mean and spread (`TERRAIN_MEAN`, `TERRAIN_STD`), so the terrain,
+      most of every image, is near 0 and a unit is its difference from it. Away from
+      the zero padding this is the same function class (the first layer's kernel and
+      bias absorb the affine map), but the gradient of a first-layer kernel is then
+      the centred patch, not the raw one whose common offset every cell shares: an
+      inner step that lifts one unit moves the terrain with it less.
+    """
+    x = image.astype(jnp.float32) / 255.0
+    if norm == "unit":
+        return x
+    if norm == "terrain":
+        return (x - jnp.asarray(TERRAIN_MEAN, jnp.float32)) / jnp.asarray(TERRAIN_STD,
+                                                                          jnp.float32)
+    raise ValueError(f"input norm must be one of {INPUT_NORMS}, got {norm!r}.")
 
 
 # Houses (Table 3): Conv(16-5x5-1) Conv(32-3x3-1) MLP(32) MLP(1) on each state's panorama.
