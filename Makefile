@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint train reproduce reproduce-houses demo bench bench-houses clean
+.PHONY: install test test-slow test-all lint train reproduce reproduce-houses demo bench bench-houses clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,16 @@ lint: $(STAMP)
 # most tests wait on single-threaded XLA compiles, so two keep both cores busy.
 TEST_WORKERS ?= 2
 
+# `make test` is the tier for every change (under 10 minutes here); the slow tier holds
+# the end-to-end commands, the multi-device and multi-process runs and the paper config's
+# meta-step. CI (.ci/run) runs both.
 test: $(STAMP) lint
-	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadfile -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadfile -m slow
+
+test-all: test test-slow
 
 # Data (if missing) -> MandRIL on the cpu config -> meta-test EVD beside scratch.
 train: $(STAMP)

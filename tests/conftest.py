@@ -13,6 +13,11 @@ from pathlib import Path
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(__file__).resolve().parents[1] / ".cache" / "jax-tests"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The tests' programs are tiny, so LLVM's optimisation passes cost more than they save.
+# JAX_TEST_XLA_OPT=1 keeps the default code generation.
+if os.environ.get("JAX_TEST_XLA_OPT") != "1":
+    os.environ["XLA_FLAGS"] = " ".join(
+        filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"]))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -173,6 +173,7 @@ def test_validation_environments_lie_in_their_own_houses_and_training_never_sees
         M._train_rows(tiny_data, _cfg(val_tasks=3))
 
 
+@pytest.mark.slow
 def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_data):
     cfg = _cfg()
     data = M.to_device(M.load_fields(tiny_data, "test"))
@@ -231,6 +232,7 @@ def test_houses_config_errors_are_clear():
         E.load_splits("data/houses-cpu", -1)
 
 
+@pytest.mark.slow
 def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, capsys):
     import importlib.util
     from pathlib import Path

@@ -37,6 +37,7 @@ def eight_device_runs(data_dir, tmp_path_factory):
     return out, json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # the subprocess with 8 forced devices
 @pytest.mark.parametrize("method", ["mandril", "pretrain"])
 def test_eight_devices_equal_one_and_checkpoints_resume_across_device_counts(
         eight_device_runs, method):
@@ -46,6 +47,7 @@ def test_eight_devices_equal_one_and_checkpoints_resume_across_device_counts(
         assert diffs[method][name] < TOL, (name, diffs[method])
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one_process_with_eight_devices(eight_device_runs, data_dir,
                                                             tmp_path):
     out, _ = eight_device_runs
@@ -85,6 +87,7 @@ def _multidevice_cfg() -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in CFG.items()}
 
 
+@pytest.mark.slow  # reads the 8-device subprocess's result
 def test_impossible_device_counts_are_rejected_before_compiling(eight_device_runs):
     _, diffs = eight_device_runs
     assert "does not divide across 3 devices" in diffs["three_devices_error"]

@@ -83,6 +83,7 @@ def test_every_method_trains_checkpoints_and_logs(method, data_dir, tmp_path):
     assert all(np.isfinite(x).all() for x in _leaves(params))
 
 
+@pytest.mark.slow
 def test_the_paper_config_trains_unchanged_on_a_cpu(tmp_path):
     # The GPU config's code path (Table 2 widths, task_map vmap, no task chunks, batch
     # 16) must build and step here too; only the step counts are shortened.
@@ -368,6 +369,7 @@ def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_
     np.testing.assert_allclose(out["evd_hard"][2], ref["goal_unknown_oracle_test"], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsys):
     from jmandril import report
 
