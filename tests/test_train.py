@@ -48,7 +48,7 @@ def test_configs_in_the_repo_load_and_bad_configs_are_rejected(tmp_path):
         config.from_dict({"layer_scales": True, "layer_scale_lr": -1e-3})
     with pytest.raises(ValueError, match="set layer_scales to true"):
         config.from_dict({"layer_scale_lr": 1e-2})
-    with pytest.raises(ValueError, match="input_norm must be 'unit' or 'terrain'"):
+    with pytest.raises(ValueError, match="input_norm must be one of 'unit', 'terrain'"):
         config.from_dict({"input_norm": "imagenet"})
     with pytest.raises(ValueError, match="is for SpriteWorld's images"):
         config.from_dict({"input_norm": "terrain", "env": "houses"})

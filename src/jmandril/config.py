@@ -10,6 +10,7 @@ METHODS = ("mandril", "pretrain", "democond", "lstm")
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
 EVAL_ONLY = ("adapt_lrs", "scratch_lrs")
 D_TR = ("demos", "expert", "expert_starts")
+INPUT_NORMS = ("unit", "terrain")  # `nets.image_to_input`
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 
 
@@ -144,8 +145,9 @@ class Config:
         elif self.layer_scale_lr and not self.layer_scales:
             problems.append("layer_scale_lr is the step size of the layer scales; set "
                             "layer_scales to true, or layer_scale_lr to 0")
-        if self.input_norm not in ("unit", "terrain"):
-            problems.append(f"input_norm must be 'unit' or 'terrain', got {self.input_norm!r}")
+        if self.input_norm not in INPUT_NORMS:
+            problems.append(f"input_norm must be one of {', '.join(map(repr, INPUT_NORMS))}, "
+                            f"got {self.input_norm!r}")
         elif self.input_norm != "unit" and self.env != "spriteworld":
             problems.append(f"input_norm {self.input_norm!r} is for SpriteWorld's images; "
                             f"use 'unit' with env {self.env!r}")

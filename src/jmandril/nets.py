@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jmandril.config import INPUT_NORMS
 from jmandril.envs.spriteworld import symmetry, terrain
 
 GLOROT = nn.initializers.glorot_uniform()
@@ -228,7 +229,6 @@ class LSTMConditionalCNN(nn.Module):
 # The terrain tiles' per-channel pixel mean and standard deviation, in [0, 1] units.
 TERRAIN_MEAN = terrain.TILE_RGB.reshape(-1, 3).mean(0) / 255.0
 TERRAIN_STD = terrain.TILE_RGB.reshape(-1, 3).std(0) / 255.0
-INPUT_NORMS = ("unit", "terrain")
 
 
 def image_to_input(image: jax.Array, norm: str = "unit") -> jax.Array:
