@@ -239,8 +239,9 @@ def image_to_input(image: jax.Array, norm: str = "unit") -> jax.Array:
       most of every image, is near 0 and a unit is its difference from it. Away from
       the zero padding this is the same function class (the first layer's kernel and
       bias absorb the affine map), but the gradient of a first-layer kernel is then
-      the centred patch, not the raw one whose common offset every cell shares: an
-      inner step that lifts one unit moves the terrain with it less.
+      the centred patch, not the raw one whose common offset every cell shares, so
+      an inner step that lifts one unit was meant to move the terrain with it less.
+      (On SpriteWorld's meta-val it hedged more, not less: README, session 15.)
     """
     x = image.astype(jnp.float32) / 255.0
     if norm == "unit":
