@@ -355,6 +355,42 @@ def test_meta_val_scores_adapt_at_the_given_step_size(data_dir):
     assert default["evd_inner_steps"] != r["evd_inner_steps"]  # the rate was used
 
 
+def test_adapt_start_init_takes_the_expected_visitations_over_the_whole_start_distribution(
+        data_dir):
+    split = sw.load_split(data_dir, "meta_val")
+    data = methods.to_device(split, limit=2)
+    mdp = sw.task.spriteworld_mdp()
+    cfg = _cfg(adapt_steps=1)
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    fn = methods.reward_fn("mandril", cfg)
+    image, init, demos = data.image[0, 0], data.init[0, 0], data.demo_states[0, 0, :2]
+    reward = fn(params, image)
+    # mu_D by hand: one count per demo state s_0..s_{T-1}, averaged over the 2 demos
+    mu_d = np.zeros(mdp.num_states)
+    for d in np.asarray(demos):
+        np.add.at(mu_d, d[:-1], 0.5)
+
+    def expected(start):  # E[mu | s_0 ~ start] of the soft-optimal policy, planned apart
+        task = mdp.replace(init=start)
+        return planning.visitation_counts(task, planning.soft_value_iteration(task, reward)[1])
+
+    demo_starts = jax.nn.one_hot(demos[:, 0], mdp.num_states).mean(0)
+    for adapt_start, start in (("demos", demo_starts), ("init", init)):
+        target = evaluate.adapt_target(mdp, image, init, demos, adapt_start)
+        grad = jax.grad(lambda r, t=target: irl.maxent_nll_from_visitations(
+            mdp.replace(init=t.start), r, t.counts))(reward)
+        np.testing.assert_allclose(grad, expected(start) - mu_d, atol=1e-4)
+    assert not np.allclose(demo_starts, init)  # so the two forms are different targets
+    a, b = (evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=1,
+                                     lr=30 * cfg.inner_lr, adapt_start=s)["evd_test_hard"]
+            for s in ("demos", "init"))
+    np.testing.assert_allclose(a[:, 0], b[:, 0])  # the same prior
+    assert not np.allclose(a[:, 1], b[:, 1])  # adapted by different gradients
+    with pytest.raises(ValueError, match="adapt_start must be one of"):
+        evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=1,
+                                 lr=0.1, adapt_start="goal")
+
+
 def test_unit_value_sweep_floors_at_the_true_reward_and_ends_at_the_oracle(data_dir):
     split = sw.load_split(data_dir, "meta_val")
     data = methods.to_device(split)

@@ -5,7 +5,7 @@ steps, and of the prior (`--gaps`: and how those rewards rank the cell classes, 
 where their hard-optimal policies spend their steps).
 
     .venv/bin/python experiments/spriteworld/meta_val.py runs/a runs/b [--demos 1,5] [--gaps]
-        [--lr 3e-4,1e-3] [--worst 8] [--data DIR]
+        [--lr 3e-4,1e-3] [--worst 8] [--data DIR] [--adapt-start init]
 
 `--data` may name a larger validation set made for this (e.g. `jmandril data spriteworld
 --out data/spriteworld-val160 --seed 1 --val-tasks 160 ...`: a different seed, so none
@@ -33,6 +33,10 @@ def main() -> None:
     parser.add_argument("--lr", default="",
                         help="comma-separated SGD step sizes to adapt at (default: each "
                              "run's inner_lr)")
+    parser.add_argument("--adapt-start", choices=evaluate.ADAPT_STARTS, default="demos",
+                        help="the adaptation loss's start distribution: the demos' own "
+                             "starts (default, their likelihood) or the environment's "
+                             "(init; `evaluate.adapt_target`)")
     args = parser.parse_args()
     if args.worst < 0:
         parser.error(f"--worst must be >= 0, got {args.worst}")
@@ -49,7 +53,7 @@ def main() -> None:
         if method != "mandril":
             raise SystemExit(f"{run} is a {method} run; this scores MandRIL runs.")
         for n, lr in ((int(x), lr) for x in args.demos.split(",") for lr in rates):
-            r = evaluate.meta_val_scores(method, cfg, params, val, n, lr)
+            r = evaluate.meta_val_scores(method, cfg, params, val, n, lr, args.adapt_start)
             rate = f"  lr={lr:g}" if lr is not None else ""
             print(f"{run}  demos={n}{rate}  best step {fmt(*r['evd_best_step'])}"
                   f" @{r['best_step']:<2}"

@@ -84,6 +84,7 @@ def adapt_and_score(
     keep_rewards: bool = False,
     test_only: bool = False,
     score_steps: list[int] | None = None,
+    adapt_start: str = "demos",
 ) -> dict[str, np.ndarray]:
     """Adapts on each task's first `num_demos` training-environment demos.
 
@@ -97,6 +98,9 @@ def adapt_and_score(
       num_demos: demos to adapt on (<= half the demos stored per environment).
       steps: gradient steps; metrics are recorded before the first and after each.
       lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
+      adapt_start: the start distribution of the adaptation loss's expected term
+        (`adapt_target`): "demos" (the demos' own starts) or "init" (the
+        environment's whole start distribution).
 
     Returns:
       dict metric -> [N, K] array, K = steps + 1 (before and after each step) or, with
@@ -110,7 +114,9 @@ def adapt_and_score(
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
-    compiled = _compiled(method, cfg, float(lr), optimizer)
+    if adapt_start not in ADAPT_STARTS:
+        raise ValueError(f"adapt_start must be one of {ADAPT_STARTS}, got {adapt_start!r}.")
+    compiled = _compiled(method, cfg, float(lr), optimizer, adapt_start)
 
     if methods.is_conditional(method):
         out = compiled.score_conditional(params, data, demos, test_only)
@@ -275,8 +281,26 @@ def evd_obstacles_capped(reward: np.ndarray, cost: np.ndarray, init: np.ndarray
     return np.asarray(_hard_evds(capped, cost, init))
 
 
+ADAPT_STARTS = ("demos", "init")
+
+
+def adapt_target(mdp, image: jax.Array, init: jax.Array, demos: jax.Array,
+                 adapt_start: str = "demos") -> maml.IRLTarget:
+    """The adaptation's MaxEnt target from a training environment's demos [n, T+1].
+
+    Its gradient in the reward is E[mu | s_0 ~ start] - mu_D, with start the demos' own
+    start states ("demos", the demos' likelihood) or the environment's start
+    distribution `init` [S] ("init", Eq. 9 with the task's p(s_0): the form of the
+    meta-trained inner loss on the cached expert visitations, of which the demos'
+    counts are then an unbiased estimate).
+    """
+    target = maml.demo_target(mdp, image, demos)
+    return target.replace(start=init) if adapt_start == "init" else target
+
+
 @functools.cache
-def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.SimpleNamespace:
+def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
+              adapt_start: str = "demos") -> types.SimpleNamespace:
     """Jitted adaptation and scoring functions, built once per (method, config, rule).
 
     Data, demos and targets are arguments, not closed-over constants, so evaluating
@@ -307,7 +331,8 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str) -> types.Simp
 
     @jax.jit
     def targets(data, demos):
-        return jax.vmap(lambda i: maml.demo_target(mdp, data.image[i, 0], demos[i]))(
+        return jax.vmap(lambda i: adapt_target(mdp, data.image[i, 0], data.init[i, 0],
+                                               demos[i], adapt_start))(
             jnp.arange(data.num_tasks))
 
     @jax.jit
@@ -397,7 +422,8 @@ TAIL_EVD = 15.0
 
 
 def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
-                    num_demos: int, lr: float | None = None) -> dict:
+                    num_demos: int, lr: float | None = None,
+                    adapt_start: str = "demos") -> dict:
     """Hard EVD in the held-out environment on meta-val after adapting on `num_demos`:
     mean +- 95% CI at the best step count, after cfg.inner_steps steps, and of the prior;
     and the `reward_gaps` and `hard_policy_steps` of the prior's and the best step's
@@ -407,11 +433,11 @@ def meta_val_scores(method: str, cfg: Config, params, val: methods.DeviceSplit,
     before adapting and at the best step, the demos' steps on the goal, the best
     step's hard policy's steps on goal and obstacles, its goal and obstacle gaps to
     dirt). Floats and lists: the result is JSON-serialisable. The SGD step size is
-    `lr`, or cfg.inner_lr when None.
+    `lr`, or cfg.inner_lr when None; `adapt_start` as in `adapt_and_score`.
     """
     scores = adapt_and_score(method, cfg, params, val, num_demos=num_demos,
                              steps=cfg.adapt_steps, lr=cfg.inner_lr if lr is None else lr,
-                             keep_rewards=True)
+                             keep_rewards=True, adapt_start=adapt_start)
     evd = scores["evd_test_hard"]  # [tasks, steps + 1]
     best = pick_step(evd)
     cost, init = np.asarray(val.cost[:, 1]), np.asarray(val.init[:, 1])
