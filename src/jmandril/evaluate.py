@@ -114,8 +114,6 @@ def adapt_and_score(
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
-    if adapt_start not in ADAPT_STARTS:
-        raise ValueError(f"adapt_start must be one of {ADAPT_STARTS}, got {adapt_start!r}.")
     compiled = _compiled(method, cfg, float(lr), optimizer, adapt_start)
 
     if methods.is_conditional(method):
@@ -294,6 +292,8 @@ def adapt_target(mdp, image: jax.Array, init: jax.Array, demos: jax.Array,
     meta-trained inner loss on the cached expert visitations, of which the demos'
     counts are then an unbiased estimate).
     """
+    if adapt_start not in ADAPT_STARTS:
+        raise ValueError(f"adapt_start must be one of {ADAPT_STARTS}, got {adapt_start!r}.")
     target = maml.demo_target(mdp, image, demos)
     return target.replace(start=init) if adapt_start == "init" else target
 
