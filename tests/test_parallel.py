@@ -116,3 +116,20 @@ def test_training_strata_read_only_the_needed_rows(data_dir):
     np.testing.assert_array_equal(np.asarray(strata.image), np.asarray(full.image)[rows])
     np.testing.assert_array_equal(np.asarray(strata.expert_counts),
                                   np.asarray(full.expert_counts)[rows])
+
+
+@pytest.mark.parametrize("task_map", parallel.TASK_MAPS)
+@pytest.mark.parametrize("chunk", [0, 2, 3])
+def test_chunked_task_map_equals_a_loop_over_tasks(task_map, chunk):
+    # 5 tasks in chunks of 2 or 3 leave a shorter last chunk; `shared` reaches each.
+    xs = {"a": np.arange(10.0).reshape(5, 2), "b": np.arange(5)}
+    shared = np.float64(3.0)
+    g = parallel.chunked_task_map(lambda s, x: (s * x["a"].sum(), x["b"] + 1),
+                                  task_map=task_map, chunk=chunk)
+    total, nxt = g(shared, xs)
+    np.testing.assert_allclose(total, [3.0 * (2 * i + 2 * i + 1) for i in range(5)])
+    np.testing.assert_array_equal(nxt, np.arange(5) + 1)
+    with pytest.raises(ValueError, match="task_map must be"):
+        parallel.map_tasks(lambda x: x, xs, "pmap")
+    with pytest.raises(ValueError, match="chunk must be >= 0"):
+        parallel.chunked_task_map(lambda s, x: x, task_map=task_map, chunk=-1)

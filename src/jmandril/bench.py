@@ -5,6 +5,8 @@ Machines here are shared and noisy: compare ratios taken side by side in one run
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import platform
 import time
@@ -195,6 +197,66 @@ def bench_meta_step_devices(
     return {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
             "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
             "demos": demos, "task_map": task_map, "chunk": chunk, "by_devices": rows}
+
+
+def _random_split(key: jax.Array, shape: tuple[int, ...], demos: int):
+    """A `methods.DeviceSplit` of random SpriteWorld-shaped tasks, leading axes `shape`."""
+    from jmandril import methods
+    from jmandril.envs.spriteworld import task as task_lib
+
+    mdp = task_lib.spriteworld_mdp()
+    k = jax.random.split(key, 4)
+    S, T = mdp.num_states, mdp.horizon
+    return methods.DeviceSplit(
+        image=jax.random.randint(k[0], shape + (2, 80, 80, 3), 0, 256).astype(jnp.uint8),
+        init=jax.nn.softmax(jax.random.normal(k[1], shape + (2, S))),
+        cost=jax.random.uniform(k[2], shape + (2, S), maxval=8.0),
+        expert_counts=jnp.full(shape + (2, S), T / S),
+        demo_states=jax.random.randint(k[3], shape + (2, demos, T + 1), 0, S))
+
+
+def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = None,
+                   tasks: int = 32, repeats: int = 3) -> dict:
+    """Times each method's training step and its meta-test adaptation with the config's
+    task batching (cfg.task_map, cfg.task_chunk) beside "vmap" over every task, side by
+    side in one run, on random SpriteWorld-shaped data (no data set needed).
+
+    Training: one gradient of the method's objective over cfg.batch_size slots.
+    Adaptation: `evaluate.adapt_and_score` on `tasks` tasks, 1 demo, 2 SGD steps, the
+    test environment scored before and after each (the gradient methods only).
+    """
+    from jmandril import config as config_lib
+    from jmandril import evaluate, methods, parallel
+
+    base = config_lib.load(config)
+    names = methods_ or config_lib.METHODS
+    strata = _random_split(jax.random.key(0), (base.batch_size, 2), 4)
+    split = _random_split(jax.random.key(1), (tasks,), 2)
+    layouts = {"config": (base.task_map, base.task_chunk), "vmap": ("vmap", 0)}
+    rows = []
+    for method in names:
+        row = {"method": method}
+        for label, (task_map, chunk) in layouts.items():
+            cfg = dataclasses.replace(base, task_map=task_map, task_chunk=chunk)
+            mesh = parallel.make_mesh(1, cfg.batch_size)
+            params = parallel.replicate(methods.init_params(method, cfg, jax.random.key(2)),
+                                        mesh)
+            grad = methods.value_and_grad_fn(method, cfg, mesh)
+            step = functools.partial(grad, params, jax.random.key(3), strata)
+            row[f"train_step_s_{label}"] = median_seconds(step, repeats=repeats)  # warm: compile
+            if not methods.is_conditional(method):
+                adapt = functools.partial(
+                    evaluate.adapt_and_score, method, cfg, parallel.to_host(params), split,
+                    num_demos=1, steps=2, lr=1e-3, test_only=True)
+                row[f"adapt_s_{label}"] = median_seconds(adapt, repeats=repeats)
+        row["train_speedup"] = row["train_step_s_vmap"] / row["train_step_s_config"]
+        if "adapt_s_vmap" in row:
+            row["adapt_speedup"] = row["adapt_s_vmap"] / row["adapt_s_config"]
+        rows.append(row)
+    return {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
+            "device": str(jax.devices()[0]), "config": config, "task_map": base.task_map,
+            "task_chunk": base.task_chunk, "batch_size": base.batch_size,
+            "adapt_tasks": tasks, "by_method": rows}
 
 
 def _peak_rss_gb() -> float:

@@ -119,6 +119,29 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
         bench.print_result(result, args.json)
 
 
+def _bench_batching(args: argparse.Namespace) -> None:
+    from jmandril import bench
+
+    methods = tuple(args.methods.split(",")) if args.methods else None
+    result = bench.bench_batching(config=args.config, methods_=methods, tasks=args.tasks,
+                                  repeats=args.repeats)
+    if args.json:
+        bench.print_result(result, True)
+        return
+    print(f"{result['device']}, config {result['config']}: task_map {result['task_map']!r}, "
+          f"task_chunk {result['task_chunk']} against vmap over every task")
+    print(f"{'method':>10} {'train step s (config / vmap)':>30} {'x':>6} "
+          f"{'adapt s, ' + str(result['adapt_tasks']) + ' tasks (config / vmap)':>40} {'x':>6}")
+    for r in result["by_method"]:
+        adapt = ("-", "-")
+        if "adapt_s_vmap" in r:
+            adapt = (f"{r['adapt_s_config']:.3f} / {r['adapt_s_vmap']:.3f}",
+                     f"{r['adapt_speedup']:.2f}")
+        train = f"{r['train_step_s_config']:.3f} / {r['train_step_s_vmap']:.3f}"
+        print(f"{r['method']:>10} {train:>30} {r['train_speedup']:>6.2f} {adapt[0]:>40} "
+              f"{adapt[1]:>6}")
+
+
 def _train(args: argparse.Namespace) -> None:
     from jmandril import config, parallel
 
@@ -325,6 +348,17 @@ def build_parser() -> argparse.ArgumentParser:
                            "(on a CPU, that many forced host devices sharing the cores)")
     meta.add_argument("--json", action="store_true")
     meta.set_defaults(func=_bench_meta_step)
+
+    batching = bench_cases.add_parser(
+        "batching", help="each method's training step and meta-test adaptation with the "
+                         "config's task batching beside vmap")
+    batching.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
+    batching.add_argument("--methods", default=None,
+                          help="comma-separated (default: mandril,pretrain,democond,lstm)")
+    batching.add_argument("--tasks", type=int, default=32, help="meta-test tasks adapted at once")
+    batching.add_argument("--repeats", type=int, default=3)
+    batching.add_argument("--json", action="store_true")
+    batching.set_defaults(func=_bench_batching)
 
     from jmandril.config import METHODS
 

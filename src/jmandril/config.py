@@ -27,7 +27,8 @@ class Config:
     d_test: "same_env" (20 other demos of the training environment, disjoint from
       D_tr) or "other_env" (the cached expert visitations of the task's second
       environment: the same units at new positions, as meta-test is scored).
-    task_map: how a meta-batch is batched, see `maml.batch_meta_loss`.
+    task_map: how tasks are batched, in a meta-batch and at meta-test adaptation
+      (`parallel.map_tasks`; see `maml.batch_meta_loss`).
     augment: training-time augmentation of each drawn task by the grid's symmetries
       (`envs.spriteworld.symmetry`): "none", "flip" (a mirror, half the time) or
       "dihedral" (one of the 8 rotations and mirrors); both environments of a task
@@ -81,7 +82,9 @@ class Config:
     layer_scales: bool = False
     layer_scale_lr: float = 0.0
     input_norm: str = "unit"
-    task_chunk: int = 0  # MandRIL tasks per compiled call; 0: the whole batch at once
+    # Tasks per compiled call, in training (slots per device) and at meta-test
+    # adaptation; 0: the whole batch (or split) at once.
+    task_chunk: int = 0
     lstm_hidden: int = 128
     lstm_embedding: int = 64
     # Houses baselines (methods_houses): per-task IRL's momentum; BC / DAgger.

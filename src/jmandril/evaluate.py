@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jmandril import irl, maml, methods, planning
+from jmandril import irl, maml, methods, parallel, planning
 from jmandril.config import Config
 from jmandril.envs.spriteworld import task as task_lib
 from jmandril.envs.spriteworld import terrain as terrain_lib
@@ -305,29 +305,45 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
 
     Data, demos and targets are arguments, not closed-over constants, so evaluating
     more splits and demo counts reuses the compiled code (same shapes: no retrace).
+    Tasks are batched as in training (cfg.task_map, cfg.task_chunk tasks per call,
+    `parallel.chunked_task_map`): adapted parameters differ per task, and on XLA:CPU
+    a vmap over them makes grouped convolutions, about 6 times slower than "unroll"
+    (`jmandril bench adapt`).
     """
     mdp = task_lib.spriteworld_mdp()
     fn = methods.reward_fn(method, cfg)
     tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    per_task = functools.partial(parallel.chunked_task_map, task_map=cfg.task_map,
+                                 chunk=cfg.task_chunk)
 
-    @jax.jit
+    def one_step(_, x):
+        p, s, t = x
+        g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
+        upd, s = tx.update(g, s, p)
+        return optax.apply_updates(p, upd), s
+
+    step_tasks = per_task(one_step)
+
     def step(params, opt_state, targets):
-        def one(p, s, t):
-            g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
-            upd, s = tx.update(g, s, p)
-            return optax.apply_updates(p, upd), s
-        return jax.vmap(one)(params, opt_state, targets)
+        return step_tasks(None, (params, opt_state, targets))
 
-    @functools.partial(jax.jit, static_argnums=2)
+    def scorer(test_only, conditional):
+        def one(shared, x):
+            if conditional:
+                (params, data), (i, demos_i) = shared, x
+                return _score(fn, params, data, i, lambda e: (data.image[i, e], demos_i),
+                              test_only)
+            data, (p, i) = shared, x
+            return _score(fn, p, data, i, lambda e: data.image[i, e], test_only)
+        return per_task(one)
+
+    scorers = {(t, c): scorer(t, c) for t in (False, True) for c in (False, True)}
+
     def score(params, data, test_only):
-        return jax.vmap(lambda p, i: _score(fn, p, data, i, lambda e: data.image[i, e],
-                                            test_only))(params, jnp.arange(data.num_tasks))
+        return scorers[test_only, False](data, (params, jnp.arange(data.num_tasks)))
 
-    @functools.partial(jax.jit, static_argnums=3)
     def score_conditional(params, data, demos, test_only):
-        return jax.vmap(lambda i: _score(
-            fn, params, data, i, lambda e: (data.image[i, e], demos[i]), test_only))(
-            jnp.arange(data.num_tasks))
+        return scorers[test_only, True]((params, data), (jnp.arange(data.num_tasks), demos))
 
     @jax.jit
     def targets(data, demos):
@@ -335,9 +351,10 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
                                                demos[i], adapt_start))(
             jnp.arange(data.num_tasks))
 
-    @jax.jit
+    rewards = per_task(lambda data, x: fn(x[0], data.image[x[1], 1]))
+
     def test_rewards(params, data):
-        return jax.vmap(lambda p, i: fn(p, data.image[i, 1]))(params, jnp.arange(data.num_tasks))
+        return rewards(data, (params, jnp.arange(data.num_tasks)))
 
     return types.SimpleNamespace(tx=tx, step=step, score=score, test_rewards=test_rewards,
                                  score_conditional=score_conditional, targets=targets)

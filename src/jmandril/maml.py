@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from jmandril import irl
+from jmandril import irl, parallel
 from jmandril.mdp import TabularMDP
 
 
@@ -157,18 +157,7 @@ def batch_meta_loss(
         return meta_loss(params, mdp, reward_fn, task, inner_steps=inner_steps,
                          inner_lr=inner_lr, first_order=first_order)
 
-    if task_map == "vmap":
-        losses = jax.vmap(fn, in_axes=(None, 0))(params, tasks)
-    elif task_map == "map":
-        losses = jax.lax.map(lambda t: fn(params, t), tasks)
-    elif task_map == "unroll":
-        size = jax.tree_util.tree_leaves(tasks)[0].shape[0]
-        losses = jnp.stack([
-            fn(params, jax.tree_util.tree_map(lambda x, i=i: x[i], tasks)) for i in range(size)
-        ])
-    else:
-        raise ValueError(f"task_map must be 'unroll', 'vmap' or 'map', got {task_map!r}.")
-    return jnp.mean(losses)
+    return jnp.mean(parallel.map_tasks(lambda t: fn(params, t), tasks, task_map))
 
 
 def make_meta_value_and_grad(

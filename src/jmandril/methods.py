@@ -220,12 +220,12 @@ def load_train_strata(data_dir: str, cfg: Config, mesh) -> DeviceSplit:
 def value_and_grad_fn(method: str, cfg: Config, mesh):
     """Returns f(params, key, strata) -> (loss, grads) of the method's objective.
 
-    The B slots are split over the mesh's devices (`parallel.make_value_and_grad`).
-    MandRIL runs cfg.task_chunk slots per device per compiled call (bounded memory on
-    the CPU) in a Python loop (`task_map`); the other methods, whose parameters are
-    shared by every slot, vmap their slots in one call.
+    The B slots are split over the mesh's devices (`parallel.make_value_and_grad`),
+    cfg.task_chunk slots per device per compiled call (bounded memory and compile on
+    the CPU), batched by cfg.task_map. Every method takes the config's: on XLA:CPU,
+    "unroll" runs even the baselines' steps, whose slots share their parameters, about
+    3 times faster than "vmap" (`jmandril bench train-step`).
     """
-    mandril = method == "mandril"
     return parallel.make_value_and_grad(
-        slot_loss(method, cfg), mesh, batch_size=cfg.batch_size,
-        chunk=cfg.task_chunk if mandril else 0, task_map=cfg.task_map if mandril else "vmap")
+        slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,
+        task_map=cfg.task_map)

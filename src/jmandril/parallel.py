@@ -18,6 +18,7 @@ other JAX work; the mesh then spans every process's devices.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import chex
@@ -126,6 +127,61 @@ def shard_slots(local: chex.ArrayTree, mesh: Mesh, batch_size: int) -> chex.Arra
     return jax.tree_util.tree_map(put, local)
 
 
+TASK_MAPS = ("unroll", "vmap", "map")
+
+
+def _check_task_map(task_map: str) -> None:
+    if task_map not in TASK_MAPS:
+        raise ValueError(f"task_map must be 'unroll', 'vmap' or 'map', got {task_map!r}.")
+
+
+def map_tasks(fn: Callable, xs: chex.ArrayTree, task_map: str) -> chex.ArrayTree:
+    """Applies `fn` to each slice of `xs` along its leading axis N; stacks the results.
+
+    The choice matters for speed only (see `maml.batch_meta_loss`): "vmap" batches
+    the tasks, so per-task parameters make grouped convolutions, which XLA:CPU runs
+    slowly; "unroll" traces N copies of ordinary ones (fastest on the CPU, and N
+    copies to compile); "map" (`lax.map`) compiles one, run in a loop.
+    """
+    _check_task_map(task_map)
+    if task_map == "vmap":
+        return jax.vmap(fn)(xs)
+    if task_map == "map":
+        return jax.lax.map(fn, xs)
+    size = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    outs = [fn(jax.tree_util.tree_map(lambda x, i=i: x[i], xs)) for i in range(size)]
+    return jax.tree_util.tree_map(lambda *ys: jnp.stack(ys), *outs)
+
+
+def chunked_task_map(fn: Callable, *, task_map: str, chunk: int = 0):
+    """Returns g(shared, xs) = `map_tasks(lambda x: fn(shared, x), xs, task_map)`,
+    jitted, run `chunk` tasks per compiled call in a host loop (0: all in one call).
+
+    Chunks bound what one call compiles ("unroll": `chunk` copies, not N) and holds in
+    memory; a last, shorter chunk compiles once more. `shared` (e.g. a whole data
+    split) goes to every call whole.
+    """
+    _check_task_map(task_map)
+    if chunk < 0:
+        raise ValueError(f"chunk must be >= 0, got {chunk}.")
+
+    @functools.partial(jax.jit, static_argnums=3)
+    def call(shared, xs, start, size):
+        part = jax.tree_util.tree_map(
+            lambda x: jax.lax.dynamic_slice_in_dim(x, start, size), xs)
+        return map_tasks(lambda x: fn(shared, x), part, task_map)
+
+    def g(shared, xs):
+        n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+        step = min(chunk or n, n)
+        outs = [call(shared, xs, np.int32(start), min(step, n - start))
+                for start in range(0, n, step)]
+        return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(
+            lambda *ys: jnp.concatenate(ys), *outs)
+
+    return g
+
+
 def make_value_and_grad(
     slot_loss: SlotLoss,
     mesh: Mesh,
@@ -150,18 +206,10 @@ def make_value_and_grad(
     step = min(chunk or per_device, per_device)
     if per_device % step:
         raise ValueError(f"task_chunk {step} must divide the {per_device} slots per device.")
-    if task_map not in ("unroll", "vmap", "map"):
-        raise ValueError(f"task_map must be 'unroll', 'vmap' or 'map', got {task_map!r}.")
+    _check_task_map(task_map)
 
     def local_sum(params, key, block, slots):
-        one = lambda d, j: slot_loss(params, key, d, j)  # noqa: E731
-        if task_map == "vmap":
-            losses = jax.vmap(one)(block, slots)
-        elif task_map == "map":
-            losses = jax.lax.map(lambda a: one(*a), (block, slots))
-        else:
-            losses = jnp.stack([one(jax.tree_util.tree_map(lambda x, i=i: x[i], block),
-                                    slots[i]) for i in range(step)])
+        losses = map_tasks(lambda a: slot_loss(params, key, *a), (block, slots), task_map)
         return jnp.sum(losses)
 
     def body(acc, params, key_data, data, start):
@@ -200,6 +248,9 @@ __all__ = [
     "initialize",
     "make_mesh",
     "make_value_and_grad",
+    "map_tasks",
+    "chunked_task_map",
+    "TASK_MAPS",
     "replicate",
     "to_host",
     "strata_rows",
