@@ -509,6 +509,17 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     mean, ci = diff.mean(), 1.96 * diff.std(ddof=1) / np.sqrt(len(diff))
     assert f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}" in \
         paired.splitlines()[-1].split(" | ")[2]
+    # The markdown tables (the README's) carry the same figures, the lowest method
+    # mean of each column in bold.
+    md = report.paired_table(results, markdown=True).splitlines()
+    assert md[-1].startswith("| scratch |") and f"{mean:+.2f}±{ci:.2f}" in md[-1].split(" | ")[2]
+    md = report.table(results, markdown=True).splitlines()
+    assert md[1] == "| method | new positions: 2 | new sprites: 2 |" and len(md) == 3 + 2 + 4
+    means = {n: results["methods"][n]["splits"]["test_new_sprites"]["2"]["evd_test_hard"][0]
+             for n in ("mandril", "scratch")}
+    low = min(means, key=means.get)
+    row = next(r for r in md if r.startswith(f"| {report.LABELS[low]} |"))
+    assert f"**{means[low]:.2f}±" in row
     with pytest.raises(ValueError, match="no method 'lstm'"):
         report.paired_table(results, against="lstm")
     np.testing.assert_array_equal(report.per_task(results, "mandril", "test_new_sprites", 2),
@@ -532,6 +543,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     c["tasks_evd_test_hard"][0] = float("nan")
     c["evd_test_hard"] = evaluate.mean_ci(c["tasks_evd_test_hard"])
     assert f"NaN (1/{len(c['tasks_evd_test_hard'])})" in report.table(broken)
+    assert f"NaN (1/{len(c['tasks_evd_test_hard'])})" in report.paired_table(broken)
     # Results written before session 9 kept the prior as the step curve's first entry.
     for c in old["methods"]["mandril"]["splits"]["test_new_sprites"].values():
         c["curve_evd_test_soft"] = [c.pop("prior_evd_test_soft")[0], 99.0]

@@ -246,9 +246,13 @@ def _table(args: argparse.Namespace) -> None:
 
     results = report.load_results(args.results)
     for metric in args.metric.split(","):
-        print(report.table(results, metric))
+        print(report.table(results, metric, markdown=args.markdown))
         if args.paired:
-            print(report.paired_table(results, metric, against=args.paired))
+            print(("\n" if args.markdown else "")
+                  + report.paired_table(results, metric, against=args.paired,
+                                        markdown=args.markdown))
+        if args.markdown:
+            print()
     if args.picks:
         print(report.picks(results))
 
@@ -410,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("results", help="a results.json, or the directory holding it")
     tb.add_argument("--metric", default="evd_test_hard",
                     help="comma-separated, of evd_{train,test}_{hard,soft}")
+    tb.add_argument("--markdown", action="store_true",
+                    help="GitHub markdown tables (method names spelled out, the lowest method "
+                         "mean of each column in bold), as the README's")
     tb.add_argument("--picks", action="store_true",
                     help="also print each method's meta-val-picked step size and step count")
     tb.add_argument("--paired", nargs="?", const="mandril", default=None, metavar="METHOD",

@@ -308,7 +308,7 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
     Tasks are batched as in training (cfg.task_map, cfg.task_chunk tasks per call,
     `parallel.chunked_task_map`): adapted parameters differ per task, and on XLA:CPU
     a vmap over them makes grouped convolutions, about 6 times slower than "unroll"
-    (`jmandril bench adapt`).
+    (`jmandril bench batching`).
     """
     mdp = task_lib.spriteworld_mdp()
     fn = methods.reward_fn(method, cfg)

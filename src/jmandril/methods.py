@@ -224,7 +224,7 @@ def value_and_grad_fn(method: str, cfg: Config, mesh):
     cfg.task_chunk slots per device per compiled call (bounded memory and compile on
     the CPU), batched by cfg.task_map. Every method takes the config's: on XLA:CPU,
     "unroll" runs even the baselines' steps, whose slots share their parameters, about
-    3 times faster than "vmap" (`jmandril bench train-step`).
+    3 times faster than "vmap" (`jmandril bench batching`).
     """
     return parallel.make_value_and_grad(
         slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,

@@ -216,6 +216,16 @@ def _ref_key(ref: str, env: str, kind: str) -> str:
     return f"{ref}_{env}" + ("_soft" if kind == "soft" else "")
 
 
+# A table cell: (mean, half-width of the 95% CI or None, NaN tasks, tasks).
+Cell = tuple[float, float | None, int, int]
+# A row: (name, cells per split, one per demo count, is a method (not a reference)).
+Row = tuple[str, list[list[Cell]], bool]
+
+# How `table(markdown=True)` names each method (the results key otherwise).
+LABELS = {"mandril": "MandRIL", "pretrain": "pre-train + fine-tune", "scratch": "scratch",
+          "democond": "demo-conditional", "lstm": "LSTM-conditional"}
+
+
 def _head(title: str, demos: list[str]) -> list[str]:
     """The title and the two header rows shared by the text tables."""
     header = f"{'method':>22} | " + " | ".join(
@@ -225,45 +235,102 @@ def _head(title: str, demos: list[str]) -> list[str]:
     return [title, header, sub, "-" * len(sub)]
 
 
-def _cell(cell: dict, metric: str) -> str:
-    """"mean+-ci", or how many tasks' adaptations diverged (NaN) where any did."""
+def _summary(cell: dict, metric: str) -> Cell:
     mean, ci = cell[metric]
     tasks = np.asarray(cell.get(f"tasks_{metric}", []), np.float64)
-    if not np.isfinite(mean) and len(tasks):
-        return f"{f'NaN ({np.isnan(tasks).sum()}/{len(tasks)})':>13}"
-    return f"{mean:6.2f}+-{ci:4.2f}"
+    return mean, ci, int(np.isnan(tasks).sum()), len(tasks)
 
 
-def table(results: dict, metric: str = "evd_test_hard") -> str:
-    """A plain-text table: mean +- 95% CI of `metric` per method, split and demos,
-    with the reference lines for the same environment and policy."""
+def _nan_text(cell: Cell) -> str | None:
+    """"NaN (k/N)": how many tasks' adaptations diverged, where any did."""
+    mean, _, nans, total = cell
+    return f"NaN ({nans}/{total})" if not np.isfinite(mean) and total else None
+
+
+def _table_rows(results: dict, metric: str) -> tuple[list[Row], list[str]]:
+    """The rows of `table`: every method, then the references that the results hold
+    for the metric's environment and policy; and the references they lack."""
     env, kind = _metric_parts(metric)
     demos = [str(n) for n in results["demos"]]
-    lines = _head(f"{metric} (lower is better; mean +- 95% CI)", demos)
-    for name, per in results["methods"].items():
-        cells = []
-        for split in TEST_SPLITS:
-            cells.append("  ".join(_cell(per["splits"][split][n], metric) for n in demos))
-        lines.append(f"{name:>22} | " + " | ".join(cells))
+    rows = [(name, [[_summary(per["splits"][split][n], metric) for n in demos]
+                    for split in TEST_SPLITS], True)
+            for name, per in results["methods"].items()]
     if _prior(results, TEST_SPLITS[0], env, kind) is not None:
-        cells = []
-        for split in TEST_SPLITS:
-            cells.append("  ".join(f"{_prior(results, split, env, kind):6.2f}      "
-                                   for _ in demos))
-        lines.append(f"{'ref: MandRIL prior':>22} | " + " | ".join(cells))
+        rows.append(("ref: MandRIL prior", [[(_prior(results, split, env, kind), None, 0, 0)]
+                                            * len(demos) for split in TEST_SPLITS], False))
     missing = []
     for ref in ("zero", "goal_unknown_oracle", "true"):
-        if _ref_key(ref, env, kind) not in results["references"][TEST_SPLITS[0]]:
+        key = _ref_key(ref, env, kind)
+        if key not in results["references"][TEST_SPLITS[0]]:
             missing.append(ref)
             continue
-        cells = []
-        for split in TEST_SPLITS:
-            mean, ci = results["references"][split][_ref_key(ref, env, kind)]
-            cells.append("  ".join(f"{mean:6.2f}+-{ci:4.2f}" for _ in demos))
-        lines.append(f"{'ref: ' + ref:>22} | " + " | ".join(cells))
+        rows.append((f"ref: {ref}", [[(*results["references"][split][key], 0, 0)] * len(demos)
+                                     for split in TEST_SPLITS], False))
+    return rows, missing
+
+
+def table(results: dict, metric: str = "evd_test_hard", *, markdown: bool = False) -> str:
+    """A table, plain text or (`markdown`) GitHub markdown with the lowest method mean
+    of each column in bold: mean +- 95% CI of `metric` per method, split and demos,
+    with the reference lines for the same environment and policy."""
+    _, kind = _metric_parts(metric)
+    rows, missing = _table_rows(results, metric)
+    title = f"{metric} (lower is better; mean +- 95% CI)"
+    if markdown:
+        lines = [_markdown(title, results["demos"], rows, bold_lowest=True)]
+    else:
+        lines = _head(title, [str(n) for n in results["demos"]])
+        for name, per_split, _ in rows:
+            lines.append(f"{name:>22} | " + " | ".join(
+                "  ".join(_text_cell(c) for c in split_cells) for split_cells in per_split))
     if missing:  # results written before soft references existed
         lines.append(f"(no {kind}-policy references ({', '.join(missing)}) in these results; "
                      "re-run `jmandril evaluate` to get them)")
+    return "\n".join(lines)
+
+
+def _text_cell(cell: Cell) -> str:
+    nan = _nan_text(cell)
+    if nan:
+        return f"{nan:>13}"
+    mean, ci = cell[:2]
+    # The prior has no CI: it is a mean over the demo counts.
+    return f"{mean:6.2f}      " if ci is None else f"{mean:6.2f}+-{ci:4.2f}"
+
+
+def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = False,
+              signed: bool = False) -> str:
+    """Rows as a GitHub markdown table, the title as an HTML comment above it; `signed`
+    cells (paired differences) get a sign and '*' where the CI excludes 0."""
+    header = ["method"] + [f"{label}: {n}" if j == 0 else str(n)
+                           for label in ("new positions", "new sprites")
+                           for j, n in enumerate(demos)]
+    flat = [(name, [c for split_cells in per_split for c in split_cells], is_method)
+            for name, per_split, is_method in rows]
+    lowest = {}
+    if bold_lowest:
+        for j in range(len(header) - 1):
+            means = [(cells[j][0], name) for name, cells, is_method in flat
+                     if is_method and np.isfinite(cells[j][0])]
+            lowest[j] = min(means)[1] if means else None
+
+    def text(cell: Cell) -> str:
+        nan = _nan_text(cell)
+        if nan:
+            return nan
+        mean, ci = cell[:2]
+        if ci is None:
+            return f"{mean:.2f}"
+        if signed:
+            return f"{mean:+.2f}±{ci:.2f}" + ("*" if abs(mean) > ci else "")
+        return f"{mean:.2f}±{ci:.2f}"
+
+    lines = [f"<!-- {title} -->", "| " + " | ".join(header) + " |",
+             "|" + "---|" * len(header)]
+    for name, cells, _ in flat:
+        shown = [f"**{text(c)}**" if lowest.get(j) == name else text(c)
+                 for j, c in enumerate(cells)]
+        lines.append("| " + " | ".join([LABELS.get(name, name)] + shown) + " |")
     return "\n".join(lines)
 
 
@@ -288,10 +355,12 @@ def per_task(results: dict, method: str, split: str, demos: int | str,
     return np.asarray(cell[f"tasks_{metric}"], np.float64)
 
 
-def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "mandril") -> str:
-    """A plain-text table of paired differences: each method's `metric` minus that of
-    `against`, task by task (every method is scored on the same tasks), as mean +- 95%
-    CI; '*' marks a CI that excludes 0. A positive difference means `against` is better.
+def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "mandril", *,
+                 markdown: bool = False) -> str:
+    """A table (plain text, or `markdown`) of paired differences: each method's `metric`
+    minus that of `against`, task by task (every method is scored on the same tasks),
+    as mean +- 95% CI; '*' marks a CI that excludes 0. A positive difference means
+    `against` is better. Where either method diverged on a task it says on how many.
 
     Paired CIs are tighter than the two methods' own CIs, which both carry the tasks'
     spread in difficulty; CIs of the means that do not overlap are a stronger test.
@@ -300,21 +369,32 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
     # Every cell is read (and checked) before anything is formatted.
     ref = {split: [per_task(results, against, split, n, metric) for n in demos]
            for split in TEST_SPLITS}
-    diffs = {name: {split: [per_task(results, name, split, n, metric) - r
-                            for n, r in zip(demos, ref[split], strict=True)]
-                    for split in TEST_SPLITS}
-             for name in results["methods"] if name != against}
-    lines = _head(f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
-                  f"* = CI excludes 0; > 0: {against} is better)", demos)
-    for name, per_split in diffs.items():
-        cells = []
+    rows = []
+    for name in results["methods"]:
+        if name == against:
+            continue
+        per_split = []
         for split in TEST_SPLITS:
-            parts = []
-            for diff in per_split[split]:
-                mean, ci = evaluate.mean_ci(diff)
-                parts.append(f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}")
-            cells.append(" ".join(parts))
-        lines.append(f"{name:>22} | " + " | ".join(cells))
+            cells = []
+            for n, r in zip(demos, ref[split], strict=True):
+                diff = per_task(results, name, split, n, metric) - r
+                cells.append((*evaluate.mean_ci(diff), int(np.isnan(diff).sum()), len(diff)))
+            per_split.append(cells)
+        rows.append((name, per_split, True))
+    title = (f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
+             f"* = CI excludes 0; > 0: {against} is better)")
+    if markdown:
+        return _markdown(title, results["demos"], rows, signed=True)
+
+    def text(cell: Cell) -> str:
+        nan = _nan_text(cell)
+        mean, ci = cell[:2]
+        return f"{nan:>13} " if nan else f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}"
+
+    lines = _head(title, demos)
+    for name, per_split, _ in rows:
+        lines.append(f"{name:>22} | " + " | ".join(
+            " ".join(text(c) for c in split_cells) for split_cells in per_split))
     return "\n".join(lines)
 
 
