@@ -1,6 +1,7 @@
 """Data-parallel training: 8 devices equal 1, checkpoints move between device counts,
 and two processes equal one (`jmandril.parallel`). The runs happen in subprocesses,
-because the forced device count must be set before JAX starts."""
+because the forced device count must be set before JAX starts. And task batching
+(`map_tasks`, `chunked_task_map`): every layout computes the same thing."""
 
 import json
 import os
@@ -13,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from jmandril import config, methods, parallel, train
+from jmandril import config, evaluate, methods, parallel, train
 from jmandril.envs import spriteworld as sw
 
 HERE = Path(__file__).parent
@@ -75,9 +76,15 @@ def test_two_processes_equal_one_process_with_eight_devices(eight_device_runs, d
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4]
     _, _, two = train.load_state(str(run), "latest")
     _, _, one = train.load_state(str(out / "mandril-eight"), "latest")
-    for x, y in zip(jax.tree_util.tree_leaves(two), jax.tree_util.tree_leaves(one),
+    # Parameters and optimiser state agree to float32 sums in another order. best_evd
+    # is a hard-policy EVD, a step function of the parameters: a 1e-6 difference may
+    # flip one validation task's argmax (0.08 apart in session 18's CI), so it is
+    # checked against the run's own logged validation instead.
+    pick = lambda s: (s["params"], s["opt_state"])  # noqa: E731
+    for x, y in zip(jax.tree_util.tree_leaves(pick(two)), jax.tree_util.tree_leaves(pick(one)),
                     strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=TOL, rtol=TOL)
+    assert float(two["best_evd"]) == pytest.approx(json.loads(rows[-1])["val_evd_test_hard"])
 
 
 def _multidevice_cfg() -> dict:
@@ -133,3 +140,30 @@ def test_chunked_task_map_equals_a_loop_over_tasks(task_map, chunk):
         parallel.map_tasks(lambda x: x, xs, "pmap")
     with pytest.raises(ValueError, match="chunk must be >= 0"):
         parallel.chunked_task_map(lambda s, x: x, task_map=task_map, chunk=-1)
+
+
+def test_adaptation_is_the_same_however_its_tasks_are_batched(data_dir):
+    # cfg.task_map / cfg.task_chunk change only how the per-task adaptations are laid
+    # out (2 tasks per call; a shorter last chunk is checked above); every method,
+    # scratch included. The learned rewards and the soft EVDs are compared: a hard EVD
+    # may flip where two actions' values tie to float32 rounding.
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
+    runs = {}
+    for task_map, chunk in (("vmap", 0), ("unroll", 2)):
+        cfg = config.from_dict({"widths": [4, 4, 4, 4], "batch_size": 4, "task_map": task_map,
+                                "task_chunk": chunk})
+        for method in ("mandril", "democond"):
+            params = methods.init_params(method, cfg, jax.random.key(0))
+            runs[task_map, method] = evaluate.adapt_and_score(
+                method, cfg, params, data, num_demos=2, steps=2, lr=0.05,
+                keep_rewards=method == "mandril")
+        runs[task_map, "scratch"] = evaluate.adapt_and_score(
+            "mandril", cfg, None, data, num_demos=1, steps=1, lr=0.05, key=jax.random.key(1),
+            keep_rewards=True)
+    for (task_map, method), out in runs.items():
+        for k in [k for k in out if "hard" not in k]:
+            np.testing.assert_allclose(out[k], runs["vmap", method][k], rtol=1e-4, atol=1e-4,
+                                       err_msg=f"{task_map} {method} {k}")
+    assert runs["unroll", "mandril"]["reward_test"].shape[:2] == (4, 3)
+    assert not np.allclose(runs["unroll", "mandril"]["reward_test"][:, 0],
+                           runs["unroll", "mandril"]["reward_test"][:, 2])  # it adapted

@@ -222,32 +222,6 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
         evaluate.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
 
 
-def test_adaptation_is_the_same_however_its_tasks_are_batched(data_dir):
-    # cfg.task_map / cfg.task_chunk change only how the per-task adaptations are laid
-    # out (3 tasks per call leaves a last chunk of 1); every method, scratch included.
-    # The learned rewards and the soft EVDs are compared: a hard EVD may flip where two
-    # actions' values tie to float32 rounding.
-    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
-    runs = {}
-    for task_map, chunk in (("vmap", 0), ("unroll", 3)):
-        cfg = _cfg(task_map=task_map, task_chunk=chunk, batch_size=3)
-        for method in ("mandril", "democond"):
-            params = methods.init_params(method, cfg, jax.random.key(0))
-            runs[task_map, method] = evaluate.adapt_and_score(
-                method, cfg, params, data, num_demos=2, steps=2, lr=0.05,
-                keep_rewards=method == "mandril")
-        runs[task_map, "scratch"] = evaluate.adapt_and_score(
-            "mandril", cfg, None, data, num_demos=1, steps=1, lr=0.05, key=jax.random.key(1),
-            keep_rewards=True)
-    for (task_map, method), out in runs.items():
-        for k in [k for k in out if "hard" not in k]:
-            np.testing.assert_allclose(out[k], runs["vmap", method][k], rtol=1e-4, atol=1e-4,
-                                       err_msg=f"{task_map} {method} {k}")
-    assert runs["unroll", "mandril"]["reward_test"].shape[:2] == (4, 3)
-    assert not np.allclose(runs["unroll", "mandril"]["reward_test"][:, 0],
-                           runs["unroll", "mandril"]["reward_test"][:, 2])  # it adapted
-
-
 def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir):
     data = methods.to_device(sw.load_split(data_dir, "meta_val"))
     cfg = _cfg()
