@@ -608,6 +608,7 @@ def test_param_ema_tracks_the_average_of_the_parameters_by_hand():
         tx.update(grads, state)
 
 
+@pytest.mark.slow  # a whole training run (session 18: keeps make test under 10 min)
 def test_a_param_ema_run_validates_and_keeps_the_average_and_trains_the_same(
         data_dir, tmp_path):
     plain, ema = _cfg(meta_steps=3), _cfg(meta_steps=3, param_ema=0.5)
@@ -704,6 +705,7 @@ def test_expert_starts_target_is_the_demos_in_expectation(data_dir):
     assert moved_any
 
 
+@pytest.mark.slow  # a whole training run (session 18: keeps make test under 10 min)
 def test_a_layer_scales_run_moves_its_log_scales_at_their_own_rate(data_dir, tmp_path):
     # Adam's first step moves every leaf whose gradient is nonzero by its rate exactly:
     # the kernels by outer_lr at most, the log-scales by layer_scale_lr.
