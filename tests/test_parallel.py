@@ -138,6 +138,8 @@ def test_chunked_task_map_equals_a_loop_over_tasks(task_map, chunk):
     np.testing.assert_array_equal(nxt, np.arange(5) + 1)
     with pytest.raises(ValueError, match="task_map must be"):
         parallel.map_tasks(lambda x: x, xs, "pmap")
+    with pytest.raises(ValueError, match="no tasks"):
+        g(shared, {"a": np.zeros((0, 2)), "b": np.zeros(0)})
     with pytest.raises(ValueError, match="chunk must be >= 0"):
         parallel.chunked_task_map(lambda s, x: x, task_map=task_map, chunk=-1)
 

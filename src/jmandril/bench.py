@@ -228,8 +228,14 @@ def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = No
     from jmandril import config as config_lib
     from jmandril import evaluate, methods, parallel
 
+    if tasks < 1 or repeats < 1:
+        raise ValueError(f"--tasks and --repeats must be >= 1, got {tasks} and {repeats}.")
     base = config_lib.load(config)
     names = methods_ or config_lib.METHODS
+    unknown = [m for m in names if m not in config_lib.METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from "
+                         f"{', '.join(config_lib.METHODS)}.")
     strata = _random_split(jax.random.key(0), (base.batch_size, 2), 4)
     split = _random_split(jax.random.key(1), (tasks,), 2)
     layouts = {"config": (base.task_map, base.task_chunk), "vmap": ("vmap", 0)}

@@ -173,6 +173,8 @@ def chunked_task_map(fn: Callable, *, task_map: str, chunk: int = 0):
 
     def g(shared, xs):
         n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+        if n == 0:
+            raise ValueError("no tasks to map over (the leading axis is empty).")
         step = min(chunk or n, n)
         outs = [call(shared, xs, np.int32(start), min(step, n - start))
                 for start in range(0, n, step)]
