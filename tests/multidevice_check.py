@@ -14,10 +14,11 @@ import sys
 import jax
 import numpy as np
 
-from jmandril import config, methods, train
+from jmandril import config, train
+from jmandril.envs.spriteworld import methods
 
-CFG = dict(widths=(4, 4, 4, 4), batch_size=8, meta_steps=4, eval_every=4, checkpoint_every=2,
-           val_tasks=4, inner_lr=0.05, outer_lr=0.01, task_chunk=2)
+CFG = dict(spriteworld={"widths": [4, 4, 4, 4]}, batch_size=8, meta_steps=4, eval_every=4,
+           checkpoint_every=2, val_tasks=4, inner_lr=0.05, outer_lr=0.01, task_chunk=2)
 
 
 def leaves(run):

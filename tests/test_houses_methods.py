@@ -11,9 +11,9 @@ from jax import lax
 
 from jmandril import config, maml, nets, train
 from jmandril import evaluate_houses as E
-from jmandril import methods_houses as M
 from jmandril.envs.houses import classes as C
 from jmandril.envs.houses import dataset, layout, patches, render
+from jmandril.envs.houses import methods as M
 from jmandril.envs.houses import task as task_lib
 
 _DN = ("NHWC", "HWIO", "NHWC")
@@ -131,9 +131,10 @@ def tiny_data(tmp_path_factory):
 def _cfg(**kw):
     base = config.load("houses_cpu").to_json()
     base.update(dict(batch_size=2, meta_steps=2, eval_every=2, checkpoint_every=1,
-                     val_tasks=2, task_chunk=2, adapt_steps=2, scratch_steps=2,
-                     bc_steps=2, dagger_steps=1))
-    base.update(kw)
+                     val_tasks=2, task_chunk=2, adapt_steps=2, scratch_steps=2))
+    houses = {**base["houses"], "bc_steps": 2, "dagger_steps": 1}
+    houses.update({k: kw.pop(k) for k in list(kw) if k in houses})
+    base.update(kw, houses=houses)
     return config.from_dict(base)
 
 
@@ -227,7 +228,7 @@ def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):
 def test_houses_config_errors_are_clear():
     with pytest.raises(ValueError, match="env must be"):
         _cfg(env="sprites")
-    with pytest.raises(ValueError, match="momentum"):
+    with pytest.raises(ValueError, match="houses.momentum must be in"):
         _cfg(momentum=1.5)
     with pytest.raises(ValueError, match="eval_envs must be >= 0"):
         E.load_splits("data/houses-cpu", -1)

@@ -14,8 +14,9 @@ import jax
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, methods, parallel, train
+from jmandril import config, parallel, train
 from jmandril.envs import spriteworld as sw
+from jmandril.envs.spriteworld import methods
 
 HERE = Path(__file__).parent
 TOL = 1e-4  # float32 sums in another order, on values (gradients, Adam moments) of order 1-5
@@ -91,7 +92,7 @@ def _multidevice_cfg() -> dict:
     sys.path.insert(0, str(HERE))
     from multidevice_check import CFG
 
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in CFG.items()}
+    return json.loads(json.dumps(CFG))
 
 
 @pytest.mark.slow  # reads the 8-device subprocess's result
@@ -115,7 +116,7 @@ def test_strata_cover_every_task_and_slots_shard_contiguously():
 
 
 def test_training_strata_read_only_the_needed_rows(data_dir):
-    cfg = config.from_dict({"batch_size": 4, "widths": [4, 4, 4, 4]})
+    cfg = config.from_dict({"batch_size": 4, "spriteworld": {"widths": [4, 4, 4, 4]}})
     strata = methods.load_train_strata(str(data_dir), cfg, parallel.make_mesh(1, 4))
     assert strata.image.shape[:2] == (4, 3)  # 12 tasks in 4 strata of 3
     full = methods.to_device(sw.load_split(str(data_dir), "meta_train"))
@@ -152,14 +153,14 @@ def test_adaptation_is_the_same_however_its_tasks_are_batched(data_dir):
     data = methods.to_device(sw.load_split(data_dir, "meta_val"))
     runs = {}
     for task_map, chunk in (("vmap", 0), ("unroll", 2)):
-        cfg = config.from_dict({"widths": [4, 4, 4, 4], "batch_size": 4, "task_map": task_map,
-                                "task_chunk": chunk})
+        cfg = config.from_dict({"spriteworld": {"widths": [4, 4, 4, 4]}, "batch_size": 4,
+                                "task_map": task_map, "task_chunk": chunk})
         for method in ("mandril", "democond"):
             params = methods.init_params(method, cfg, jax.random.key(0))
-            runs[task_map, method] = evaluate.adapt_and_score(
+            runs[task_map, method] = methods.adapt_and_score(
                 method, cfg, params, data, num_demos=2, steps=2, lr=0.05,
                 keep_rewards=method == "mandril")
-        runs[task_map, "scratch"] = evaluate.adapt_and_score(
+        runs[task_map, "scratch"] = methods.adapt_and_score(
             "mandril", cfg, None, data, num_demos=1, steps=1, lr=0.05, key=jax.random.key(1),
             keep_rewards=True)
     for (task_map, method), out in runs.items():

@@ -9,7 +9,7 @@ import pytest
 
 from jmandril import planning
 from jmandril.envs import spriteworld as sw
-from jmandril.envs.spriteworld import dataset, sprites, symmetry, task, terrain
+from jmandril.envs.spriteworld import dataset, sprites, task, terrain
 
 SIZES = {"meta_train": 12, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
 
@@ -264,64 +264,6 @@ def test_npz_writer_uses_fixed_timestamps(tmp_path):
 
 def test_eval_margin_is_documented_and_sane():
     assert task.EVAL_MARGIN == 2 and "EVAL_MARGIN" in dataset.__doc__
-
-
-def _reference_symmetry(k, square):
-    """D4 element k on the first two axes, written independently of `symmetry`."""
-    square = np.swapaxes(square, 0, 1) if k >= 4 else square
-    return np.rot90(square, k % 4, axes=(0, 1))
-
-
-def test_symmetries_are_the_8_distinct_elements_of_d4_with_identity_first(library):
-    rng = np.random.default_rng(3)
-    env = sw.sample_environment(rng, library, library.seen_ids[:3], margin=0)
-    seen = set()
-    for k in range(symmetry.NUM_ELEMENTS):
-        image, maps, _ = symmetry.transform(jnp.int32(k), jnp.asarray(env.image),
-                                            jnp.asarray(env.cost), jnp.arange(3))
-        np.testing.assert_array_equal(image, _reference_symmetry(k, env.image))
-        np.testing.assert_array_equal(
-            np.asarray(maps).reshape(20, 20), _reference_symmetry(k, env.cost.reshape(20, 20)))
-        seen.add(np.asarray(image).tobytes())
-        if k == 0:
-            np.testing.assert_array_equal(image, env.image)
-    assert len(seen) == symmetry.NUM_ELEMENTS
-    with pytest.raises(ValueError, match="augment must be"):
-        symmetry.draw(jax.random.key(0), "rot")
-    with pytest.raises(ValueError, match="image must be"):
-        symmetry.transform(jnp.int32(1), jnp.zeros((40, 40, 3)), jnp.zeros(400), jnp.zeros(1))
-
-
-def test_a_transformed_task_is_a_valid_task_with_the_transformed_expert(data_dir):
-    # The grid and its start rule are D4-invariant, so the MaxEnt expert of the
-    # transformed cost (planned afresh) visits the transformed cells, and transformed
-    # demos are still valid transitions that visit them.
-    d = sw.load_split(data_dir, "meta_train")
-    base = sw.spriteworld_mdp()
-    nxt = np.asarray(base.next_state)
-    counts = d.expert_visitations[0, 0, :-1].sum(0)
-    for k in range(symmetry.NUM_ELEMENTS):
-        image, maps, states = symmetry.transform(
-            jnp.int32(k), jnp.asarray(d.image[0, 0]),
-            jnp.stack([d.init[0, 0], d.cost[0, 0], counts]),
-            jnp.asarray(d.demo_states[0, 0].astype(np.int32)))
-        init, cost, moved = np.asarray(maps)
-        mdp = base.replace(init=jnp.asarray(init))
-        _, lp = planning.soft_value_iteration(mdp, -jnp.asarray(cost))
-        planned = planning.state_visitations(mdp, lp)[:-1].sum(0)
-        np.testing.assert_allclose(planned, moved, atol=1e-4)
-        states = np.asarray(states)
-        assert (nxt[states[:, :-1]] == states[:, 1:, None]).any(-1).all()
-        np.testing.assert_array_equal(
-            np.bincount(states.ravel(), minlength=400).reshape(20, 20),
-            _reference_symmetry(k, np.bincount(d.demo_states[0, 0].ravel(),
-                                               minlength=400).reshape(20, 20)))
-        # The image moves with the cells: each cell's 4x4 block lands on its new cell.
-        old = d.image[0, 0].reshape(20, 4, 20, 4, 3)
-        new = np.asarray(image).reshape(20, 4, 20, 4, 3)
-        y, x = divmod(int(states[0, 0]), 20)
-        oy, ox = divmod(int(d.demo_states[0, 0, 0, 0]), 20)
-        np.testing.assert_array_equal(new[y, :, x], _reference_symmetry(k, old[oy, :, ox]))
 
 
 def test_show_units_draws_a_png_and_rejects_an_empty_selection(tmp_path):

@@ -28,9 +28,9 @@ import numpy as np
 
 from jmandril import config as config_lib
 from jmandril import evaluate_houses as E
-from jmandril import methods_houses as M
 from jmandril import train as train_lib
 from jmandril.envs.houses import dataset
+from jmandril.envs.houses import methods as M
 from jmandril.io import atomic_path, write_json, write_npz, write_text
 
 NAMES = {"mandril": "MandRIL (ours)", "pretrain": "pre-trained IRL", "scratch": "per-task IRL",

@@ -21,8 +21,8 @@ import numpy as np
 
 from jmandril import config as config_lib
 from jmandril import evaluate_houses as E
-from jmandril import methods_houses as M
 from jmandril import train
+from jmandril.envs.houses import methods as M
 
 
 def curves(runs: list[str], data: str, *, scratch_steps: int,

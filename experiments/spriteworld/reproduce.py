@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from jmandril import config, report, train
-from jmandril.config import METHODS
 from jmandril.envs.spriteworld import dataset
+from jmandril.envs.spriteworld.methods import METHODS
 
 
 def main() -> None:

@@ -120,7 +120,7 @@ def bench_meta_step(
     The same computation as shared/peers/torch_mandril_step.py: random images and
     demo states, beta = 1e-3, the second-order gradient of the mean outer loss.
     """
-    from jmandril import maml, nets
+    from jmandril import maml, nets, parallel
     from jmandril.envs.spriteworld import task as task_lib
 
     mdp = task_lib.spriteworld_mdp()
@@ -132,9 +132,19 @@ def bench_meta_step(
     s_te = jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
     batch = jax.vmap(lambda im, a, b: maml.MetaTask(
         maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
-    grad = maml.make_meta_value_and_grad(
-        mdp, net.apply, inner_steps=inner_steps, inner_lr=1e-3, first_order=first_order,
-        task_map=task_map, chunk=chunk)
+
+    def slot_loss(params, key, task, slot):
+        return maml.meta_loss(params, mdp, net.apply, task, inner_steps=inner_steps,
+                              inner_lr=1e-3, first_order=first_order)
+
+    mesh = parallel.make_mesh(1, tasks)
+    value_and_grad = parallel.make_value_and_grad(slot_loss, mesh, batch_size=tasks,
+                                                  chunk=chunk or 0, task_map=task_map)
+    key = jax.random.key(0)
+
+    def grad(params, batch):
+        return value_and_grad(params, key, batch)
+
     t0 = time.perf_counter()
     jax.block_until_ready(grad(params, batch))
     compile_s = time.perf_counter() - t0
@@ -200,8 +210,8 @@ def bench_meta_step_devices(
 
 
 def _random_split(key: jax.Array, shape: tuple[int, ...], demos: int):
-    """A `methods.DeviceSplit` of random SpriteWorld-shaped tasks, leading axes `shape`."""
-    from jmandril import methods
+    """A `DeviceSplit` of random SpriteWorld-shaped tasks, leading axes `shape`."""
+    from jmandril.envs.spriteworld import methods
     from jmandril.envs.spriteworld import task as task_lib
 
     mdp = task_lib.spriteworld_mdp()
@@ -222,20 +232,24 @@ def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = No
     side in one run, on random SpriteWorld-shaped data (no data set needed).
 
     Training: one gradient of the method's objective over cfg.batch_size slots.
-    Adaptation: `evaluate.adapt_and_score` on `tasks` tasks, 1 demo, 2 SGD steps, the
+    Adaptation: `adapt_and_score` on `tasks` tasks, 1 demo, 2 SGD steps, the
     test environment scored before and after each (the gradient methods only).
     """
     from jmandril import config as config_lib
-    from jmandril import evaluate, methods, parallel
+    from jmandril import parallel
+    from jmandril.envs.spriteworld import methods
 
     if tasks < 1 or repeats < 1:
         raise ValueError(f"--tasks and --repeats must be >= 1, got {tasks} and {repeats}.")
     base = config_lib.load(config)
-    names = methods_ or config_lib.METHODS
-    unknown = [m for m in names if m not in config_lib.METHODS]
+    if base.env != "spriteworld":
+        raise ValueError(f"bench batching times SpriteWorld's methods; config {config!r} is "
+                         f"for env {base.env!r}.")
+    names = methods_ or methods.METHODS
+    unknown = [m for m in names if m not in methods.METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from "
-                         f"{', '.join(config_lib.METHODS)}.")
+                         f"{', '.join(methods.METHODS)}.")
     strata = _random_split(jax.random.key(0), (base.batch_size, 2), 4)
     split = _random_split(jax.random.key(1), (tasks,), 2)
     layouts = {"config": (base.task_map, base.task_chunk), "vmap": ("vmap", 0)}
@@ -247,12 +261,14 @@ def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = No
             mesh = parallel.make_mesh(1, cfg.batch_size)
             params = parallel.replicate(methods.init_params(method, cfg, jax.random.key(2)),
                                         mesh)
-            grad = methods.value_and_grad_fn(method, cfg, mesh)
+            grad = parallel.make_value_and_grad(
+                methods.slot_loss(method, cfg), mesh, batch_size=cfg.batch_size,
+                chunk=cfg.task_chunk, task_map=cfg.task_map)
             step = functools.partial(grad, params, jax.random.key(3), strata)
             row[f"train_step_s_{label}"] = median_seconds(step, repeats=repeats)  # warm: compile
             if not methods.is_conditional(method):
                 adapt = functools.partial(
-                    evaluate.adapt_and_score, method, cfg, parallel.to_host(params), split,
+                    methods.adapt_and_score, method, cfg, parallel.to_host(params), split,
                     num_demos=1, steps=2, lr=1e-3, test_only=True)
                 row[f"adapt_s_{label}"] = median_seconds(adapt, repeats=repeats)
         row["train_speedup"] = row["train_step_s_vmap"] / row["train_step_s_config"]
@@ -283,8 +299,9 @@ def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeat
     """
     from jax import lax
 
-    from jmandril import config, maml, methods_houses, nets
+    from jmandril import config, maml, nets
     from jmandril.envs.houses import layout, patches, render
+    from jmandril.envs.houses import methods as methods_houses
     from jmandril.envs.houses import task as task_lib
 
     rng = np.random.default_rng(seed)

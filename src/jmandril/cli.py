@@ -6,6 +6,11 @@ import argparse
 import os
 import sys
 
+from jmandril.config import TRAINED, available
+
+TRAINABLE = tuple(dict.fromkeys(m for methods in TRAINED.values() for m in methods))
+SHIPPED = available()
+
 
 def _bench_planner(args: argparse.Namespace) -> None:
     from jmandril import bench
@@ -65,10 +70,10 @@ def _show_spriteworld(args: argparse.Namespace) -> None:
 
 
 def _show_rewards(args: argparse.Namespace) -> None:
-    from jmandril.envs.spriteworld import show
+    from jmandril import report
 
-    show.show_rewards(args.run, args.data, args.out, split=args.split, tasks=args.tasks,
-                      demos=args.demos)
+    report.plot_rewards(args.run, args.data, args.out, split=args.split, tasks=args.tasks,
+                        demos=args.demos)
     print(f"wrote {args.out}")
 
 
@@ -155,7 +160,7 @@ def _train(args: argparse.Namespace) -> None:
 
     overrides = config.parse_overrides(args.set)
     cfg = config.load(args.config, meta_steps=args.meta_steps, **overrides)
-    data = args.data or ("data/houses-cpu" if cfg.env == "houses" else "data/spriteworld")
+    data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[cfg.env]
     summary = train.train(args.method, cfg, data_dir=data, out=args.out,
                           resume=args.resume, config_name=args.config, devices=args.devices)
     if jax_process_index() == 0:
@@ -257,19 +262,40 @@ def _table(args: argparse.Namespace) -> None:
         print(report.picks(results))
 
 
+class _HELP(argparse.HelpFormatter):
+    """Every option's help ends with its default, where it has one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.required or action.default in (None, False, argparse.SUPPRESS)
+                or "default" in text or not action.option_strings):
+            return text
+        default = action.default
+        if isinstance(default, list):
+            default = " ".join(map(str, default))
+        return f"{text} (default: {default})"
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose help shows defaults; its subcommands' parsers are too."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HELP)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jmandril", description=__doc__)
+    parser = _Parser(prog="jmandril", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
 
     bench = commands.add_parser("bench", help="benchmarks that print figures")
     bench_cases = bench.add_subparsers(dest="case", required=True)
     planner = bench_cases.add_parser(
-        "planner", help="soft value iteration + visitations, 400 states, 8 actions, T=15"
-    )
+        "planner", help="soft value iteration + visitations, 400 states, 8 actions, T=15")
     planner.add_argument(
         "--tasks", type=int, default=1000, help="number of tasks sharing the dynamics"
     )
-    planner.add_argument("--repeats", type=int, default=20)
+    planner.add_argument("--repeats", type=int, default=20, help="timed repeats (median)")
     planner.add_argument(
         "--imitation-occupancy",
         default=None,
@@ -283,16 +309,16 @@ def build_parser() -> argparse.ArgumentParser:
     data_envs = data.add_subparsers(dest="env", required=True)
     sw = data_envs.add_parser("spriteworld", help="SpriteWorld meta-train/val/test tasks")
     sw.add_argument("--out", required=True, help="directory to create (must not exist)")
-    sw.add_argument("--seed", type=int, default=0)
-    sw.add_argument("--train-tasks", type=int, default=1000)
-    sw.add_argument("--val-tasks", type=int, default=32)
+    sw.add_argument("--seed", type=int, default=0, help="the data set's seed")
+    sw.add_argument("--train-tasks", type=int, default=1000, help="meta-train tasks")
+    sw.add_argument("--val-tasks", type=int, default=32, help="meta-val tasks")
     sw.add_argument("--test-tasks", type=int, default=32, help="per test split")
     sw.add_argument("--demos", type=int, default=40, help="demos per environment")
     sw.set_defaults(func=_data_spriteworld)
 
     hs = data_envs.add_parser("houses", help="Houses (the SUNCG stand-in) environments")
     hs.add_argument("--out", required=True, help="directory to create (must not exist)")
-    hs.add_argument("--seed", type=int, default=0)
+    hs.add_argument("--seed", type=int, default=0, help="the data set's seed")
     hs.add_argument("--small", action="store_true",
                     help="the test preset (48/12/12), the same as --preset small")
     hs.add_argument("--preset", default="paper", choices=("paper", "cpu", "small", "tiny"),
@@ -305,24 +331,25 @@ def build_parser() -> argparse.ArgumentParser:
     show_h = show_what.add_parser("houses", help="a Houses environment: map, demos, panorama")
     show_h.add_argument("data", help="data set directory")
     show_h.add_argument("--out", required=True, help="PNG to write")
-    show_h.add_argument("--split", default="train", choices=["train", "test", "unseen"])
-    show_h.add_argument("--env", type=int, default=0)
+    show_h.add_argument("--split", default="train", choices=["train", "test", "unseen"],
+                        help="the split the environment is in")
+    show_h.add_argument("--env", type=int, default=0, help="the environment's index")
     show_h.add_argument("--state", type=int, default=None,
                         help="state whose panorama to draw (default: the first demo's start)")
     show_h.set_defaults(func=_show_houses)
     show_sw = show_what.add_parser("spriteworld", help="example tasks of a data set")
     show_sw.add_argument("data", help="data set directory")
     show_sw.add_argument("--out", required=True, help="PNG to write")
-    show_sw.add_argument("--split", default="meta_val")
-    show_sw.add_argument("--tasks", type=int, default=4)
+    show_sw.add_argument("--split", default="meta_val", help="the split to draw from")
+    show_sw.add_argument("--tasks", type=int, default=4, help="how many tasks to draw")
     show_sw.set_defaults(func=_show_spriteworld)
     show_rw = show_what.add_parser("rewards", help="true cost vs learned rewards of a run")
     show_rw.add_argument("run", help="run directory")
-    show_rw.add_argument("--data", default="data/spriteworld")
+    show_rw.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     show_rw.add_argument("--out", required=True, help="PNG to write")
-    show_rw.add_argument("--split", default="test_new_positions")
-    show_rw.add_argument("--tasks", type=int, default=3)
-    show_rw.add_argument("--demos", type=int, default=5)
+    show_rw.add_argument("--split", default="test_new_positions", help="the split to draw from")
+    show_rw.add_argument("--tasks", type=int, default=3, help="how many tasks to draw")
+    show_rw.add_argument("--demos", type=int, default=5, help="demos to adapt on")
     show_rw.set_defaults(func=_show_rewards)
     show_sprites = show_what.add_parser("sprites", help="the sprite sheet")
     show_sprites.add_argument("--out", required=True, help="PNG to write")
@@ -332,45 +359,48 @@ def build_parser() -> argparse.ArgumentParser:
         "houses", help="the Table 3 net over one house's states, and one Houses meta-step")
     houses.add_argument("--size", type=int, default=12, help="house size (12: the paper preset)")
     houses.add_argument("--tasks", type=int, default=4, help="environments in the meta-batch")
-    houses.add_argument("--inner-steps", type=int, default=3)
-    houses.add_argument("--repeats", type=int, default=3)
+    houses.add_argument("--inner-steps", type=int, default=3, help="inner SGD steps")
+    houses.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
     houses.add_argument("--no-dense", action="store_true",
                         help="skip the dense one-hot convolution reference")
-    houses.add_argument("--json", action="store_true")
+    houses.add_argument("--json", action="store_true", help="print one JSON line")
     houses.set_defaults(func=_bench_houses)
 
     meta = bench_cases.add_parser("meta-step", help="one second-order MandRIL meta-gradient")
-    meta.add_argument("--tasks", type=int, default=16)
-    meta.add_argument("--inner-steps", type=int, nargs="+", default=[1])
-    meta.add_argument("--demos", type=int, default=1)
-    meta.add_argument("--repeats", type=int, default=5)
-    meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"])
+    meta.add_argument("--tasks", type=int, default=16, help="tasks in the meta-batch")
+    meta.add_argument("--inner-steps", type=int, nargs="+", default=[1],
+                      help="inner SGD steps (one benchmark per value)")
+    meta.add_argument("--demos", type=int, default=1, help="demos per task")
+    meta.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
+    meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"],
+                      help="how tasks are batched (`parallel.map_tasks`)")
     meta.add_argument("--chunk", type=int, default=4,
                       help="tasks per compiled call (0: the whole batch in one call)")
     meta.add_argument("--devices", default=None, metavar="N,N,...",
                       help="time the data-parallel step on each device count, e.g. 1,2,4,8 "
                            "(on a CPU, that many forced host devices sharing the cores)")
-    meta.add_argument("--json", action="store_true")
+    meta.add_argument("--json", action="store_true", help="print one JSON line")
     meta.set_defaults(func=_bench_meta_step)
 
     batching = bench_cases.add_parser(
         "batching", help="each method's training step and meta-test adaptation with the "
                          "config's task batching beside vmap")
-    batching.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
+    batching.add_argument("--config", default="cpu",
+                          help="a shipped SpriteWorld config or a JSON file's path")
     batching.add_argument("--methods", default=None,
                           help="comma-separated (default: mandril,pretrain,democond,lstm)")
     batching.add_argument("--tasks", type=int, default=32, help="meta-test tasks adapted at once")
-    batching.add_argument("--repeats", type=int, default=3)
-    batching.add_argument("--json", action="store_true")
+    batching.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
+    batching.add_argument("--json", action="store_true", help="print one JSON line")
     batching.set_defaults(func=_bench_batching)
 
-    from jmandril.config import METHODS
-
-    tr = commands.add_parser("train", help="train a method on SpriteWorld")
-    tr.add_argument("--method", required=True, choices=METHODS,
-                    help="SpriteWorld: mandril, pretrain, democond, lstm; Houses (a config "
-                         "with env houses): mandril, pretrain")
-    tr.add_argument("--config", default="cpu", help="name in experiments/configs or a path")
+    tr = commands.add_parser("train",
+                             help="train a method on a data set's training split")
+    tr.add_argument("--method", required=True, choices=TRAINABLE,
+                    help="SpriteWorld: " + ", ".join(TRAINED["spriteworld"]) + "; Houses (a "
+                         "config with env houses): " + ", ".join(TRAINED["houses"]))
+    tr.add_argument("--config", default="cpu",
+                    help=f"a shipped config ({', '.join(SHIPPED)}) or a JSON file's path")
     tr.add_argument("--out", required=True, help="run directory")
     tr.add_argument("--data", default=None,
                     help="data set (default data/spriteworld, or data/houses-cpu for a "
@@ -381,10 +411,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="devices sharing each meta-batch: a count or 'auto' (all)")
     tr.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                     help="multi-process run: the address of process 0")
-    tr.add_argument("--num-processes", type=int, default=1)
-    tr.add_argument("--process-id", type=int, default=None)
+    tr.add_argument("--num-processes", type=int, default=1,
+                    help="multi-process run: how many processes take part")
+    tr.add_argument("--process-id", type=int, default=None,
+                    help="multi-process run: this process's index in [0, num-processes)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="override a config key (VALUE is JSON), e.g. --set d_test=same_env")
+                    help="override a config key (VALUE is JSON; a section's key is "
+                         "SECTION.KEY), e.g. --set spriteworld.d_test=same_env")
     tr.set_defaults(func=_train)
 
     ev = commands.add_parser(
@@ -393,10 +426,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("runs", nargs="*", help="run directories")
     ev.add_argument("--data", default=None,
                     help="data set (default data/spriteworld, or data/houses-cpu for Houses runs)")
-    ev.add_argument("--demos", default="1,2,3,5,10,20")
-    ev.add_argument("--out", required=True)
+    ev.add_argument("--demos", default="1,2,3,5,10,20",
+                    help="SpriteWorld: comma-separated demo counts to adapt on")
+    ev.add_argument("--out", required=True,
+                    help="directory for results.json, results.csv and the plots")
     ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")
-    ev.add_argument("--scratch-config", default=None, help="config for the scratch baseline")
+    ev.add_argument("--scratch-config", default=None,
+                    help="config for the scratch baseline (default: the first run's)")
     ev.add_argument("--adapt-lrs", default=None, metavar="LR,LR,...",
                     help="SpriteWorld: SGD step sizes each gradient method's adaptation tries "
                          "on meta-val (default: the run config's adapt_lrs, else inner_lr)")
@@ -427,8 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="small self-contained demonstrations")
     demo_cases = demo.add_subparsers(dest="case", required=True)
     demo_planner = demo_cases.add_parser("planner", help="plan on a toy grid, draw a PNG")
-    demo_planner.add_argument("--out", default="runs/planner-demo")
-    demo_planner.add_argument("--seed", type=int, default=0)
+    demo_planner.add_argument("--out", default="runs/planner-demo", help="output directory")
+    demo_planner.add_argument("--seed", type=int, default=0, help="sampling seed")
     demo_planner.set_defaults(func=_demo_planner)
     return parser
 

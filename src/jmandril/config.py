@@ -1,225 +1,367 @@
-"""Training configs: JSON files in experiments/configs/, validated before anything runs."""
+"""Typed training configs: JSON files shipped in `jmandril/configs/`, checked before
+anything runs (no JAX is imported here).
+
+A config has the keys every environment reads at its top level and one section for
+its environment's own keys, "spriteworld" or "houses" (the other section is
+rejected). Unknown keys and values of the wrong type are rejected by name.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import typing
+from importlib import resources
 from pathlib import Path
 
-METHODS = ("mandril", "pretrain", "democond", "lstm")
+ENVS = ("spriteworld", "houses")
+# The methods `train` trains, per env (the others adapt per task at evaluation).
+TRAINED = {"spriteworld": ("mandril", "pretrain", "democond", "lstm"),
+           "houses": ("mandril", "pretrain")}
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
 EVAL_ONLY = ("adapt_lrs", "scratch_lrs")
 D_TR = ("demos", "expert", "expert_starts")
-INPUT_NORMS = ("unit", "terrain")  # `nets.image_to_input`
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
+D_TEST = ("same_env", "other_env")
+TASK_MAPS = ("unroll", "vmap", "map")
+# Knobs that were tried, not adopted and removed (docs/ablations.md): a stored run that
+# used one cannot be rebuilt by this version.
+REMOVED = {"param_ema": 0.0, "layer_scales": False, "layer_scale_lr": 0.0,
+           "equivariant": False, "augment": "none", "input_norm": "unit",
+           "outer_schedule": "constant"}
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used: unknown keys, wrong types or bad values."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SpriteWorldConfig:
+    """SpriteWorld's own keys.
+
+    widths: channels of the reward CNN's four hidden convolutions (Table 2: 256, 128,
+      64, 64).
+    d_tr: MandRIL's inner loss: "demos" (sampled demos of the training environment),
+      "expert" (its cached exact expert visitations, from the whole start
+      distribution) or "expert_starts" (the expert's exact visitations from the
+      start states of `train_demos` sampled demos).
+    d_test: "same_env" (other demos of the training environment, disjoint from D_tr)
+      or "other_env" (the cached expert visitations of the task's second environment:
+      the same units at new positions, as meta-test is scored).
+    lstm_hidden, lstm_embedding: the LSTM-conditional baseline's sizes.
+    """
+
+    widths: tuple[int, int, int, int] = (256, 128, 64, 64)
+    d_tr: str = "demos"
+    d_test: str = "other_env"
+    lstm_hidden: int = 128
+    lstm_embedding: int = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class HousesConfig:
+    """Houses' own keys: per-task IRL's SGD momentum; BC's and DAgger's Adam rate,
+    steps, and steps after each DAgger round."""
+
+    momentum: float = 0.9
+    bc_lr: float = 1e-3
+    bc_steps: int = 100
+    dagger_steps: int = 20
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """Hyper-parameters of a SpriteWorld training run (Table 2 names in brackets).
+    """Hyper-parameters of a training run and its evaluation (Table 2 names in brackets).
 
-    d_tr: MandRIL's inner loss: "demos" (sampled demos of the training environment),
-      "expert" (its cached exact expert visitations, from the whole start
-      distribution) or "expert_starts" (the expert's exact visitations from the
-      start states of `train_demos` sampled demos: those demos in expectation, so
-      the inner step sees what a few demos cover, without their sampling noise).
-      The conditional models always take `train_demos` sampled demos as their input.
-    d_test: "same_env" (20 other demos of the training environment, disjoint from
-      D_tr) or "other_env" (the cached expert visitations of the task's second
-      environment: the same units at new positions, as meta-test is scored).
     task_map: how tasks are batched, in a meta-batch and at meta-test adaptation
-      (`parallel.map_tasks`; see `maml.batch_meta_loss`).
-    augment: training-time augmentation of each drawn task by the grid's symmetries
-      (`envs.spriteworld.symmetry`): "none", "flip" (a mirror, half the time) or
-      "dihedral" (one of the 8 rotations and mirrors); both environments of a task
-      get the same one. Evaluation never augments.
-    equivariant: the reward CNN averaged over those 8 symmetries (`nets.RewardCNN`),
-      so that its reward map moves with the image exactly (the demo-conditional net's
-      too, its demo channel moving with them; the LSTM's map is not transformed, so
-      only its CNN is averaged); 8x the CNN's cost.
-    layer_scales: MandRIL's CNN gets a learned scalar scale per layer (`nets.Conv`),
-      which its inner SGD does not adapt and which is then a per-layer step size of
-      it, so that meta-training learns how far one inner step moves each layer
-      (Meta-SGD / MAML++ style, one rate per layer); the outer Adam moves the
-      log-scales at `layer_scale_lr` (0: outer_lr). The baselines learn no
-      adaptation rule, so their nets are unchanged.
-    input_norm: how every method's net sees the image (`nets.image_to_input`):
-      "unit" (pixels in [0, 1]) or "terrain" (each channel standardised by the
-      terrain tiles' mean and spread, so the terrain is near 0).
+      (`parallel.map_tasks`): "unroll", "vmap" or "map".
+    task_chunk: tasks per compiled call, in training (slots per device) and at
+      meta-test adaptation; 0: the whole batch (or split) at once.
+    adapt_lrs, scratch_lrs: meta-test adaptation step sizes tried on validation, each
+      method and demo count picking its own (with its step count); empty: inner_lr
+      (SGD) / scratch_lr.
     """
 
     description: str = ""
-    env: str = "spriteworld"  # or "houses" (methods_houses)
-    widths: tuple[int, int, int, int] = (256, 128, 64, 64)
+    env: str = "spriteworld"
     batch_size: int = 16
     meta_steps: int = 1000
     outer_lr: float = 1e-4  # alpha
-    outer_schedule: str = "constant"  # or "cosine": alpha decays to 0 over meta_steps
-    # Validate (and save as best) the parameters' moving average with this decay
-    # (Polyak averaging, `train.track_param_ema`); 0: the raw parameters.
-    param_ema: float = 0.0
     inner_lr: float = 1e-3  # beta
     inner_steps: int = 1
     l2: float = 0.0
     clip_norm: float = 0.0  # clip the outer gradient's global norm (0: no clipping)
     first_order: bool = False
     train_demos: int = 1
-    d_tr: str = "demos"
-    d_test: str = "other_env"
     adapt_steps: int = 20
     scratch_lr: float = 1e-3
     scratch_steps: int = 20
-    # Meta-test adaptation step sizes tried on meta-val, each method and demo count
-    # picking its own (with its step count); empty: inner_lr (SGD) / scratch_lr (Adam).
     adapt_lrs: tuple[float, ...] = ()
     scratch_lrs: tuple[float, ...] = ()
     eval_every: int = 100
     val_tasks: int = 32
     checkpoint_every: int = 100
     task_map: str = "unroll"
-    augment: str = "none"
-    equivariant: bool = False
-    layer_scales: bool = False
-    layer_scale_lr: float = 0.0
-    input_norm: str = "unit"
-    # Tasks per compiled call, in training (slots per device) and at meta-test
-    # adaptation; 0: the whole batch (or split) at once.
     task_chunk: int = 0
-    lstm_hidden: int = 128
-    lstm_embedding: int = 64
-    # Houses baselines (methods_houses): per-task IRL's momentum; BC / DAgger.
-    momentum: float = 0.9
-    bc_lr: float = 1e-3
-    bc_steps: int = 100
-    dagger_steps: int = 20
     seed: int = 0
+    spriteworld: SpriteWorldConfig = SpriteWorldConfig()
+    houses: HousesConfig = HousesConfig()
 
     def __post_init__(self):
-        problems = []
-        if len(self.widths) != 4 or any(int(w) < 1 for w in self.widths):
-            problems.append(f"widths must be 4 positive ints, got {self.widths}")
-        for name in ("batch_size", "meta_steps", "inner_steps", "train_demos", "eval_every",
-                     "val_tasks", "checkpoint_every", "adapt_steps", "scratch_steps",
-                     "lstm_hidden", "lstm_embedding", "bc_steps", "dagger_steps"):
-            if int(getattr(self, name)) < 1:
-                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("outer_lr", "inner_lr", "scratch_lr", "bc_lr"):
-            if not float(getattr(self, name)) > 0:
-                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("adapt_lrs", "scratch_lrs"):
-            if bad_step_sizes(getattr(self, name)):
-                problems.append(f"{name} must be distinct step sizes > 0, "
-                                f"got {list(getattr(self, name))}")
-        if float(self.clip_norm) < 0:
-            problems.append(f"clip_norm must be >= 0, got {self.clip_norm}")
-        if float(self.l2) < 0:
-            problems.append(f"l2 must be >= 0, got {self.l2}")
-        if self.env not in ("spriteworld", "houses"):
-            problems.append(f"env must be 'spriteworld' or 'houses', got {self.env!r}")
-        if not 0 <= float(self.param_ema) < 1:
-            problems.append(f"param_ema must be in [0, 1), got {self.param_ema}")
-        if not 0 <= float(self.momentum) < 1:
-            problems.append(f"momentum must be in [0, 1), got {self.momentum}")
-        if self.outer_schedule not in ("constant", "cosine"):
-            problems.append(f"outer_schedule must be 'constant' or 'cosine', "
-                            f"got {self.outer_schedule!r}")
-        if self.d_tr not in D_TR:
-            problems.append(f"d_tr must be one of {', '.join(map(repr, D_TR))}, got "
-                            f"{self.d_tr!r}")
-        if self.d_test not in ("same_env", "other_env"):
-            problems.append(f"d_test must be 'same_env' or 'other_env', got {self.d_test!r}")
-        if int(self.task_chunk) < 0 or (self.task_chunk and self.batch_size % self.task_chunk):
-            problems.append(f"task_chunk ({self.task_chunk}) must divide batch_size "
-                            f"({self.batch_size}), or be 0")
-        if self.task_map not in ("unroll", "vmap", "map"):
-            problems.append(f"task_map must be 'unroll', 'vmap' or 'map', got {self.task_map!r}")
-        if self.augment not in ("none", "flip", "dihedral"):
-            problems.append(f"augment must be 'none', 'flip' or 'dihedral', got {self.augment!r}")
-        elif self.augment != "none" and self.env != "spriteworld":
-            problems.append(f"augment {self.augment!r} is for SpriteWorld's square grid; "
-                            f"use 'none' with env {self.env!r}")
-        if not isinstance(self.layer_scales, bool):
-            problems.append(f"layer_scales must be true or false, got {self.layer_scales!r}")
-        elif self.layer_scales and self.env != "spriteworld":
-            problems.append("layer_scales is for SpriteWorld's MandRIL CNN; use false with "
-                            f"env {self.env!r}")
-        if not float(self.layer_scale_lr) >= 0:
-            problems.append(f"layer_scale_lr must be >= 0, got {self.layer_scale_lr!r}")
-        elif self.layer_scale_lr and not self.layer_scales:
-            problems.append("layer_scale_lr is the step size of the layer scales; set "
-                            "layer_scales to true, or layer_scale_lr to 0")
-        if self.input_norm not in INPUT_NORMS:
-            problems.append(f"input_norm must be one of {', '.join(map(repr, INPUT_NORMS))}, "
-                            f"got {self.input_norm!r}")
-        elif self.input_norm != "unit" and self.env != "spriteworld":
-            problems.append(f"input_norm {self.input_norm!r} is for SpriteWorld's images; "
-                            f"use 'unit' with env {self.env!r}")
-        if not isinstance(self.equivariant, bool):
-            problems.append(f"equivariant must be true or false, got {self.equivariant!r}")
-        elif self.equivariant and self.env != "spriteworld":
-            problems.append(f"equivariant is for SpriteWorld's square grid; use false with "
-                            f"env {self.env!r}")
+        problems = _check_types(self, "")
+        if problems:  # values are only checked once the types are right
+            raise ConfigError("bad config: " + "; ".join(problems) + ".")
+        problems = _check_values(self)
         if problems:
-            raise ValueError("bad config: " + "; ".join(problems) + ".")
+            raise ConfigError("bad config: " + "; ".join(problems) + ".")
+
+    @property
+    def section(self) -> SpriteWorldConfig | HousesConfig:
+        """The environment's own section."""
+        return getattr(self, self.env)
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config as JSON data, with only its environment's section."""
+        out = dataclasses.asdict(self)
+        out.pop("houses" if self.env == "spriteworld" else "spriteworld")
+        return out
+
+    def replace(self, **changes) -> Config:
+        return dataclasses.replace(self, **changes)
 
 
-def bad_step_sizes(rates) -> bool:
-    """Whether a step-size grid holds a non-number, a size <= 0 (or NaN) or a repeat."""
-    return (not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0
-                    for r in rates) or len(set(rates)) != len(rates))
+_PLURAL = {int: "ints", float: "numbers", bool: "booleans", str: "strings"}
 
 
-def from_dict(raw: dict, *, source: str = "config") -> Config:
-    """Builds a Config, rejecting unknown keys by name."""
-    known = {f.name for f in dataclasses.fields(Config)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"{source}: unknown keys {unknown}; valid keys are {sorted(known)}.")
-    raw = dict(raw)
-    if "widths" in raw:
-        raw["widths"] = tuple(int(w) for w in raw["widths"])
-    for name in ("adapt_lrs", "scratch_lrs"):
-        if name in raw:
-            if not isinstance(raw[name], (list, tuple)):
-                raise ValueError(f"{source}: {name} must be a list of step sizes, "
-                                 f"got {raw[name]!r}.")
-            raw[name] = tuple(raw[name])
-    return Config(**raw)
+def _type_name(tp) -> str:
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        inner = _PLURAL.get(args[0], "values")
+        return f"a list of {inner}" if args[-1] is Ellipsis else f"a list of {len(args)} {inner}"
+    return {int: "an int", float: "a number", bool: "true or false", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
 
 
-def parse_overrides(items: list[str] | None) -> dict:
-    """Parses ["KEY=VALUE", ...] (VALUE as JSON, else a string) into overrides."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects KEY=VALUE, got {item!r}.")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
+def _is(value, tp) -> bool:
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is str:
+        return isinstance(value, str)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, tuple):
+            return False
+        if args[-1] is Ellipsis:
+            return all(_is(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_is(v, a) for v, a in zip(value, args, strict=True))
+    return isinstance(value, tp)
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls, vars(typing) | {"SpriteWorldConfig": SpriteWorldConfig,
+                                                      "HousesConfig": HousesConfig})
+
+
+def _check_types(obj, prefix: str) -> list[str]:
+    out = []
+    for name, tp in _hints(type(obj)).items():
+        value = getattr(obj, name)
+        if dataclasses.is_dataclass(tp):
+            out += (_check_types(value, f"{prefix}{name}.") if isinstance(value, tp)
+                    else [f"{prefix}{name} must be a section (a JSON object)"])
+        elif not _is(value, tp):
+            shown = list(value) if isinstance(value, tuple) else value
+            out.append(f"{prefix}{name} must be {_type_name(tp)}, got {shown!r}")
     return out
 
 
+def _check_values(c: Config) -> list[str]:
+    out = []
+    for name in ("batch_size", "meta_steps", "inner_steps", "train_demos", "eval_every",
+                 "val_tasks", "checkpoint_every", "adapt_steps", "scratch_steps"):
+        if getattr(c, name) < 1:
+            out.append(f"{name} must be >= 1, got {getattr(c, name)}")
+    for name in ("outer_lr", "inner_lr", "scratch_lr"):
+        if not 0 < getattr(c, name) < math.inf:
+            out.append(f"{name} must be a finite number > 0, got {getattr(c, name)}")
+    for name in ("clip_norm", "l2"):
+        if not 0 <= getattr(c, name) < math.inf:
+            out.append(f"{name} must be a finite number >= 0, got {getattr(c, name)}")
+    for name in ("adapt_lrs", "scratch_lrs"):
+        if bad_step_sizes(getattr(c, name)):
+            out.append(f"{name} must be distinct finite step sizes > 0, "
+                       f"got {list(getattr(c, name))}")
+    if c.env not in ENVS:
+        out.append(f"env must be one of {', '.join(map(repr, ENVS))}, got {c.env!r}")
+    if c.task_map not in TASK_MAPS:
+        out.append(f"task_map must be one of {', '.join(map(repr, TASK_MAPS))}, "
+                   f"got {c.task_map!r}")
+    if c.task_chunk < 0 or (c.task_chunk and c.batch_size % c.task_chunk):
+        out.append(f"task_chunk ({c.task_chunk}) must divide batch_size ({c.batch_size}), "
+                   "or be 0")
+    sw, hs = c.spriteworld, c.houses
+    if any(w < 1 for w in sw.widths):
+        out.append(f"spriteworld.widths must be 4 positive ints, got {list(sw.widths)}")
+    if sw.d_tr not in D_TR:
+        out.append(f"spriteworld.d_tr must be one of {', '.join(map(repr, D_TR))}, "
+                   f"got {sw.d_tr!r}")
+    if sw.d_test not in D_TEST:
+        out.append(f"spriteworld.d_test must be one of {', '.join(map(repr, D_TEST))}, "
+                   f"got {sw.d_test!r}")
+    for name in ("lstm_hidden", "lstm_embedding"):
+        if getattr(sw, name) < 1:
+            out.append(f"spriteworld.{name} must be >= 1, got {getattr(sw, name)}")
+    if not 0 <= hs.momentum < 1:
+        out.append(f"houses.momentum must be in [0, 1), got {hs.momentum}")
+    if not 0 < hs.bc_lr < math.inf:
+        out.append(f"houses.bc_lr must be a finite number > 0, got {hs.bc_lr}")
+    for name in ("bc_steps", "dagger_steps"):
+        if getattr(hs, name) < 1:
+            out.append(f"houses.{name} must be >= 1, got {getattr(hs, name)}")
+    return out
+
+
+def bad_step_sizes(rates) -> bool:
+    """Whether a step-size grid holds a non-number, a size <= 0, NaN or inf, or a repeat."""
+    return (not all(isinstance(r, (int, float)) and not isinstance(r, bool)
+                    and 0 < r < math.inf for r in rates) or len(set(rates)) != len(rates))
+
+
+def _tuples(x):
+    """JSON lists become tuples (the dataclasses' sequence type), recursively."""
+    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def _section(cls, raw, name: str, source: str):
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: {name} must be a section (a JSON object), got {raw!r}.")
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        raise ConfigError(f"{source}: unknown keys {[f'{name}.{k}' for k in unknown]}; "
+                          f"{name} takes {known}.")
+    return cls(**{k: _tuples(v) for k, v in raw.items()})
+
+
+def _from_flat(raw: dict, source: str) -> dict:
+    """Reads a config written before sections existed (older run.json files)."""
+    raw = dict(raw)
+    used = {k: raw.pop(k) for k in list(raw) if k in REMOVED}
+    changed = sorted(k for k, v in used.items() if v != REMOVED[k])
+    if changed:
+        raise ConfigError(f"{source} sets {changed}, removed from jmandril (see "
+                          "docs/ablations.md); that run cannot be rebuilt by this version.")
+    env = raw.get("env", "spriteworld")
+    for name, cls in (("spriteworld", SpriteWorldConfig), ("houses", HousesConfig)):
+        moved = {f.name: raw.pop(f.name) for f in dataclasses.fields(cls) if f.name in raw}
+        if name == env:
+            raw[name] = moved
+    return raw
+
+
+def from_dict(raw: dict, *, source: str = "config") -> Config:
+    """Builds a Config from JSON data, rejecting unknown keys and wrong types by name."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: a config is a JSON object of keys, got "
+                          f"{type(raw).__name__}.")
+    sections = {"spriteworld", "houses"}
+    flat = {f.name for cls in (SpriteWorldConfig, HousesConfig) for f in dataclasses.fields(cls)}
+    if not sections & set(raw) and (flat | set(REMOVED)) & set(raw):
+        raw = _from_flat(raw, source)
+    known = [f.name for f in dataclasses.fields(Config)]
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        hint = [f"{s}.{k}" for k in unknown for s in sections
+                if k in {f.name for f in dataclasses.fields(
+                    SpriteWorldConfig if s == "spriteworld" else HousesConfig)}]
+        raise ConfigError(f"{source}: unknown keys {unknown}"
+                          + (f" (section keys are written {hint})" if hint else "")
+                          + f"; valid keys are {known}.")
+    env = raw.get("env", "spriteworld")
+    other = "houses" if env == "spriteworld" else "spriteworld"
+    if other in raw and env in ENVS:
+        raise ConfigError(f"{source}: section {other!r} is for env {other!r}, and this config's "
+                          f"env is {env!r}; remove it.")
+    kw = {k: _tuples(v) for k, v in raw.items() if k not in sections}
+    if "spriteworld" in raw:
+        kw["spriteworld"] = _section(SpriteWorldConfig, raw["spriteworld"], "spriteworld", source)
+    if "houses" in raw:
+        kw["houses"] = _section(HousesConfig, raw["houses"], "houses", source)
+    try:
+        return Config(**kw)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """Parses ["KEY=VALUE", ...] (VALUE as JSON, else a string) into overrides.
+
+    A section's key is written SECTION.KEY, e.g. "spriteworld.widths=[8,8,4,4]".
+    """
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}.")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        section, dot, name = key.partition(".")
+        if dot:
+            out.setdefault(section, {})
+            if not isinstance(out[section], dict):
+                raise ConfigError(f"--set gives {section} twice, once whole and once by key.")
+            out[section][name] = parsed
+        else:
+            out[key] = parsed
+    return out
+
+
+def config_dir() -> Path:
+    """The shipped configs' directory (package data: works from an installed wheel)."""
+    return Path(str(resources.files("jmandril") / "configs"))
+
+
 def available() -> list[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+    return sorted(p.stem for p in config_dir().glob("*.json"))
 
 
 def load(name_or_path: str, **overrides) -> Config:
-    """Loads experiments/configs/NAME.json (or a path to a JSON file)."""
+    """Loads a shipped config by name ("cpu", "paper", ...) or a JSON file by path.
+
+    Overrides of None are ignored; a section override (a dict) updates that section's
+    keys.
+    """
     path = Path(name_or_path)
     if not path.suffix:
-        path = CONFIG_DIR / f"{name_or_path}.json"
+        path = config_dir() / f"{name_or_path}.json"
     if not path.is_file():
-        raise ValueError(
-            f"unknown config {name_or_path!r}; choose one of {available()} or give a JSON path."
-        )
+        raise ConfigError(f"unknown config {name_or_path!r}; choose one of {available()} or "
+                          "give a JSON path.")
     try:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON: {err}.") from err
-    raw.update({k: v for k, v in overrides.items() if v is not None})
+        raise ConfigError(f"{path} is not valid JSON: {err}.") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read {path}: {err}.") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: a config is a JSON object of keys, got "
+                          f"{type(raw).__name__}.")
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if isinstance(value, dict) and isinstance(raw.get(key, {}), dict):
+            raw[key] = {**raw.get(key, {}), **value}
+        else:
+            raw[key] = value
     return from_dict(raw, source=str(path))
+
+
+__all__ = ["Config", "ConfigError", "SpriteWorldConfig", "HousesConfig", "load", "from_dict",
+           "parse_overrides", "available", "config_dir"]

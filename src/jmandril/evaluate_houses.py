@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jmandril import methods_houses as M
 from jmandril.config import Config
+from jmandril.envs.houses import methods as M
 from jmandril.envs.houses import task as task_lib
 
 SPLITS = {"test": "TEST", "unseen": "UNSEEN HOUSES"}
@@ -52,7 +52,7 @@ def evaluate_split(
     """
     out: dict[str, list] = {}
     adapt = M.Rule(cfg.adapt_steps, cfg.inner_lr)
-    scratch = M.Rule(cfg.scratch_steps, cfg.scratch_lr, cfg.momentum)
+    scratch = M.Rule(cfg.scratch_steps, cfg.scratch_lr, cfg.houses.momentum)
     for i in tqdm(range(split.num_envs), desc=desc or "houses evaluation", disable=not progress):
         row = jax.tree_util.tree_map(lambda x, i=i: x[i], split)
         k = jax.random.fold_in(key, i)
@@ -67,8 +67,9 @@ def evaluate_split(
             else:
                 rounds = num_demos if method == "dagger" else 0
                 res[method] = M.clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
-                                      steps=cfg.bc_steps, lr=cfg.bc_lr, dagger_rounds=rounds,
-                                      dagger_steps=cfg.dagger_steps)
+                                      steps=cfg.houses.bc_steps, lr=cfg.houses.bc_lr,
+                                      dagger_rounds=rounds,
+                                      dagger_steps=cfg.houses.dagger_steps)
                 continue
             res[method], res[f"{method}_curve"] = curve[-1], curve
         log_pi, _ = M._expert(row.next_state, row.init, row.success)

@@ -54,21 +54,10 @@ class MetaTask:
 
 RewardFn = Callable[[chex.ArrayTree, chex.ArrayTree], jax.Array]  # (params, inputs) -> [S]
 
-# Parameters of this name are meta-learned and never adapted: the per-layer log-scales
-# of `nets.Conv(scaled=True)`, which set each layer's inner step size.
-META_ONLY = "log_scale"
-
-
-def meta_only(params: chex.ArrayTree) -> chex.ArrayTree:
-    """A tree of bools like `params`: True at the leaves the inner loop leaves alone."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, _: getattr(path[-1], "key", None) == META_ONLY, params)
-
-
 def inner_sgd(lr: float) -> optax.GradientTransformation:
-    """The inner rule as an optax transform: SGD at `lr` on every leaf but the
-    meta-only ones (`meta_only`), which stay put. Meta-test adaptation uses it."""
-    return optax.chain(optax.sgd(lr), optax.masked(optax.set_to_zero(), meta_only))
+    """The inner rule as an optax transform: plain SGD at `lr` (stateless). Meta-test
+    adaptation uses it too."""
+    return optax.sgd(lr)
 
 
 def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array) -> IRLTarget:
@@ -100,8 +89,7 @@ def adapt(
 ) -> chex.ArrayTree:
     """Runs `inner_steps` of plain SGD on the MaxEnt loss of `target` (Eq. 10).
 
-    The meta-only leaves (`meta_only`: per-layer step sizes) are not adapted. With
-    `first_order`, the inner gradients are treated as constants, so a meta-gradient
+    With `first_order`, the inner gradients are treated as constants, so a meta-gradient
     through this function is FOMAML's.
     """
     grad_fn = jax.grad(irl_loss)
@@ -145,6 +133,9 @@ def batch_meta_loss(
 ) -> jax.Array:
     """Returns the mean meta-loss over a batch of tasks (leading axis B of `tasks`).
 
+    The reference definition of the meta-objective; training computes its gradient
+    slot by slot over devices with `parallel.make_value_and_grad`.
+
     `task_map` chooses how tasks are batched, which matters for speed only:
       * "vmap": one vmapped computation. The adapted parameters differ per task, so
         their convolutions become grouped convolutions, which XLA:CPU runs slowly.
@@ -160,62 +151,13 @@ def batch_meta_loss(
     return jnp.mean(parallel.map_tasks(lambda t: fn(params, t), tasks, task_map))
 
 
-def make_meta_value_and_grad(
-    mdp: TabularMDP,
-    reward_fn: RewardFn,
-    *,
-    inner_steps: int,
-    inner_lr: float,
-    first_order: bool = False,
-    task_map: str = "unroll",
-    chunk: int | None = None,
-):
-    """Returns f(params, tasks) -> (mean meta-loss, meta-gradient) over a batch.
-
-    f equals `jax.value_and_grad(batch_meta_loss)`. With `chunk`, the batch of B
-    tasks is processed `chunk` tasks per compiled call in a host loop, and the
-    gradients are summed on the device (no transfer to the host). On the CPU this
-    bounds memory to `chunk` tasks' second-order residuals, and compiles a graph
-    B / chunk times smaller than one call over the batch; `chunk=None` is one call.
-    """
-    kwargs = dict(inner_steps=inner_steps, inner_lr=inner_lr, first_order=first_order,
-                  task_map=task_map)
-
-    def chunk_sum(params, tasks):
-        n = jax.tree_util.tree_leaves(tasks)[0].shape[0]
-        return n * batch_meta_loss(params, mdp, reward_fn, tasks, **kwargs)
-
-    @jax.jit
-    def accumulate(acc, params, tasks, start):
-        size = chunk or jax.tree_util.tree_leaves(tasks)[0].shape[0]
-        part = jax.tree_util.tree_map(
-            lambda x: jax.lax.dynamic_slice_in_dim(x, start, size), tasks)
-        loss, grads = jax.value_and_grad(chunk_sum)(params, part)
-        return jax.tree_util.tree_map(jnp.add, acc, (loss, grads))
-
-    def value_and_grad(params, tasks):
-        size = jax.tree_util.tree_leaves(tasks)[0].shape[0]
-        step = chunk or size
-        if size % step:
-            raise ValueError(f"chunk {step} must divide the batch of {size} tasks.")
-        acc = (jnp.zeros((), jnp.float32), jax.tree_util.tree_map(jnp.zeros_like, params))
-        for start in range(0, size, step):
-            acc = accumulate(acc, params, tasks, start)
-        return jax.tree_util.tree_map(lambda x: x / size, acc)
-
-    return value_and_grad
-
-
 __all__ = [
-    "make_meta_value_and_grad",
     "IRLTarget",
     "MetaTask",
     "demo_target",
     "irl_loss",
     "adapt",
     "inner_sgd",
-    "meta_only",
-    "META_ONLY",
     "meta_loss",
     "batch_meta_loss",
 ]

@@ -17,9 +17,6 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jmandril.config import INPUT_NORMS
-from jmandril.envs.spriteworld import symmetry, terrain
-
 GLOROT = nn.initializers.glorot_uniform()
 _DN = ("NHWC", "HWIO", "NHWC")
 
@@ -100,12 +97,6 @@ class Conv(nn.Module):
       stride: stride in both directions.
       padding: zero padding on each side.
       use_bias: whether to add a learned bias.
-      scaled: multiply the layer (kernel and bias) by exp(c), with c ("log_scale") a
-        learned scalar from 0. Under an SGD that leaves c alone (`maml.inner_sgd`,
-        `maml.adapt`), c sets the layer's step size: a step of beta on the raw kernel
-        U moves the used kernel exp(c) U by beta exp(2c) times its gradient. So MAML,
-        which meta-learns c, learns a step size per layer for its inner rule (as
-        Meta-SGD and MAML++ learn theirs).
     """
 
     features: int
@@ -113,19 +104,16 @@ class Conv(nn.Module):
     stride: int = 1
     padding: int = 0
     use_bias: bool = True
-    scaled: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k = self.kernel_size
         kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features), jnp.float32)
-        scale = (jnp.exp(self.param("log_scale", nn.initializers.zeros, (), jnp.float32))
-                 if self.scaled else 1.0)
-        y = conv2d(x, (scale * kernel).astype(x.dtype), self.stride, self.padding)
+        y = conv2d(x, kernel.astype(x.dtype), self.stride, self.padding)
         if not self.use_bias:
             return y
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
-        return y + (scale * bias).astype(x.dtype)
+        return y + bias.astype(x.dtype)
 
 
 class RewardCNN(nn.Module):
@@ -137,35 +125,24 @@ class RewardCNN(nn.Module):
 
     Attributes:
       widths: channels of the four hidden convs.
-      equivariant: average the CNN over the grid's 8 rotations and mirrors (run on
-        each transformed image, mapped back): the reward map then moves with the image
-        exactly (`envs.spriteworld.symmetry`), at 8 times the CNN's cost.
-      layer_scales: a learned scale per layer (`Conv.scaled`), i.e. a per-layer step
-        size of the SGD that adapts it.
     """
 
     widths: Sequence[int] = (256, 128, 64, 64)
-    equivariant: bool = False
-    layer_scales: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400]."""
         chex.assert_rank(image, 3)
         w1, w2, w3, w4 = self.widths
-        conv = functools.partial(Conv, scaled=self.layer_scales)
-        x = symmetry.orbit(image) if self.equivariant else image[None]
-        x = nn.relu(conv(w1, 8, stride=2, padding=3)(x))
-        x = nn.relu(conv(w2, 4, stride=2, padding=1)(x))
-        x = nn.relu(conv(w3, 3, padding=1)(x))
-        x = nn.relu(conv(w4, 3, padding=1)(x))
+        x = nn.relu(Conv(w1, 8, stride=2, padding=3)(image[None]))
+        x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
+        x = nn.relu(Conv(w3, 3, padding=1)(x))
+        x = nn.relu(Conv(w4, 3, padding=1)(x))
         # No bias on the reward: with a fixed horizon the MaxEnt loss is invariant to a
         # constant shift of the reward, so that bias's gradient is exactly zero in
         # theory and rounding noise in practice, which Adam's normalised steps would
         # turn into a random walk (and runs on different device counts would differ).
-        x = conv(1, 1, use_bias=False)(x)
-        if self.equivariant:
-            return symmetry.pull_back(x.reshape(x.shape[0], -1)).mean(0)
+        x = Conv(1, 1, use_bias=False)(x)
         return x.reshape(-1)
 
 
@@ -185,13 +162,12 @@ class DemoConditionalCNN(nn.Module):
     """The demo-conditional baseline: the visitation map is an extra input channel."""
 
     widths: Sequence[int] = (256, 128, 64, 64)
-    equivariant: bool = False
 
     @nn.compact
     def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
         """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
         x = jnp.concatenate([image, visitation_channel(demo_states)], axis=-1)
-        return RewardCNN(self.widths, self.equivariant)(x)
+        return RewardCNN(self.widths)(x)
 
 
 class LSTMConditionalCNN(nn.Module):
@@ -206,7 +182,6 @@ class LSTMConditionalCNN(nn.Module):
     hidden: int = 128
     embedding: int = 64
     grid: int = 20
-    equivariant: bool = False  # of the base CNN (the LSTM's map is an input channel)
 
     @nn.compact
     def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
@@ -222,34 +197,12 @@ class LSTMConditionalCNN(nn.Module):
         spatial = to_map(summary)
         spatial = spatial.reshape(self.grid, self.grid, 1)
         channel = jax.image.resize(spatial, image.shape[:2] + (1,), method="bilinear")
-        return RewardCNN(self.widths, self.equivariant)(
-            jnp.concatenate([image, channel], axis=-1))
+        return RewardCNN(self.widths)(jnp.concatenate([image, channel], axis=-1))
 
 
-# The terrain tiles' per-channel pixel mean and standard deviation, in [0, 1] units.
-TERRAIN_MEAN = terrain.TILE_RGB.reshape(-1, 3).mean(0) / 255.0
-TERRAIN_STD = terrain.TILE_RGB.reshape(-1, 3).std(0) / 255.0
-
-
-def image_to_input(image: jax.Array, norm: str = "unit") -> jax.Array:
-    """Maps a uint8 image [..., 80, 80, 3] to float32.
-
-    norm: "unit" scales to [0, 1]; "terrain" then standardises each channel by the
-      terrain tiles' mean and spread (`TERRAIN_MEAN`, `TERRAIN_STD`), so the terrain,
-      most of every image, is near 0 and a unit is its difference from it. Away from
-      the zero padding this is the same function class (the first layer's kernel and
-      bias absorb the affine map), but the gradient of a first-layer kernel is then
-      the centred patch, not the raw one whose common offset every cell shares, so
-      an inner step that lifts one unit was meant to move the terrain with it less.
-      (On SpriteWorld's meta-val it hedged more, not less: README, session 15.)
-    """
-    x = image.astype(jnp.float32) / 255.0
-    if norm == "unit":
-        return x
-    if norm == "terrain":
-        return (x - jnp.asarray(TERRAIN_MEAN, jnp.float32)) / jnp.asarray(TERRAIN_STD,
-                                                                          jnp.float32)
-    raise ValueError(f"input norm must be one of {INPUT_NORMS}, got {norm!r}.")
+def image_to_input(image: jax.Array) -> jax.Array:
+    """Maps a uint8 image [..., 80, 80, 3] to float32 in [0, 1]."""
+    return image.astype(jnp.float32) / 255.0
 
 
 # Houses (Table 3): Conv(16-5x5-1) Conv(32-3x3-1) MLP(32) MLP(1) on each state's panorama.

@@ -15,12 +15,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jmandril import __version__, evaluate, methods
+from jmandril import __version__, evaluate, plotting
 from jmandril import config as config_lib
 from jmandril import train as train_lib
 from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
-from jmandril.io import atomic_path, write_json, write_text
+from jmandril.envs.spriteworld import methods
+from jmandril.io import write_json, write_text
 
 TEST_SPLITS = ("test_new_positions", "test_new_sprites")
 KINDS = ("hard", "soft")
@@ -37,10 +38,10 @@ def _code_version() -> str:
 
 def _adapt(name, method, cfg: Config, params, data, n, seed, lr, **kw):
     if name == "scratch":
-        return evaluate.adapt_and_score(method, cfg, None, data, num_demos=n,
+        return methods.adapt_and_score(method, cfg, None, data, num_demos=n,
                                         steps=cfg.scratch_steps, lr=lr, optimizer="adam",
                                         key=jax.random.key(seed), **kw)
-    return evaluate.adapt_and_score(method, cfg, params, data, num_demos=n,
+    return methods.adapt_and_score(method, cfg, params, data, num_demos=n,
                                     steps=cfg.adapt_steps, lr=lr, **kw)
 
 
@@ -102,7 +103,7 @@ def evaluate_runs(
     results = {"methods": {}, "references": {}, "demos": demos, "data": str(data_dir),
                "data_seed": manifest["seed"], "code_version": _code_version()}
     for split in TEST_SPLITS:
-        ref = evaluate.reference_evds(device[split], splits[split].unit_cells)
+        ref = methods.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
     for name, method, cfg, params, run in entries:
         conditional = methods.is_conditional(method)
@@ -140,14 +141,14 @@ def evaluate_runs(
                                     lr, score_steps=steps_at)
                     for j, t in enumerate(steps_at):
                         columns[lr, t] = {k: v[:, j] for k, v in scores.items()}
-                at = {k: columns[picked[_metric_parts(k)[1]]][k] for k in evaluate.METRICS}
+                at = {k: columns[picked[_metric_parts(k)[1]]][k] for k in methods.METRICS}
                 cell = per["splits"].setdefault(split, {})
                 cell[str(n)] = {k: evaluate.mean_ci(v) for k, v in at.items()}
                 # Per task (same task order for every method): for paired differences.
                 cell[str(n)].update({f"tasks_{k}": v.tolist() for k, v in at.items()})
                 prior = columns[picked["hard"][0], 0]  # step 0: the same at every size
                 cell[str(n)].update({f"prior_{k}": evaluate.mean_ci(prior[k])
-                                     for k in evaluate.METRICS})
+                                     for k in methods.METRICS})
             if progress:
                 lr, step = picked["hard"]
                 print(f"  {name:>9} demos={n:<3} " +
@@ -169,7 +170,7 @@ def to_csv(results: dict) -> str:
     for name, per in results["methods"].items():
         for split, cells in per["splits"].items():
             for n, metrics in cells.items():
-                for metric in evaluate.METRICS:
+                for metric in methods.METRICS:
                     mean, ci = metrics[metric]
                     w.writerow([name, split, n, metric, f"{mean:.4f}", f"{ci:.4f}"])
     for split, refs in results["references"].items():
@@ -205,9 +206,9 @@ def load_results(path: str | Path) -> dict:
 
 def _metric_parts(metric: str) -> tuple[str, str]:
     """"evd_test_soft" -> ("test", "soft"), with a clear error for anything else."""
-    if metric not in evaluate.METRICS:
+    if metric not in methods.METRICS:
         raise ValueError(f"unknown metric {metric!r}; choose one of "
-                         f"{', '.join(evaluate.METRICS)}.")
+                         f"{', '.join(methods.METRICS)}.")
     _, env, kind = metric.split("_")
     return env, kind
 
@@ -224,14 +225,31 @@ Row = tuple[str, list[list[Cell]], bool]
 # How `table(markdown=True)` names each method (the results key otherwise).
 LABELS = {"mandril": "MandRIL", "pretrain": "pre-train + fine-tune", "scratch": "scratch",
           "democond": "demo-conditional", "lstm": "LSTM-conditional"}
+REF_LABELS = {"zero": "zero reward", "goal_unknown_oracle": "goal-unknown oracle",
+              "true": "true reward"}
+# What the tables' words mean, printed under them.
+LEGEND = (
+    "EVD: expected value difference, the true return lost by the learned reward's optimal\n"
+    "  policy against the expert's (0 is perfect). refs: the zero reward (a random walk),\n"
+    "  the goal-unknown oracle (the true cost with every unit, the goal too, an obstacle:\n"
+    "  the best a prior can do without the demos), the true reward.")
+PICKS_LEGEND = ("  step size @ step count: the adaptation's SGD (scratch: Adam) step size and\n"
+                "  number of steps, picked on meta-val per method and demo count.")
+
+
+NAME_W = 25  # the text tables' first column: the longest row name fits
+
+
+def _demos(n) -> str:
+    return f"{n} demo" + ("" if str(n) == "1" else "s")
 
 
 def _head(title: str, demos: list[str]) -> list[str]:
     """The title and the two header rows shared by the text tables."""
-    header = f"{'method':>22} | " + " | ".join(
+    header = f"{'method':>{NAME_W}} | " + " | ".join(
         f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
-    sub = f"{'':>22} | " + " | ".join(
-        "  ".join(f"{n + ' demos':>12}" for n in demos) for _ in TEST_SPLITS)
+    sub = f"{'':>{NAME_W}} | " + " | ".join(
+        "  ".join(f"{_demos(n):>12}" for n in demos) for _ in TEST_SPLITS)
     return [title, header, sub, "-" * len(sub)]
 
 
@@ -264,8 +282,9 @@ def _table_rows(results: dict, metric: str) -> tuple[list[Row], list[str]]:
         if key not in results["references"][TEST_SPLITS[0]]:
             missing.append(ref)
             continue
-        rows.append((f"ref: {ref}", [[(*results["references"][split][key], 0, 0)] * len(demos)
-                                     for split in TEST_SPLITS], False))
+        rows.append((f"ref: {REF_LABELS[ref]}",
+                     [[(*results["references"][split][key], 0, 0)] * len(demos)
+                      for split in TEST_SPLITS], False))
     return rows, missing
 
 
@@ -281,7 +300,7 @@ def table(results: dict, metric: str = "evd_test_hard", *, markdown: bool = Fals
     else:
         lines = _head(title, [str(n) for n in results["demos"]])
         for name, per_split, _ in rows:
-            lines.append(f"{name:>22} | " + " | ".join(
+            lines.append(f"{name:>{NAME_W}} | " + " | ".join(
                 "  ".join(_text_cell(c) for c in split_cells) for split_cells in per_split))
     if missing:  # results written before soft references existed
         lines.append(f"(no {kind}-policy references ({', '.join(missing)}) in these results; "
@@ -393,7 +412,7 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
 
     lines = _head(title, demos)
     for name, per_split, _ in rows:
-        lines.append(f"{name:>22} | " + " | ".join(
+        lines.append(f"{name:>{NAME_W}} | " + " | ".join(
             " ".join(text(c) for c in split_cells) for split_cells in per_split))
     return "\n".join(lines)
 
@@ -403,7 +422,7 @@ def picks(results: dict) -> str:
     the adaptation's step size and step count, for the hard and the soft policy."""
     demos = [str(n) for n in results["demos"]]
     lines = ["adaptation picked on meta-val (step size @ step count; hard | soft policy)",
-             f"{'method':>22} | " + "  ".join(f"{n + ' demos':>21}" for n in demos)]
+             f"{'method':>{NAME_W}} | " + "  ".join(f"{_demos(n):>21}" for n in demos)]
     for name, per in results["methods"].items():
         # Results written before the step size was picked used the config's.
         fixed = None if methods.is_conditional(per.get("method", name)) else \
@@ -416,7 +435,7 @@ def picks(results: dict) -> str:
                 step = per["chosen_steps" + suffix][n]
                 parts.append(f"{'-' if lr is None else f'{lr:g}'}@{step}")
             cells.append(f"{' | '.join(parts):>21}")
-        lines.append(f"{name:>22} | " + "  ".join(cells))
+        lines.append(f"{name:>{NAME_W}} | " + "  ".join(cells))
     # Why: each step size's meta-val hard EVD at its own best step count.
     for name, per in results["methods"].items():
         for n in demos:
@@ -448,28 +467,27 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
     """Draws EVD against the number of demos, one line per method with its 95% CI
     band, one panel per split, with the reference lines (the paper's Figs. 4/5/7;
     `kind` "hard" is their policy, "soft" the MaxEnt one)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = plotting.pyplot()
     metric = f"evd_{metric_env}_{kind}"
     _metric_parts(metric)
     demos = results["demos"]
     fig, axes = plt.subplots(1, len(TEST_SPLITS), figsize=(5 * len(TEST_SPLITS), 3.8),
                              sharey=True)
+    gaps = False
     for ax, split in zip(axes, TEST_SPLITS, strict=True):
         for name, per in results["methods"].items():
             cells = per["splits"][split]
             mean = np.array([cells[str(n)][metric][0] for n in demos])
             ci = np.array([cells[str(n)][metric][1] for n in demos])
-            (line,) = ax.plot(demos, mean, "-o", label=name, ms=4)
-            ax.fill_between(demos, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+            gaps |= bool(np.isnan(mean).any())
+            colour = plotting.colour(per.get("method", name))
+            ax.plot(demos, mean, "-o", label=LABELS.get(name, name), ms=4, color=colour)
+            ax.fill_between(demos, mean - ci, mean + ci, color=colour, alpha=0.2)
         refs = results["references"][split]
         for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
             if _ref_key(ref, metric_env, kind) in refs:  # old results: no soft references
                 ax.axhline(refs[_ref_key(ref, metric_env, kind)][0], color="gray", ls=style,
-                           lw=1, label=f"ref: {ref.replace('_', ' ')}")
+                           lw=1, label=f"ref: {REF_LABELS[ref]}")
         prior = _prior(results, split, metric_env, kind)
         if prior is not None:
             ax.axhline(prior, color="black", ls="-.", lw=1, label="ref: MandRIL prior")
@@ -479,8 +497,65 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
         ax.minorticks_off()
         ax.set_xticks(demos, [str(n) for n in demos])
     axes[0].set_ylabel(f"expected value difference ({kind} policy)")
-    axes[-1].legend(fontsize=7, loc="upper right")
+    note = "lines: mean over tasks; bands: 95% CI"
+    if gaps:
+        note += "; a gap: an adaptation diverged (NaN) on some test task"
+    fig.suptitle(f"EVD against demonstrations, lower is better ({note})", fontsize=9)
+    # Outside the panels, so that it never covers the data.
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    plotting.save_png(fig, out)
+
+
+def plot_rewards(
+    run_dir: str, root: str, out: str, *, split: str = "test_new_positions", tasks: int = 3,
+    demos: int = 5,
+) -> None:
+    """Draws, per task, the test environment's image and true cost beside a run's learned
+    reward before and after adapting on `demos` demos of the training environment, and
+    learning from scratch's. Each reward panel has its own colour scale (a reward's
+    scale is arbitrary): light = attractive (a high reward), dark = avoided."""
+    import jax
+
+    plt = plotting.pyplot()
+    method, cfg, params = train_lib.load_params(run_dir, "best")
+    if cfg.env != "spriteworld" or methods.is_conditional(method):
+        raise ValueError(f"{run_dir} is a {cfg.env} {method} run; reward pictures are drawn "
+                         "for SpriteWorld's mandril and pretrain runs.")
+    split_data = dataset_lib.load_split(root, split)
+    half = split_data.demo_states.shape[2] // 2
+    if not 1 <= demos <= half:
+        raise ValueError(f"--demos must lie in [1, {half}] for {root}, got {demos}.")
+    if not 1 <= tasks <= split_data.num_tasks:
+        raise ValueError(f"--tasks must lie in [1, {split_data.num_tasks}] for {split}, "
+                         f"got {tasks}.")
+    data = methods.to_device(split_data)
+    fig, axes = plt.subplots(tasks, 5, figsize=(15, 3.0 * tasks), squeeze=False)
+    for row in range(tasks):
+        prior, adapted = methods.adapted_rewards(
+            method, cfg, params, data, row, num_demos=demos, steps=cfg.adapt_steps,
+            lr=cfg.inner_lr)
+        _, scratch = methods.adapted_rewards(
+            method, cfg, None, data, row, num_demos=demos, steps=cfg.scratch_steps,
+            lr=cfg.scratch_lr, optimizer="adam", key=jax.random.key(row))
+        panels = [
+            (np.asarray(data.image[row, 1]), "test env. image"),
+            (-np.asarray(data.cost[row, 1]), "true reward (-cost)"),
+            (prior, f"{LABELS.get(method, method)} prior"),
+            (adapted, f"after {cfg.adapt_steps} steps"),
+            (scratch, f"scratch after {cfg.scratch_steps} steps"),
+        ]
+        for ax, (pic, title) in zip(axes[row], panels, strict=True):
+            if pic.ndim == 1:
+                im = ax.imshow(pic.reshape(20, 20), cmap="magma")
+                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+            else:
+                ax.imshow(pic)
+            ax.set_title(title, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle(f"{split}, task 0-{tasks - 1}: rewards learned from {demos} demos of the "
+                 "training environment, shown in the test environment (light = attractive)",
+                 fontsize=9)
+    fig.tight_layout()
+    plotting.save_png(fig, out)

@@ -14,19 +14,20 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
+from flax import struct
 from tqdm.auto import tqdm
 
 from jmandril import config as config_lib
-from jmandril import evaluate, maml, methods, parallel
-from jmandril.config import METHODS, Config
-from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril import family as family_lib
+from jmandril import parallel
+from jmandril.config import Config
 from jmandril.io import DataError, write_json
 
 
@@ -34,53 +35,64 @@ class TrainingError(RuntimeError):
     """A run stopped: NaN loss or gradients, or an inconsistent run directory."""
 
 
-class ParamEmaState(NamedTuple):
-    """The exponential moving average of the parameters after each update."""
+@struct.dataclass
+class TrainState:
+    """What a training step carries from one step to the next.
 
-    ema: optax.Params
+    Attributes:
+      step: [] int32, the updates applied so far.
+      params: the net's parameters (replicated over the mesh).
+      opt_state: the outer optimiser's state.
+    """
 
-
-def track_param_ema(decay: float) -> optax.GradientTransformation:
-    """Leaves the updates alone and keeps, in its state, the moving average of the
-    parameters they lead to: ema <- decay * ema + (1 - decay) * (params + updates),
-    from ema = the initial parameters. Chain it last, after the optimiser, so that
-    `updates` are the ones applied. (Polyak averaging; no debiasing, so after n steps
-    the initial parameters keep a weight of decay ** n.)"""
-
-    def init(params):
-        return ParamEmaState(ema=jax.tree.map(jnp.array, params))
-
-    def update(updates, state, params=None):
-        if params is None:
-            raise ValueError("track_param_ema needs the params: call tx.update(g, s, params).")
-        new = optax.apply_updates(params, updates)
-        ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema, new)
-        return updates, ParamEmaState(ema=ema)
-
-    return optax.GradientTransformation(init, update)
+    step: jax.Array
+    params: chex.ArrayTree
+    opt_state: optax.OptState
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam at alpha (constant, or cosine-decayed to 0 over meta_steps) with optional
-    global-norm clipping and l2 weight decay, the layer scales' own rate
-    (cfg.layer_scale_lr, decayed alike), and (cfg.param_ema > 0) the parameters'
-    moving average tracked in the optimiser state (`track_param_ema`)."""
+    """The outer optimiser: Adam at alpha, after optional global-norm clipping and l2
+    weight decay."""
     parts = [optax.clip_by_global_norm(cfg.clip_norm)] if cfg.clip_norm else []
     parts += [optax.add_decayed_weights(cfg.l2)] if cfg.l2 else []
-    lr = (optax.cosine_decay_schedule(cfg.outer_lr, cfg.meta_steps)
-          if cfg.outer_schedule == "cosine" else cfg.outer_lr)
-    parts.append(optax.adam(lr))
-    if cfg.layer_scale_lr:  # Adam's steps scale with its rate: the log-scales' own rate
-        parts.append(optax.masked(optax.scale(cfg.layer_scale_lr / cfg.outer_lr),
-                                  maml.meta_only))
-    parts += [track_param_ema(cfg.param_ema)] if cfg.param_ema else []
+    parts.append(optax.adam(cfg.outer_lr))
     return optax.chain(*parts)
 
 
-def scored_params(cfg: Config, params, opt_state):
-    """The parameters a run validates and saves as its best: the moving average when
-    cfg.param_ema > 0 (the last part of `make_optimizer`'s chain), else `params`."""
-    return opt_state[-1].ema if cfg.param_ema else params
+def init_state(fam: family_lib.Family, method: str, cfg: Config, key: jax.Array,
+               mesh) -> TrainState:
+    """The Glorot-initialised state, replicated over the mesh."""
+    params = parallel.replicate(fam.init_params(method, cfg, key), mesh)
+    opt_state = jax.jit(make_optimizer(cfg).init,
+                        out_shardings=parallel.replicated(mesh))(params)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state)
+
+
+def make_train_step(fam: family_lib.Family, method: str, cfg: Config, data, mesh):
+    """Returns step(state, key) -> (state, metrics): one outer update of `method`.
+
+    The meta-batch's B slots draw their tasks from `data` (the family's training
+    strata) inside `jit`, split over the mesh's devices (`parallel.make_value_and_grad`).
+    metrics holds the scalars "loss" and "grad_norm" (on the device).
+    """
+    tx = make_optimizer(cfg)
+    value_and_grad = parallel.make_value_and_grad(
+        fam.slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,
+        task_map=cfg.task_map)
+
+    @jax.jit
+    def apply_update(state: TrainState, grads):
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        new = TrainState(step=state.step + 1, params=optax.apply_updates(state.params, updates),
+                         opt_state=opt_state)
+        return new, optax.tree.norm(grads)
+
+    def step(state: TrainState, key: jax.Array):
+        loss, grads = value_and_grad(state.params, key, data)
+        state, grad_norm = apply_update(state, grads)
+        return state, {"loss": loss, "grad_norm": grad_norm}
+
+    return step
 
 
 def _run_differences(stored: dict, meta: dict) -> list[str]:
@@ -127,30 +139,6 @@ def _check_run_dir(out: Path, meta: dict, resume: bool) -> None:
         raise TrainingError(f"{out} exists and is not a jmandril run directory.")
 
 
-def _validation(method, cfg, params, val) -> float:
-    scores = evaluate.adapt_and_score(
-        method, cfg, params, val, num_demos=cfg.train_demos, steps=cfg.inner_steps,
-        lr=cfg.inner_lr,
-    )
-    return float(scores["evd_test_hard"][:, -1].mean())
-
-
-def family(cfg: Config):
-    """The environment family a config trains on (cfg.env): its methods, data and
-    validation score (lower is better), as `methods_houses.Family`."""
-    from jmandril import methods_houses
-
-    if cfg.env == "houses":
-        return methods_houses.FAMILY
-    return methods_houses.Family(
-        methods=METHODS, val_key="val_evd_test_hard", read_manifest=dataset_lib.read_manifest,
-        load_train_strata=methods.load_train_strata,
-        load_val=lambda data_dir, cfg: methods.to_device(
-            dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks),
-        init_params=methods.init_params, value_and_grad_fn=methods.value_and_grad_fn,
-        validate=_validation)
-
-
 def train(
     method: str,
     cfg: Config,
@@ -163,7 +151,12 @@ def train(
     stop_after: int | None = None,
     devices: int | str = 1,
 ) -> dict:
-    """Trains `method` on SpriteWorld's meta-train split; returns the final summary.
+    """Trains `method` on the training split of cfg.env's data; returns the summary.
+
+    The loop around `make_train_step` logs (metrics.jsonl, TensorBoard), validates
+    every cfg.eval_every steps (the family's score, lower is better; the best is
+    checkpointed as "best"), checkpoints "latest" every cfg.checkpoint_every steps,
+    resumes from it, and stops on a non-finite loss or gradient.
 
     Args:
       stop_after: stop (as if killed) after this many steps; for tests of resume.
@@ -171,7 +164,7 @@ def train(
         (every process's, after `parallel.initialize`). Not part of the run: a run
         may be resumed on another device count.
     """
-    fam = family(cfg)
+    fam = family_lib.get(cfg.env)
     if method not in fam.methods:
         raise ValueError(f"unknown method {method!r} for env {cfg.env!r}; choose one of "
                          f"{', '.join(fam.methods)}.")
@@ -197,25 +190,9 @@ def train(
         write_json(out / "run.json", meta)
 
     key = jax.random.key(cfg.seed)
-    params = fam.init_params(method, cfg, jax.random.fold_in(key, 0))
-    tx = make_optimizer(cfg)
-    params = parallel.replicate(params, mesh)
-    opt_state = jax.jit(tx.init, out_shardings=parallel.replicated(mesh))(params)
-    meta_grad = fam.value_and_grad_fn(method, cfg, mesh)
-
-    def value_and_grad(params, key):
-        return meta_grad(params, key, train_data)
-
-    @jax.jit
-    def apply_update(params, opt_state, grads):
-        updates, new_opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), new_opt_state, optax.tree.norm(grads)
-
-    def train_step(params, opt_state, step):
-        step_key = jax.random.fold_in(jax.random.fold_in(key, 1), step)
-        loss, grads = value_and_grad(params, step_key)
-        new_params, new_opt_state, grad_norm = apply_update(params, opt_state, grads)
-        return new_params, new_opt_state, loss, grad_norm
+    state = init_state(fam, method, cfg, jax.random.fold_in(key, 0), mesh)
+    train_step = make_train_step(fam, method, cfg, train_data, mesh)
+    step_keys = jax.random.fold_in(key, 1)
 
     def manager(which):
         # Each manager's own barrier names: with several processes, two managers
@@ -227,16 +204,16 @@ def train(
         return ocp.CheckpointManager((out / "checkpoints" / which).resolve(), options=options)
 
     latest, best = manager("latest"), manager("best")
-    start, best_evd = 0, math.inf
-    state = {"params": params, "opt_state": opt_state,
-             "best_evd": parallel.replicate(np.float32(math.inf), mesh)}
+    start, best_val = 0, math.inf
     if resume and latest.latest_step() is not None:
         start = latest.latest_step()
         # The target's shardings (this run's mesh) say where to restore: a run saved
         # on any number of devices resumes on any other.
-        state = latest.restore(start, args=ocp.args.StandardRestore(state))
-        params, opt_state = state["params"], state["opt_state"]
-        best_evd = float(parallel.to_host(state["best_evd"]))
+        saved = latest.restore(start, args=ocp.args.StandardRestore(
+            _saved(state, best_val, mesh)))
+        state = TrainState(step=jnp.asarray(start, jnp.int32), params=saved["params"],
+                           opt_state=saved["opt_state"])
+        best_val = float(parallel.to_host(saved["best_evd"]))
     if primary:
         _truncate_metrics(out / "metrics.jsonl", start)
 
@@ -248,49 +225,50 @@ def train(
                "processes": jax.process_count()}
     end = cfg.meta_steps if stop_after is None else min(cfg.meta_steps, start + stop_after)
     bar = tqdm(range(start, end), initial=start, total=cfg.meta_steps,
-               disable=not (progress and primary), desc=method, dynamic_ncols=True,
-               mininterval=1.0)
-    val = float("nan")  # the family's validation score (lower is better)
+               disable=not (progress and primary), desc=f"training {method}",
+               dynamic_ncols=True, mininterval=1.0)
+    val = None  # the family's validation score (lower is better), once validated
     t0 = time.perf_counter()
     for step in bar:
-        new_params, new_opt_state, loss, grad_norm = train_step(params, opt_state, step)
-        loss, grad_norm = (float(x) for x in parallel.to_host((loss, grad_norm)))
+        new_state, metrics = train_step(state, jax.random.fold_in(step_keys, step))
+        loss, grad_norm = (float(x) for x in parallel.to_host(
+            (metrics["loss"], metrics["grad_norm"])))
         if not (math.isfinite(loss) and math.isfinite(grad_norm)):
             raise TrainingError(
                 f"non-finite {'loss' if not math.isfinite(loss) else 'gradient'} at step "
                 f"{step + 1}; the last good checkpoint (step {latest.latest_step()}) is intact."
             )
-        params, opt_state = new_params, new_opt_state
+        state = new_state
         done = step + 1
         row = {"step": done, "loss": loss, "grad_norm": grad_norm}
         if done % cfg.eval_every == 0 or done == cfg.meta_steps:
-            # Every process validates (on its own first device) and gets the same EVD,
+            # Every process validates (on its own first device) and gets the same score,
             # so all of them agree on when to save the best checkpoint.
-            scored = scored_params(cfg, params, opt_state)
-            val = fam.validate(method, cfg, parallel.to_host(scored), val_data)
+            val = fam.validate(method, cfg, parallel.to_host(state.params), val_data)
             row[fam.val_key] = val
             if not math.isfinite(val) and primary:
                 # NaN never compares below the best, so this step cannot become "best".
                 bar.write(f"step {done}: {fam.val_key} is {val} (an adaptation diverged "
                           "on a validation task); not a best-checkpoint candidate.")
-            if val < best_evd:
-                best_evd = val
-                # "best" holds the validated parameters (the average, with param_ema);
-                # "latest" holds the raw ones, from which a run resumes.
-                best.save(done, args=ocp.args.StandardSave(
-                    _state(scored, opt_state, best_evd, mesh)), force=True)
+            if val < best_val:
+                best_val = val
+                best.save(done, args=ocp.args.StandardSave(_saved(state, best_val, mesh)),
+                          force=True)
         if done % cfg.checkpoint_every == 0 or done == end:
-            latest.save(done, args=ocp.args.StandardSave(
-                _state(params, opt_state, best_evd, mesh)), force=True)
+            latest.save(done, args=ocp.args.StandardSave(_saved(state, best_val, mesh)),
+                        force=True)
         if primary:
             _append_metrics(out / "metrics.jsonl", row)
             for k, v in row.items():
                 if k != "step":
                     writer.add_scalar(k, v, done)
-        bar.set_postfix({"loss": f"{loss:.3f}", fam.val_key: f"{val:.3f}"})
+        post = {"loss": f"{loss:.3f}"}
+        if val is not None:  # nothing to show before the first validation
+            post[fam.val_key] = f"{val:.3f}"
+        bar.set_postfix(post)
     latest.wait_until_finished()
     best.wait_until_finished()
-    summary.update({"finished_step": end, f"best_{fam.val_key}": best_evd,
+    summary.update({"finished_step": end, f"best_{fam.val_key}": best_val,
                     "seconds": time.perf_counter() - t0})
     if primary:
         writer.close()
@@ -299,11 +277,11 @@ def train(
     return summary
 
 
-def _state(params, opt_state, best_evd: float, mesh) -> dict:
-    # Orbax saves from every process (it coordinates them); a replicated array's bytes
-    # are written once, by the primary process.
-    return {"params": params, "opt_state": opt_state,
-            "best_evd": parallel.replicate(np.float32(best_evd), mesh)}
+def _saved(state: TrainState, best_val: float, mesh) -> dict:
+    """The checkpointed tree. Orbax saves from every process (it coordinates them); a
+    replicated array's bytes are written once, by the primary process."""
+    return {"params": state.params, "opt_state": state.opt_state,
+            "best_evd": parallel.replicate(np.float32(best_val), mesh)}
 
 
 def _append_metrics(path: Path, row: dict) -> None:
@@ -360,7 +338,7 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     if step is None:
         why = _why_no_best(run_dir) if which == "best" else ""
         raise ValueError(f"{run_dir} has no {which} checkpoint yet.{why}")
-    template = family(cfg).init_params(meta["method"], cfg, jax.random.key(0))
+    template = family_lib.get(cfg.env).init_params(meta["method"], cfg, jax.random.key(0))
     tx = make_optimizer(cfg)
     target = {"params": template, "opt_state": tx.init(template),
               "best_evd": jnp.asarray(0.0, jnp.float32)}
@@ -368,10 +346,6 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
 
 
 def load_params(run_dir: str, which: str = "best"):
-    """Restores a run's parameters ('best' or 'latest') with its method and config.
-
-    With cfg.param_ema > 0, 'best' holds the moving average that was validated, and
-    'latest' the raw parameters the run resumes from (their average is in its
-    opt_state; see `scored_params`)."""
+    """Restores a run's parameters ('best' or 'latest') with its method and config."""
     method, cfg, state = load_state(run_dir, which)
     return method, cfg, state["params"]

@@ -10,7 +10,8 @@ import numpy as np
 from jmandril.envs.houses import classes as C
 from jmandril.envs.houses import dataset as dataset_lib
 from jmandril.envs.houses import task as task_lib
-from jmandril.envs.spriteworld.show import _pyplot, _save
+from jmandril.plotting import pyplot as _pyplot
+from jmandril.plotting import save_png as _save
 
 
 def palette() -> np.ndarray:
@@ -82,4 +83,3 @@ def show_environment(data: str | os.PathLike, out: str | os.PathLike, *, split: 
     ax_pano.set_yticks([])
     fig.tight_layout()
     _save(fig, out)
-    plt.close(fig)

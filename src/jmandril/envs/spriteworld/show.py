@@ -8,21 +8,8 @@ import numpy as np
 
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import sprites as sprites_lib
-from jmandril.io import atomic_path
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, out: str | os.PathLike) -> None:
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+from jmandril.plotting import pyplot as _pyplot
+from jmandril.plotting import save_png as _save
 
 
 def _poses_on_checker(lib: sprites_lib.SpriteLibrary, unit: int) -> np.ndarray:
@@ -52,7 +39,6 @@ def show_sprites(out: str | os.PathLike) -> None:
                  f"{sprites_lib.POSES_PER_CHARACTER} poses); red: held out", fontsize=9)
     fig.tight_layout()
     _save(fig, out)
-    plt.close(fig)
 
 
 def show_dataset(
@@ -89,54 +75,6 @@ def show_dataset(
     fig.suptitle(f"SpriteWorld {split}: goal cells starred on the cost map", fontsize=10)
     fig.tight_layout()
     _save(fig, out)
-    plt.close(fig)
-
-
-def show_rewards(
-    run_dir: str, root: str | os.PathLike, out: str | os.PathLike, *,
-    split: str = "test_new_positions", tasks: int = 3, demos: int = 5,
-) -> None:
-    """Draws, per task, the true cost beside the learned reward (test environment)
-    before and after adaptation on `demos` demos, for a run and for learning from
-    scratch. Rewards are drawn negated, as costs, so that all panels read alike."""
-    import jax
-
-    from jmandril import evaluate, methods
-    from jmandril import train as train_lib
-
-    plt = _pyplot()
-    method, cfg, params = train_lib.load_params(run_dir, "best")
-    data = methods.to_device(dataset_lib.load_split(root, split))
-    tasks = min(tasks, data.num_tasks)
-    fig, axes = plt.subplots(tasks, 5, figsize=(13, 2.8 * tasks), squeeze=False)
-    for row in range(tasks):
-        prior, adapted = evaluate.adapted_rewards(
-            method, cfg, params, data, row, num_demos=demos, steps=cfg.adapt_steps,
-            lr=cfg.inner_lr)
-        init, scratch = evaluate.adapted_rewards(
-            method, cfg, None, data, row, num_demos=demos, steps=cfg.scratch_steps,
-            lr=cfg.scratch_lr, optimizer="adam", key=jax.random.key(row))
-        del init
-        panels = [
-            (np.asarray(data.image[row, 1]), "test env. image"),
-            (np.asarray(data.cost[row, 1]), "true cost"),
-            (-prior, f"{method} prior (-reward)"),
-            (-adapted, f"{method} after {cfg.adapt_steps} steps"),
-            (-scratch, f"scratch after {cfg.scratch_steps} steps"),
-        ]
-        for ax, (pic, title) in zip(axes[row], panels, strict=True):
-            if pic.ndim == 1:
-                ax.imshow(pic.reshape(20, 20), cmap="magma_r")
-            else:
-                ax.imshow(pic)
-            ax.set_title(title, fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
-    fig.suptitle(f"{split}: rewards learned from {demos} demos of the training environment, "
-                 "shown in the test environment", fontsize=10)
-    fig.tight_layout()
-    _save(fig, out)
-    plt.close(fig)
 
 
 def show_units(out: str | os.PathLike, rows: dict[str, list[tuple[int, str]]]) -> None:
@@ -162,4 +100,3 @@ def show_units(out: str | os.PathLike, rows: dict[str, list[tuple[int, str]]]) -
             axes[r, c].set_title(f"{u} {lib.names[u]}\n{caption}", fontsize=6)
     fig.tight_layout()
     _save(fig, out)
-    plt.close(fig)

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -37,14 +36,14 @@ import optax
 from flax import struct
 from tqdm.auto import tqdm
 
-from jmandril import maml, nets, parallel, planning
+from jmandril import family, maml, nets, parallel, planning
 from jmandril import mdp as mdp_lib
-from jmandril.config import Config
+from jmandril.config import TRAINED, Config
 from jmandril.envs.houses import dataset as dataset_lib
 from jmandril.envs.houses import patches
 from jmandril.envs.houses import task as task_lib
 
-TRAIN_METHODS = ("mandril", "pretrain")
+TRAIN_METHODS = TRAINED["houses"]
 METHODS = ("mandril", "pretrain", "scratch", "bc", "dagger")
 VAL_KEY = "val_failure_rate"  # 1 - success after `inner_steps` on the demos; lower is better
 
@@ -218,13 +217,6 @@ def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
     return fn
 
 
-def value_and_grad_fn(method: str, cfg: Config, mesh):
-    """f(params, key, strata) -> (loss, grads), slots split over the mesh's devices."""
-    return parallel.make_value_and_grad(
-        slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,
-        task_map=cfg.task_map)
-
-
 # ---- Scoring and per-environment adaptation -------------------------------------------
 
 
@@ -376,21 +368,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     return float(policy_success(row, policy_net().apply(params, row.code)))
 
 
-@dataclasses.dataclass(frozen=True)
-class Family:
-    """What `train.train` needs of an environment family."""
-
-    methods: tuple[str, ...]
-    val_key: str
-    read_manifest: Callable
-    load_train_strata: Callable
-    load_val: Callable
-    init_params: Callable
-    value_and_grad_fn: Callable
-    validate: Callable
-
-
-FAMILY = Family(methods=TRAIN_METHODS, val_key=VAL_KEY,
-                read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
-                load_val=load_val, init_params=init_params,
-                value_and_grad_fn=value_and_grad_fn, validate=validate)
+FAMILY = family.Family(
+    name="houses", methods=TRAIN_METHODS, val_key=VAL_KEY, default_data="data/houses-cpu",
+    read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
+    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate)

@@ -1,0 +1,474 @@
+"""SpriteWorld as a training family: its four methods as (net, inputs, training
+objective) triples, meta-test adaptation and EVD scoring.
+
+A split of the data set lives on the device as `DeviceSplit`. For training, the
+meta-train split is laid out in strata [B, K, ...], one per batch slot, sharded over
+devices (`jmandril.parallel`); each slot draws its task inside `jit` with its own key,
+so no host round trip happens per step.
+
+  mandril   Table 2 CNN on the image; MAML meta-objective (`maml.batch_meta_loss`).
+  pretrain  the same CNN trained on every meta-train task's loss (averaged gradient),
+            fine-tuned per test task with the same inner rule.
+  democond  the CNN with the demos' visitation map as a fourth channel; no inner loop.
+  lstm      the CNN with an LSTM-predicted spatial map as a fourth channel.
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from jmandril import family, irl, maml, nets, parallel, planning
+from jmandril.config import TRAINED, Config
+from jmandril.envs.spriteworld import dataset as dataset_lib
+from jmandril.envs.spriteworld import task as task_lib
+
+METHODS = TRAINED["spriteworld"]
+VAL_KEY = "val_evd_test_hard"  # meta-val hard EVD after the meta-trained inner steps
+
+
+@struct.dataclass
+class DeviceSplit:
+    """A split on the device. N tasks, E = 2 environments, K demos.
+
+    Attributes:
+      image: [N, E, 80, 80, 3] uint8.
+      init: [N, E, S] float32.
+      cost: [N, E, S] float32.
+      expert_counts: [N, E, S] float32, the expert's counts over t = 0..T-1.
+      demo_states: [N, E, K, T+1] int32.
+    """
+
+    image: jax.Array
+    init: jax.Array
+    cost: jax.Array
+    expert_counts: jax.Array
+    demo_states: jax.Array
+
+    @property
+    def num_tasks(self) -> int:
+        return self.image.shape[0]
+
+    @property
+    def num_demos(self) -> int:
+        return self.demo_states.shape[2]
+
+
+def _device_fields(split: dataset_lib.Split) -> dict[str, np.ndarray]:
+    return dict(
+        image=split.image,
+        init=split.init,
+        cost=split.cost,
+        expert_counts=split.expert_visitations[:, :, :-1].sum(2),
+        demo_states=split.demo_states.astype(np.int32),
+    )
+
+
+def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit:
+    """Puts a split (its first `limit` tasks) on the default device."""
+    n = split.num_tasks if limit is None else min(limit, split.num_tasks)
+    return DeviceSplit(**{k: jnp.asarray(v[:n]) for k, v in _device_fields(split).items()})
+
+
+def make_net(method: str, cfg: Config):
+    sw = cfg.spriteworld
+    widths = tuple(sw.widths)
+    if method in ("mandril", "pretrain"):
+        return nets.RewardCNN(widths)
+    if method == "democond":
+        return nets.DemoConditionalCNN(widths)
+    if method == "lstm":
+        return nets.LSTMConditionalCNN(widths, hidden=sw.lstm_hidden,
+                                       embedding=sw.lstm_embedding)
+    raise ValueError(f"unknown method {method!r}.")
+
+
+def is_conditional(method: str) -> bool:
+    return method in ("democond", "lstm")
+
+
+def reward_fn(method: str, cfg: Config):
+    """Returns (params, inputs) -> reward [S] for the method's net."""
+    net = make_net(method, cfg)
+    if is_conditional(method):
+        return lambda params, inputs: net.apply(
+            params, nets.image_to_input(inputs[0]), inputs[1])
+    return lambda params, image: net.apply(params, nets.image_to_input(image))
+
+
+def init_params(method: str, cfg: Config, key: jax.Array):
+    net = make_net(method, cfg)
+    image = jnp.zeros((80, 80, 3))
+    if is_conditional(method):
+        return net.init(key, image, jnp.zeros((1, task_lib.HORIZON + 1), jnp.int32))
+    return net.init(key, image)
+
+
+def sample_slot(
+    key: jax.Array, stratum: DeviceSplit, cfg: Config
+) -> tuple[maml.MetaTask, jax.Array]:
+    """Draws one batch slot's task from its stratum (no host round trip; jittable).
+
+    Args:
+      key: the slot's key (`fold_in(step_key, slot)`).
+      stratum: the slot's candidate tasks, leaves [K, ...].
+
+    Returns:
+      task: MetaTask; train target per d_tr, test target per d_test (cfg.spriteworld).
+      train_states: [cfg.train_demos, T+1] the D_tr demos (the conditional models'
+        extra input).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    key_task, key_demos = jax.random.split(key)
+    i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
+    sw = cfg.spriteworld
+    half = stratum.num_demos // 2  # demos [0, half) adapt; [half, K) are disjoint, for D_test
+    pick = jax.random.choice(key_demos, half, (cfg.train_demos,), replace=False)
+    states = stratum.demo_states[i, 0][pick]
+    image0 = stratum.image[i, 0]
+    if sw.d_tr == "demos":
+        train = maml.demo_target(mdp, image0, states)
+    elif sw.d_tr == "expert_starts":
+        train = expert_target_from_starts(mdp, image0, stratum.cost[i, 0], states[:, 0])
+    else:
+        train = maml.IRLTarget(image0, stratum.init[i, 0], stratum.expert_counts[i, 0])
+    if sw.d_test == "same_env":
+        test = maml.demo_target(mdp, image0, stratum.demo_states[i, 0][half:])
+    else:
+        test = maml.IRLTarget(stratum.image[i, 1], stratum.init[i, 1],
+                              stratum.expert_counts[i, 1])
+    return maml.MetaTask(train=train, test=test), states
+
+
+def expert_target_from_starts(mdp, inputs, cost: jax.Array, starts: jax.Array
+                              ) -> maml.IRLTarget:
+    """The demos of `starts` in expectation: the expert's exact counts from them.
+
+    What `maml.demo_target` of demos sampled from these start states estimates, without
+    the sampling noise: the expert (the soft-optimal policy of the true reward, as the
+    data's demos are drawn) is planned here and pushed forward from the starts.
+
+    Args:
+      cost: [S] the environment's true cost; starts: [n] int start states.
+    """
+    chex.assert_rank(starts, 1)
+    start = jax.nn.one_hot(starts, mdp.num_states, dtype=cost.dtype).mean(0)
+    task_mdp = mdp.replace(init=start)
+    _, log_policy = planning.soft_value_iteration(task_mdp, -cost)
+    return maml.IRLTarget(inputs, start, planning.visitation_counts(task_mdp, log_policy))
+
+
+def task_loss(method: str, cfg: Config):
+    """Returns loss(params, task, train_states) -> scalar: one task's training loss."""
+    mdp = task_lib.spriteworld_mdp()
+    fn = reward_fn(method, cfg)
+
+    def loss(params, task: maml.MetaTask, train_states: jax.Array) -> jax.Array:
+        if method == "mandril":
+            return maml.meta_loss(params, mdp, fn, task, inner_steps=cfg.inner_steps,
+                                  inner_lr=cfg.inner_lr, first_order=cfg.first_order)
+        if method == "pretrain":  # one net fitted to both of every task's environments
+            return 0.5 * (maml.irl_loss(params, mdp, fn, task.train)
+                          + maml.irl_loss(params, mdp, fn, task.test))
+        # Conditional models: D_tr's demos are an input; the loss is D_test's.
+        inputs = (task.test.inputs, train_states)
+        return maml.irl_loss(params, mdp, fn, task.test.replace(inputs=inputs))
+
+    return loss
+
+
+def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
+    """The loss of one meta-batch slot: sample its task, then `task_loss`."""
+    loss = task_loss(method, cfg)
+
+    def fn(params, key, stratum: DeviceSplit, slot):
+        task, train_states = sample_slot(jax.random.fold_in(key, slot), stratum, cfg)
+        return loss(params, task, train_states)
+
+    return fn
+
+
+def load_train_strata(data_dir: str, cfg: Config, mesh) -> DeviceSplit:
+    """Loads this process's strata of meta-train as global [B, K, ...] arrays.
+
+    Only the rows of the slots on this process's devices are read from disk.
+    """
+    manifest = dataset_lib.read_manifest(data_dir)
+    num_tasks = manifest["splits"]["meta_train"]["num_tasks"]
+    if cfg.batch_size > num_tasks:
+        raise ValueError(f"batch_size {cfg.batch_size} exceeds the {num_tasks} meta-train "
+                         "tasks.")
+    rows = parallel.strata_rows(num_tasks, cfg.batch_size)
+    start, stop = parallel.local_slot_range(mesh, cfg.batch_size)
+    local = rows[start:stop]  # [B_local, K]
+    wanted = np.unique(local)
+    split = dataset_lib.load_split(data_dir, "meta_train", rows=wanted)
+    where = np.searchsorted(wanted, local)  # position of each row in `wanted`
+    fields = _device_fields(split)
+    return DeviceSplit(**parallel.shard_slots(
+        {k: v[where] for k, v in fields.items()}, mesh, cfg.batch_size))
+
+
+# ---- Meta-test adaptation and scoring ---------------------------------------------
+
+# EVD in the training environment (where the demos come from, the paper's Fig. 7) and
+# in the test environment (the same units at new positions, Figs. 4/5), for the
+# hard-optimal policy (the paper's metric) and for the soft (MaxEnt) policy.
+METRICS = ("evd_train_hard", "evd_test_hard", "evd_train_soft", "evd_test_soft")
+
+
+def _score(fn, params, data: DeviceSplit, i, inputs_for, test_only=False):
+    """EVDs of one task's learned rewards in both environments (or only the test
+    environment), dict of scalars."""
+    mdp = task_lib.spriteworld_mdp()
+    out = {}
+    for env, name in ((1, "test"),) if test_only else ((0, "train"), (1, "test")):
+        task_mdp = mdp.replace(init=data.init[i, env])
+        reward = fn(params, inputs_for(env))
+        true = -data.cost[i, env]
+        # A diverged adaptation (non-finite reward) scores NaN (`irl.evd_of_reward`).
+        out[f"evd_{name}_hard"] = irl.evd_of_reward(task_mdp, true, reward)
+        out[f"evd_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward, soft=True)
+    return out
+
+
+def adapt_and_score(
+    method: str,
+    cfg: Config,
+    params,
+    data: DeviceSplit,
+    *,
+    num_demos: int,
+    steps: int,
+    lr: float,
+    optimizer: str = "sgd",
+    key: jax.Array | None = None,
+    keep_rewards: bool = False,
+    test_only: bool = False,
+    score_steps: list[int] | None = None,
+    adapt_start: str = "demos",
+) -> dict[str, np.ndarray]:
+    """Adapts on each task's first `num_demos` training-environment demos.
+
+    Args:
+      method: one of METHODS; conditional methods are scored without
+        adaptation (their demos are an input).
+      cfg: the run's config (net widths).
+      params: the initial parameters (a meta-learned prior, pre-trained net, ...);
+        None with `key` for learning from scratch (fresh Glorot init per task).
+      data: the split on the device.
+      num_demos: demos to adapt on (<= half the demos stored per environment).
+      steps: gradient steps; metrics are recorded before the first and after each.
+      lr: the step size; `optimizer` "sgd" (MandRIL's inner rule) or "adam".
+      adapt_start: the start distribution of the adaptation loss's expected term
+        (`adapt_target`): "demos" (the demos' own starts) or "init" (the
+        environment's whole start distribution).
+
+    Returns:
+      dict metric -> [N, K] array, K = steps + 1 (before and after each step) or, with
+      `score_steps` (increasing step counts), len(score_steps); conditional methods
+      give [N, 1]. With `test_only`, only the test environment's metrics (half the
+      scoring). With `keep_rewards` (non-conditional methods), also "reward_test"
+      [N, K, S], the test environment's learned reward at the same step counts.
+    """
+    half = data.num_demos // 2
+    if not 1 <= num_demos <= half:
+        raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
+    n = data.num_tasks
+    demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
+    compiled = _compiled(method, cfg, float(lr), optimizer, adapt_start)
+
+    if is_conditional(method):
+        out = compiled.score_conditional(params, data, demos, test_only)
+        return {k: np.asarray(v)[:, None] for k, v in out.items()}
+
+    if params is None:
+        params = jax.vmap(lambda k: init_params(method, cfg, k))(jax.random.split(key, n))
+    else:
+        params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
+    targets = compiled.targets(data, demos)
+    opt_state = jax.vmap(compiled.tx.init)(params)
+    metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
+    history = {k: [] for k in metrics + (("reward_test",) if keep_rewards else ())}
+    at = range(steps + 1) if score_steps is None else list(score_steps)
+    if not at or list(at) != sorted(set(at)) or not 0 <= at[0] <= at[-1] <= steps:
+        raise ValueError(f"score_steps must be increasing step counts in [0, {steps}], "
+                         f"got {list(at)}.")
+    for t in range(at[-1] + 1):
+        if t:
+            params, opt_state = compiled.step(params, opt_state, targets)
+        if t not in at:
+            continue
+        for k, v in compiled.score(params, data, test_only).items():
+            history[k].append(np.asarray(v))
+        if keep_rewards:
+            history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
+    return {k: np.stack(v, axis=1) for k, v in history.items()}
+
+
+ADAPT_STARTS = ("demos", "init")
+
+
+def adapt_target(mdp, image: jax.Array, init: jax.Array, demos: jax.Array,
+                 adapt_start: str = "demos") -> maml.IRLTarget:
+    """The adaptation's MaxEnt target from a training environment's demos [n, T+1].
+
+    Its gradient in the reward is E[mu | s_0 ~ start] - mu_D, with start the demos' own
+    start states ("demos", the demos' likelihood) or the environment's start
+    distribution `init` [S] ("init", Eq. 9 with the task's p(s_0): the form of the
+    meta-trained inner loss on the cached expert visitations, of which the demos'
+    counts are then an unbiased estimate).
+    """
+    if adapt_start not in ADAPT_STARTS:
+        raise ValueError(f"adapt_start must be one of {ADAPT_STARTS}, got {adapt_start!r}.")
+    target = maml.demo_target(mdp, image, demos)
+    return target.replace(start=init) if adapt_start == "init" else target
+
+
+@functools.cache
+def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
+              adapt_start: str = "demos") -> types.SimpleNamespace:
+    """Jitted adaptation and scoring functions, built once per (method, config, rule).
+
+    Data, demos and targets are arguments, not closed-over constants, so evaluating
+    more splits and demo counts reuses the compiled code (same shapes: no retrace).
+    Tasks are batched as in training (cfg.task_map, cfg.task_chunk tasks per call,
+    `parallel.chunked_task_map`): adapted parameters differ per task, and on XLA:CPU
+    a vmap over them makes grouped convolutions, about 6 times slower than "unroll"
+    (`jmandril bench batching`).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    fn = reward_fn(method, cfg)
+    tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    per_task = functools.partial(parallel.chunked_task_map, task_map=cfg.task_map,
+                                 chunk=cfg.task_chunk)
+
+    def one_step(_, x):
+        p, s, t = x
+        g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
+        upd, s = tx.update(g, s, p)
+        return optax.apply_updates(p, upd), s
+
+    step_tasks = per_task(one_step)
+
+    def step(params, opt_state, targets):
+        return step_tasks(None, (params, opt_state, targets))
+
+    def scorer(test_only, conditional):
+        def one(shared, x):
+            if conditional:
+                (params, data), (i, demos_i) = shared, x
+                return _score(fn, params, data, i, lambda e: (data.image[i, e], demos_i),
+                              test_only)
+            data, (p, i) = shared, x
+            return _score(fn, p, data, i, lambda e: data.image[i, e], test_only)
+        return per_task(one)
+
+    scorers = {(t, c): scorer(t, c) for t in (False, True) for c in (False, True)}
+
+    def score(params, data, test_only):
+        return scorers[test_only, False](data, (params, jnp.arange(data.num_tasks)))
+
+    def score_conditional(params, data, demos, test_only):
+        return scorers[test_only, True]((params, data), (jnp.arange(data.num_tasks), demos))
+
+    @jax.jit
+    def targets(data, demos):
+        return jax.vmap(lambda i: adapt_target(mdp, data.image[i, 0], data.init[i, 0],
+                                               demos[i], adapt_start))(
+            jnp.arange(data.num_tasks))
+
+    rewards = per_task(lambda data, x: fn(x[0], data.image[x[1], 1]))
+
+    def test_rewards(params, data):
+        return rewards(data, (params, jnp.arange(data.num_tasks)))
+
+    return types.SimpleNamespace(tx=tx, step=step, score=score, test_rewards=test_rewards,
+                                 score_conditional=score_conditional, targets=targets)
+
+
+def reference_evds(data: DeviceSplit, unit_cells: np.ndarray) -> dict[str, np.ndarray]:
+    """EVDs of the reference rewards, [N] each, in both environments.
+
+    Keys are `{reference}_{env}` (env "train" or "test") for the hard-optimal policy
+    and `{reference}_{env}_soft` for the soft (MaxEnt) one, with references
+      zero: the zero reward (a uniformly random policy).
+      goal_unknown_oracle: the true costs with every unit, the goal included, treated
+        as an obstacle: the best a perfect visual prior can do without the demos.
+      true: the true reward (hard: 0 by definition, a check of the planner; soft: the
+        expert's own EVD, what its randomness costs).
+
+    Args:
+      data: the split on the device.
+      unit_cells: [N, E, 3, S] bool unit footprints (from the loaded split).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    cells = jnp.asarray(unit_cells[: data.num_tasks])
+
+    def one(i):
+        out = {}
+        for env, name in ((0, "train"), (1, "test")):
+            task_mdp = mdp.replace(init=data.init[i, env])
+            true = -data.cost[i, env]
+            oracle = jnp.where(cells[i, env].any(0), -task_lib.OBSTACLE_COST, true)
+            for label, reward in (("zero", jnp.zeros_like(true)), ("goal_unknown_oracle", oracle),
+                                  ("true", true)):
+                out[f"{label}_{name}"] = irl.evd_of_reward(task_mdp, true, reward)
+                out[f"{label}_{name}_soft"] = irl.evd_of_reward(task_mdp, true, reward,
+                                                                soft=True)
+        return out
+
+    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(jnp.arange(data.num_tasks)).items()}
+
+
+def adapted_rewards(
+    method: str, cfg: Config, params, data: DeviceSplit, task: int, *,
+    num_demos: int, steps: int, lr: float, optimizer: str = "sgd", key=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Returns one task's test-environment reward [S] before and after adaptation.
+
+    Uses the same rule as `adapt_and_score` (`params=None` with `key`: from scratch).
+    """
+    mdp = task_lib.spriteworld_mdp()
+    fn = reward_fn(method, cfg)
+    if params is None:
+        params = init_params(method, cfg, key)
+    target = maml.demo_target(mdp, data.image[task, 0], data.demo_states[task, 0, :num_demos])
+    tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    state = tx.init(params)
+    step = jax.jit(lambda p, s: _sgd_step(tx, p, s, mdp, fn, target))
+    before = np.asarray(fn(params, data.image[task, 1]))
+    for _ in range(steps):
+        params, state = step(params, state)
+    return before, np.asarray(fn(params, data.image[task, 1]))
+
+
+def _sgd_step(tx, params, state, mdp, fn, target):
+    grads = jax.grad(maml.irl_loss)(params, mdp, fn, target)
+    updates, state = tx.update(grads, state, params)
+    return optax.apply_updates(params, updates), state
+
+
+def validate(method: str, cfg: Config, params, val: DeviceSplit) -> float:
+    """Meta-val's mean hard EVD in the test environments after the meta-trained
+    adaptation (`inner_steps` SGD steps at inner_lr on `train_demos` demos)."""
+    scores = adapt_and_score(method, cfg, params, val, num_demos=cfg.train_demos,
+                             steps=cfg.inner_steps, lr=cfg.inner_lr)
+    return float(scores["evd_test_hard"][:, -1].mean())
+
+
+def load_val(data_dir: str, cfg: Config) -> DeviceSplit:
+    return to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
+
+
+FAMILY = family.Family(
+    name="spriteworld", methods=METHODS, val_key=VAL_KEY, default_data="data/spriteworld",
+    read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
+    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate)
