@@ -95,7 +95,7 @@ def test_every_method_trains_checkpoints_and_logs(method, data_dir, tmp_path):
     assert "val_evd_test_hard" in rows[-1] and np.isfinite(rows[-1]["val_evd_test_hard"])
     assert list((out / "tb").iterdir())
     m, cfg, params = train.load_params(str(out), "best")
-    assert m == method and cfg.widths == (4, 4, 4, 4)
+    assert m == method and cfg.spriteworld.widths == (4, 4, 4, 4)
     assert all(np.isfinite(x).all() for x in _leaves(params))
 
 
@@ -181,7 +181,10 @@ def test_a_run_whose_every_validation_diverged_says_so_when_asked_for_best(
         data_dir, tmp_path, monkeypatch, capsys):
     # A validation task's adaptation diverging (NaN EVD) is not a training failure; the
     # run finishes, but no step can become "best", and loading it must say why.
-    monkeypatch.setattr(train, "_validation", lambda *args: float("nan"))
+    import dataclasses
+
+    monkeypatch.setattr(methods, "FAMILY", dataclasses.replace(
+        methods.FAMILY, validate=lambda *args: float("nan")))
     out = tmp_path / "diverged"
     train.train("mandril", _cfg(), data_dir=str(data_dir), out=str(out))
     captured = capsys.readouterr()

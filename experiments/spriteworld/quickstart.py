@@ -1,5 +1,5 @@
 """`make train`: data (if missing) -> MandRIL meta-training (cpu config) -> meta-test
-adaptation on both splits, beside learning from scratch -> an EVD table.
+adaptation on both splits, beside learning from scratch -> an EVD table and pictures.
 
 Re-running it resumes an interrupted training run and skips finished stages.
 """
@@ -14,40 +14,48 @@ from jmandril.envs.spriteworld import dataset
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--data", default="data/spriteworld")
-    parser.add_argument("--out", default="runs/spriteworld-cpu")
-    parser.add_argument("--config", default="cpu")
-    parser.add_argument("--demos", default="1,5")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
+    parser.add_argument("--out", default="runs/spriteworld-cpu", help="runs directory")
+    parser.add_argument("--config", default="cpu", help="a shipped config or a JSON path")
+    parser.add_argument("--demos", default="1,5", help="comma-separated demo counts")
+    parser.add_argument("--seed", type=int, default=0, help="the data set's seed")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if not Path(args.data).exists():
-        print(f"[1/3] generating SpriteWorld into {args.data}")
+        print(f"[1/4] generating SpriteWorld into {args.data}", flush=True)
         dataset.generate(args.data, seed=args.seed)
     else:
         dataset.read_manifest(args.data)  # fail early and clearly on a bad data set
-        print(f"[1/3] using the data set in {args.data}")
+        print(f"[1/4] using the data set in {args.data}")
     run = Path(args.out) / "mandril"
-    if (run / "summary.json").exists():  # train() checks its config and reuses it
-        print(f"[2/3] {run} is finished; reusing it")
-    else:
-        print(f"[2/3] meta-training MandRIL ({args.config} config) into {run}")
     cfg = config.load(args.config)
+    if (run / "summary.json").exists():  # train() checks its config and reuses it
+        print(f"[2/4] {run} is finished; reusing it")
+    else:
+        print(f"[2/4] meta-training MandRIL ({args.config} config, {cfg.meta_steps} steps; "
+              f"validation every {cfg.eval_every}) into {run}", flush=True)
     train.train("mandril", cfg, data_dir=args.data, out=str(run),
                 resume=(run / "run.json").exists(), config_name=args.config)
-    print("[3/3] adapting on the meta-test tasks (MandRIL and learning from scratch)")
+    print("[3/4] adapting on the meta-test tasks (MandRIL and learning from scratch)",
+          flush=True)
     demos = [int(n) for n in args.demos.split(",")]
+    out = Path(args.out) / "eval"
     # The config's step-size grids, not those stored with a run trained before they existed.
-    results = report.evaluate_runs([str(run)], data_dir=args.data, demos=demos,
-                                   out=str(Path(args.out) / "eval"),
+    results = report.evaluate_runs([str(run)], data_dir=args.data, demos=demos, out=str(out),
                                    adapt_lrs=list(cfg.adapt_lrs) or None,
                                    scratch_lrs=list(cfg.scratch_lrs) or None)
+    print("[4/4] drawing the pictures", flush=True)
+    plot, rewards = out / "evd_test_env.png", out / "rewards.png"
+    report.plot(results, str(plot), metric_env="test")
+    report.plot_rewards(str(run), args.data, str(rewards), demos=max(demos))
     print()
     print(report.table(results))
     print(report.paired_table(results))
     print(report.picks(results))
-    print(f"\nmake train took {time.perf_counter() - t0:.0f} s; "
-          f"results in {Path(args.out) / 'eval'}/results.json")
+    print(report.LEGEND)
+    print(report.PICKS_LEGEND)
+    print(f"\npictures: {plot} (EVD against demos), {rewards} (learned rewards)")
+    print(f"make train took {time.perf_counter() - t0:.0f} s; results in {out}/results.json")
 
 
 if __name__ == "__main__":

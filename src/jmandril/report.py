@@ -14,6 +14,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from jmandril import __version__, evaluate, plotting
 from jmandril import config as config_lib
@@ -105,6 +106,8 @@ def evaluate_runs(
     for split in TEST_SPLITS:
         ref = methods.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
+    bar = tqdm(total=len(entries) * len(demos), desc="evaluating", disable=not progress,
+               dynamic_ncols=True, unit="cell")
     for name, method, cfg, params, run in entries:
         conditional = methods.is_conditional(method)
         rates = [] if conditional else _rates(name, cfg, adapt_lrs, scratch_lrs)
@@ -151,11 +154,13 @@ def evaluate_runs(
                                      for k in methods.METRICS})
             if progress:
                 lr, step = picked["hard"]
-                print(f"  {name:>9} demos={n:<3} " +
-                      (" " * 20 if conditional else f"lr={lr:<6g} step={step:<3} ") + "  ".join(
-                    f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
-                    for s in TEST_SPLITS), flush=True)
+                bar.write(f"  {name:>9} {_demos(n):<9} " +
+                          (" " * 20 if conditional else f"lr={lr:<6g} step={step:<3} ") +
+                          "  ".join(f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
+                                    for s in TEST_SPLITS))
+            bar.update()
         results["methods"][name] = per
+    bar.close()
     results["seconds"] = time.perf_counter() - t0
     out = Path(out)
     write_json(out / "results.json", results)
@@ -238,6 +243,7 @@ PICKS_LEGEND = ("  step size @ step count: the adaptation's SGD (scratch: Adam) 
 
 
 NAME_W = 25  # the text tables' first column: the longest row name fits
+CELL_W = 15  # a text cell: "-123.45+-12.34*"
 
 
 def _demos(n) -> str:
@@ -247,9 +253,9 @@ def _demos(n) -> str:
 def _head(title: str, demos: list[str]) -> list[str]:
     """The title and the two header rows shared by the text tables."""
     header = f"{'method':>{NAME_W}} | " + " | ".join(
-        f"{s.replace('test_', ''):^{14 * len(demos) - 3}}" for s in TEST_SPLITS)
+        f"{s.replace('test_', ''):^{(CELL_W + 2) * len(demos) - 2}}" for s in TEST_SPLITS)
     sub = f"{'':>{NAME_W}} | " + " | ".join(
-        "  ".join(f"{_demos(n):>12}" for n in demos) for _ in TEST_SPLITS)
+        "  ".join(f"{_demos(n):>{CELL_W}}" for n in demos) for _ in TEST_SPLITS)
     return [title, header, sub, "-" * len(sub)]
 
 
@@ -311,10 +317,10 @@ def table(results: dict, metric: str = "evd_test_hard", *, markdown: bool = Fals
 def _text_cell(cell: Cell) -> str:
     nan = _nan_text(cell)
     if nan:
-        return f"{nan:>13}"
+        return f"{nan:>{CELL_W}}"
     mean, ci = cell[:2]
     # The prior has no CI: it is a mean over the demo counts.
-    return f"{mean:6.2f}      " if ci is None else f"{mean:6.2f}+-{ci:4.2f}"
+    return (f"{mean:7.2f}" if ci is None else f"{mean:7.2f}+-{ci:.2f}").ljust(CELL_W)
 
 
 def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = False,
@@ -408,12 +414,14 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
     def text(cell: Cell) -> str:
         nan = _nan_text(cell)
         mean, ci = cell[:2]
-        return f"{nan:>13} " if nan else f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}"
+        if nan:
+            return f"{nan:>{CELL_W}}"
+        return f"{mean:+7.2f}+-{ci:.2f}{'*' if abs(mean) > ci else ''}".ljust(CELL_W)
 
     lines = _head(title, demos)
     for name, per_split, _ in rows:
         lines.append(f"{name:>{NAME_W}} | " + " | ".join(
-            " ".join(text(c) for c in split_cells) for split_cells in per_split))
+            "  ".join(text(c) for c in split_cells) for split_cells in per_split))
     return "\n".join(lines)
 
 

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm.auto import tqdm
 
 from jmandril import io as io_lib
 from jmandril import planning
@@ -117,14 +118,17 @@ _expert_batch = jax.jit(jax.vmap(_expert, in_axes=(0, 0, 0, None)), static_argnu
 
 
 def generate_split(
-    seed: int, split: str, num_tasks: int, num_demos: int, library: sprites_lib.SpriteLibrary
+    seed: int, split: str, num_tasks: int, num_demos: int, library: sprites_lib.SpriteLibrary,
+    progress: bool = False,
 ) -> Split:
     """Generates one split; task i depends only on (seed, split, i)."""
     split_id = SPLITS.index(split)
     pool = library.held_out_ids if split == "test_new_sprites" else library.seen_ids
     margin = 0 if split == "meta_train" else task_lib.EVAL_MARGIN
     envs, units = [], []
-    for i in range(num_tasks):
+    bar = tqdm(range(num_tasks), desc=f"{split}: tasks", disable=not progress, leave=False,
+               dynamic_ncols=True, mininterval=1.0)
+    for i in bar:
         rng = np.random.default_rng(np.random.SeedSequence([seed, split_id, i]))
         ids = rng.choice(pool, size=3, replace=False)
         units.append(ids)
@@ -196,7 +200,7 @@ def generate(
             "splits": {},
         }
         for split in SPLITS:
-            data = generate_split(seed, split, sizes[split], num_demos, library)
+            data = generate_split(seed, split, sizes[split], num_demos, library, progress)
             digest = _write_npz(tmp / f"{split}.npz", _arrays(data))
             manifest["splits"][split] = {"num_tasks": data.num_tasks, "sha256": digest}
             if progress:
