@@ -249,6 +249,11 @@ def _evaluate(args: argparse.Namespace) -> None:
 def _table(args: argparse.Namespace) -> None:
     from jmandril import report
 
+    if args.page:
+        written = report.write_page(args.results, args.page,
+                                    f"jmandril table {args.results} --page {args.page}")
+        print("wrote " + ", ".join(map(str, written)))
+        return
     results = report.load_results(args.results)
     for metric in args.metric.split(","):
         print(report.table(results, metric, markdown=args.markdown))
@@ -458,6 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--paired", nargs="?", const="mandril", default=None, metavar="METHOD",
                     help="also print every method minus METHOD (default mandril), "
                          "paired over tasks, with 95%% CIs")
+    tb.add_argument("--page", default=None, metavar="PAGE.md",
+                    help="write a results page (every table, the picks, the plots found "
+                         "beside results.json) instead of printing")
     tb.set_defaults(func=_table)
 
     demo = commands.add_parser("demo", help="small self-contained demonstrations")

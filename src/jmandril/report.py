@@ -37,6 +37,17 @@ def _code_version() -> str:
         return __version__
 
 
+def _measured() -> dict:
+    """When and where results were measured, for the pages that print them."""
+    import datetime
+    import os
+    import platform
+
+    return {"date": datetime.date.today().isoformat(),
+            "machine": f"{os.cpu_count()}-core {platform.machine()} {platform.system()}, "
+                       f"{jax.default_backend()} backend ({jax.devices()[0].device_kind})"}
+
+
 def _adapt(name, method, cfg: Config, params, data, n, seed, lr, **kw):
     if name == "scratch":
         return methods.adapt_and_score(method, cfg, None, data, num_demos=n,
@@ -102,7 +113,8 @@ def evaluate_runs(
     splits = {s: dataset_lib.load_split(data_dir, s) for s in ("meta_val",) + TEST_SPLITS}
     device = {s: methods.to_device(v) for s, v in splits.items()}
     results = {"methods": {}, "references": {}, "demos": demos, "data": str(data_dir),
-               "data_seed": manifest["seed"], "code_version": _code_version()}
+               "data_seed": manifest["seed"], "code_version": _code_version(),
+               "measured": _measured()}
     for split in TEST_SPLITS:
         ref = methods.reference_evds(device[split], splits[split].unit_cells)
         results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
@@ -567,3 +579,67 @@ def plot_rewards(
                  fontsize=9)
     fig.tight_layout()
     plotting.save_png(fig, out)
+
+
+PLOTS = {"evd_test_env.png": "Test-environment EVD (hard policy) against demonstrations",
+         "evd_train_env.png": "Training-environment EVD (hard policy), the paper's Fig. 7",
+         "evd_test_env_soft.png": "Test-environment EVD of the soft (MaxEnt) policy",
+         "rewards.png": "Learned rewards in test environments"}
+
+
+def write_page(results_path: str | Path, page: str | Path, command: str) -> list[Path]:
+    """Writes a SpriteWorld results page (markdown) from a results.json, with the
+    command that regenerates it at its top, and copies the results file and the plots
+    found beside it next to the page (named after it). Returns the files written."""
+    src = Path(results_path)
+    src = src / "results.json" if src.is_dir() else src
+    results = load_results(src)
+    page = Path(page)
+    if page.suffix != ".md":
+        raise ValueError(f"--page takes a markdown file's path (PAGE.md), got {page}.")
+    page.parent.mkdir(parents=True, exist_ok=True)
+    stem = page.stem
+    measured = results.get("measured", {})
+    parts = [
+        f"# SpriteWorld results\n\nRegenerate this page: `{command}` (after `make reproduce`, "
+        f"which writes `{src}`).",
+        f"Measured {measured.get('date', '(date not recorded)')} on "
+        f"{measured.get('machine', '(machine not recorded)')}; jmandril "
+        f"{results.get('code_version', '?')}; data seed {results.get('data_seed', '?')}. "
+        f"Every method's config: `{stem}.json` beside this page.",
+        "Expected value difference (EVD) of the learned reward's optimal policy, mean ± 95% "
+        "CI over each split's tasks, lower is better; **bold**: the lowest method mean in "
+        "its column. NaN (k/N): k of N tasks' adaptations diverged. Paired tables give "
+        "each method minus MandRIL over the same tasks (* where the CI excludes 0).",
+        "## Test environment, hard policy (the paper's Figs. 4/5)",
+        table(results, "evd_test_hard", markdown=True),
+        paired_table(results, "evd_test_hard", markdown=True),
+        "## Training environment, hard policy (Fig. 7)",
+        table(results, "evd_train_hard", markdown=True),
+        "## Test environment, soft policy",
+        table(results, "evd_test_soft", markdown=True),
+        "## What validation picked",
+        "```\n" + picks(results) + "\n" + PICKS_LEGEND + "\n```",
+        "```\n" + LEGEND + "\n```",
+    ]
+    written = []
+    for name, caption in PLOTS.items():
+        if (src.parent / name).is_file():
+            target = page.with_name(f"{stem}_{name}")
+            _copy(src.parent / name, target)
+            written.append(target)
+            parts.append(f"![{caption}]({target.name})")
+    for name in ("results.json", "results.csv"):
+        if (src.parent / name).is_file():
+            target = page.with_name(f"{stem}.{name.split('.')[1]}")
+            _copy(src.parent / name, target)
+            written.append(target)
+    write_text(page, "\n\n".join(parts) + "\n")
+    return [page] + written
+
+
+def _copy(src: Path, dst: Path) -> None:
+    from jmandril.io import atomic_path
+
+    with atomic_path(dst) as tmp:
+        Path(tmp).write_bytes(src.read_bytes())
