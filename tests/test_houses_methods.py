@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from jmandril import config, maml, nets, train
-from jmandril import evaluate_houses as E
+from jmandril import config, evaluate, maml, nets, report, train
 from jmandril.envs.houses import classes as C
 from jmandril.envs.houses import dataset, layout, patches, render
 from jmandril.envs.houses import methods as M
@@ -178,28 +177,40 @@ def test_validation_environments_lie_in_their_own_houses_and_training_never_sees
 @pytest.mark.slow
 def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_data):
     cfg = _cfg()
-    data = M.to_device(M.load_fields(tiny_data, "test"))
+    data = M.load_eval(tiny_data, "test", cfg)
     prior = M.init_params("mandril", cfg, jax.random.key(0))
-    res = E.evaluate_split(cfg, {"mandril": prior, "pretrain": prior}, data,
-                           key=jax.random.key(1), progress=False)
-    for m in M.METHODS + E.REFERENCES:
-        chex.assert_shape(res[m], (data.num_envs,))
+    res = {m: M.adapt(m, cfg, prior if m in M.TRAIN_METHODS else None, data, num_demos=5,
+                      lr=(M._rates(m, cfg) or [None])[0], seed=1)["success"]
+           for m in M.METHODS}
+    for m in M.METHODS:
         assert np.all((res[m] >= -1e-6) & (res[m] <= 1 + 1e-6)), m
-    chex.assert_shape(res["mandril_curve"], (data.num_envs, cfg.adapt_steps + 1))
-    assert np.all(res["expert"] >= task_lib.MIN_EXPERT_SUCCESS - 1e-6)
-    # The same seed gives the same numbers.
-    again = E.evaluate_split(cfg, {}, data, key=jax.random.key(1), progress=False,
-                             methods=("scratch", "bc"))
-    np.testing.assert_array_equal(again["scratch"], res["scratch"])
-    np.testing.assert_array_equal(again["bc"], res["bc"])
-    tab = E.table([{"test": res, "unseen": res}], ["mandril", "dagger"])
-    pick = res["kind"] == task_lib.PICK_TO_ROOM
-    total = tab["mandril"]["test"]["TOTAL"]["mean"]
-    assert total == pytest.approx(100 * res["mandril"].mean())
+    chex.assert_shape(res["mandril"], (data.num_envs, cfg.adapt_steps + 1))
+    chex.assert_shape(res["bc"], (data.num_envs, 1))
+    refs = M.references(tiny_data, "test", data)
+    assert np.all(refs["expert"] >= task_lib.MIN_EXPERT_SUCCESS - 1e-6)
+    # The same seed gives the same numbers; score_steps reads the curve's columns.
+    again = M.adapt("scratch", cfg, None, data, num_demos=5, lr=cfg.scratch_lr, seed=1,
+                    score_steps=[0, 2])["success"]
+    np.testing.assert_array_equal(again, res["scratch"][:, [0, 2]])
+    np.testing.assert_array_equal(
+        M.adapt("bc", cfg, None, data, num_demos=5, lr=None, seed=1)["success"], res["bc"])
+    # The table: one seed's generic results, grouped as Table 5.
+    fam = M.FAMILY
+    entries = [evaluate.Entry("mandril", "mandril", cfg, prior), evaluate.Entry("bc", "bc", cfg)]
+    results = evaluate.evaluate_entries(fam, entries, data_dir=tiny_data, demos=[5], seed=1,
+                                        progress=False)
+    tab = report.houses_table([results], ["mandril", "bc", "expert"])
+    test = np.asarray(results["methods"]["mandril"]["splits"]["test"]["5"]["tasks_success"])
+    step = results["methods"]["mandril"]["chosen_steps"]["5"]
+    np.testing.assert_allclose(test, res["mandril"][:, step])
+    assert tab["mandril"]["test"]["TOTAL"]["mean"] == pytest.approx(100 * test.mean())
+    pick = np.asarray(data.kind) == task_lib.PICK_TO_ROOM
     if pick.any():
-        assert tab["mandril"]["test"]["PICK"]["mean"] == pytest.approx(
-            100 * res["mandril"][pick].mean())
-    md = E.markdown(tab)
+        assert tab["mandril"]["test"]["PICK"]["mean"] == pytest.approx(100 * test[pick].mean())
+    np.testing.assert_allclose(results["methods"]["bc"]["splits"]["test"]["5"]["tasks_success"],
+                               res["bc"][:, 0])
+    assert tab["expert"]["test"]["TOTAL"]["mean"] == pytest.approx(100 * refs["expert"].mean())
+    md = report.houses_markdown(tab)
     assert "TEST PICK" in md and "UNSEEN HOUSES TOTAL" in md
 
 
@@ -231,7 +242,7 @@ def test_houses_config_errors_are_clear():
     with pytest.raises(ValueError, match="houses.momentum must be in"):
         _cfg(momentum=1.5)
     with pytest.raises(ValueError, match="eval_envs must be >= 0"):
-        E.load_splits("data/houses-cpu", -1)
+        M.load_eval("data/houses-cpu", "test", _cfg(), -1)
 
 
 @pytest.mark.slow
@@ -247,23 +258,26 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     argv = ["--data", tiny_data, "--out", str(out), "--seeds", "0", "--eval-envs", "2",
             "--set", "meta_steps=2", "--set", "batch_size=2", "--set", "val_tasks=2",
             "--set", "eval_every=2", "--set", "adapt_steps=1", "--set", "scratch_steps=1",
-            "--set", "bc_steps=1", "--set", "dagger_steps=1", "--set", "task_chunk=2"]
+            "--set", "houses.bc_steps=1", "--set", "houses.dagger_steps=1",
+            "--set", "task_chunk=2"]
     assert mod.main(argv) == 0
     results = json.loads((out / "results.json").read_text())
     for m in M.METHODS:
-        for s in E.SPLITS:
-            assert "TOTAL" in results["table"][m][s]
-            assert set(results["table"][m][s]) <= set(E.GROUPS)
+        for sp in report.HOUSES_SPLITS:
+            assert "TOTAL" in results["table"][m][sp]
+            assert set(results["table"][m][sp]) <= set(report.GROUPS)
     assert (out / "houses_success.png").stat().st_size > 0
+    assert (out / "houses_adaptation.png").stat().st_size > 0
     # IRL step counts are chosen on validation, and the table reads the curves there.
     steps = results["chosen_steps"]["0"]
-    assert set(steps) == set(E.IRL_METHODS)
+    assert set(steps) == set(M.IRL_METHODS)
     assert 0 <= steps["mandril"] <= 1 and 0 <= steps["scratch"] <= 1
-    with np.load(out / "seed0" / "eval.npz") as z:
-        for m, k in steps.items():
-            curve = z[f"test/{m}_curve"][:, k]
-            assert results["table"][m]["test"]["TOTAL"]["mean"] == pytest.approx(
-                100 * curve.mean())
+    seed0 = json.loads((out / "seed0" / "eval" / "results.json").read_text())
+    for m, k in steps.items():
+        cell = seed0["methods"][m]["splits"]["test"]["5"]
+        assert cell["curve_success"][k] == pytest.approx(cell["success"][0])
+        assert results["table"][m]["test"]["TOTAL"]["mean"] == pytest.approx(
+            100 * np.mean(cell["tasks_success"]))
     first = (out / "results.csv").read_text()
     # A rerun finds the trained runs and the saved evaluation and gives the same table.
     assert mod.main(argv) == 0
@@ -273,10 +287,11 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     from jmandril import cli
 
     runs = [str(out / "seed0" / m) for m in M.TRAIN_METHODS]
-    cli.main(["evaluate", *runs, "--data", tiny_data, "--out", str(tmp_path / "ev"),
-              "--eval-envs", "2", "--seed", "0"])
-    ev = json.loads((tmp_path / "ev" / "results.json").read_text())["table"]
-    assert ev["mandril"]["test"]["TOTAL"] == results["table"]["mandril"]["test"]["TOTAL"]
+    assert cli.main(["evaluate", *runs, "--data", tiny_data, "--out", str(tmp_path / "ev"),
+                     "--eval-envs", "2", "--seed", "0"]) == 0
+    ev = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert ev["methods"]["mandril"]["splits"] == seed0["methods"]["mandril"]["splits"]
+    assert (tmp_path / "ev" / "results.md").read_text().startswith("| method | TEST PICK")
     # The tuning script's curve at the run's own rate is the reproduction's validation
     # curve (adaptation is deterministic); another meta-test rate starts from the same
     # prior, so its step 0 agrees.
@@ -287,23 +302,13 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     run = str(out / "seed0" / "mandril")
     own = val_mod.curves([run], tiny_data, scratch_steps=1)
     lr = json.loads((out / "seed0" / "mandril" / "run.json").read_text())["config"]["inner_lr"]
-    with np.load(out / "seed0" / "val.npz") as z:
-        np.testing.assert_allclose(own[f"{run} (mandril, rate {lr:g})"],
-                                   z["val/mandril_curve"].mean(0))
+    np.testing.assert_allclose(
+        own[f"{run} (mandril, rate {lr:g})"],
+        M.adapt("mandril", train.load_params(run)[1], train.load_params(run)[2],
+                M.load_val(tiny_data, _cfg(val_tasks=2)), num_demos=5, lr=lr,
+                split_index=-1)["success"].mean(0))
+    best = seed0["methods"]["mandril"]["meta_val"]["5"][f"{lr:g}"]["hard"][0]
+    assert best == pytest.approx(own[f"{run} (mandril, rate {lr:g})"].max())
     other = val_mod.curves([run], tiny_data, scratch_steps=1, adapt_lrs=[lr / 3])
     assert other[f"{run} (mandril, rate {lr / 3:g})"][0] == own[f"{run} (mandril, rate {lr:g})"][0]
     assert len(own["per-task IRL"]) == 2
-
-
-def test_step_counts_are_chosen_on_validation_and_read_off_the_curves():
-    val = {"mandril_curve": np.array([[0.0, 0.5, 1.0, 1.0], [0.0, 1.0, 1.0, 0.0]]),
-           "scratch_curve": np.array([[0.0, 0.2, 0.1]]), "bc": np.array([0.3])}
-    # Mean curves: mandril 0, .75, 1, .5 -> 2; scratch -> 1. BC has no curve.
-    assert E.choose_steps(val) == {"mandril": 2, "scratch": 1}
-    assert E.choose_steps({"mandril_curve": np.array([[0.0, 1.0, 1.0]])}) == {"mandril": 1}
-    res = {"test": {"mandril": np.array([0.0]), "mandril_curve": np.array([[0.1, 0.7, 0.0]]),
-                    "bc": np.array([0.4])}}
-    out = E.at_steps(res, {"mandril": 1, "scratch": 1})
-    np.testing.assert_array_equal(out["test"]["mandril"], [0.7])
-    np.testing.assert_array_equal(out["test"]["bc"], [0.4])
-    assert res["test"]["mandril"][0] == 0.0  # the input is left as it was

@@ -262,11 +262,12 @@ def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir)
     assert evaluate.pick_rate_and_step({0.3: flat, 0.1: flat + [0, 1]}) == (0.3, 0)
     with pytest.raises(ValueError, match="every step size"):
         evaluate.pick_rate_and_step({0.1: np.full((2, 3), np.nan)})
-    # A step size that diverged everywhere is reported as NaN, not an error.
-    from jmandril import report
-
-    assert np.isnan(report._best_mean_ci(np.full((2, 3), np.nan))).all()
-    assert report._best_mean_ci(evd) == evaluate.mean_ci(evd[:, 1])
+    # A step size that diverged everywhere is reported as NaN, not an error; a score to
+    # maximise (success) is picked at its highest mean.
+    assert np.isnan(evaluate._best_mean_ci(np.full((2, 3), np.nan), False)).all()
+    assert evaluate._best_mean_ci(evd, False) == evaluate.mean_ci(evd[:, 1])
+    success = np.array([[0.0, 0.5, 1.0], [0.0, 1.0, 0.5]])
+    assert evaluate._best_mean_ci(success, True) == evaluate.mean_ci(success[:, 1])
 
 
 def test_adapt_start_init_takes_the_expected_visitations_over_the_whole_start_distribution(
@@ -312,10 +313,10 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     cfg = _cfg(meta_steps=1, adapt_steps=2, scratch_steps=2)
     train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "m"), progress=False)
     rates = [cfg.inner_lr, 30 * cfg.inner_lr]
-    results = report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
-                                   out=str(tmp_path / "eval"), adapt_lrs=rates,
-                                   scratch_lrs=[cfg.scratch_lr, 3 * cfg.scratch_lr],
-                                   progress=False)
+    results = evaluate.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
+                                     out=str(tmp_path / "eval"), adapt_lrs=rates,
+                                     scratch_lrs=[cfg.scratch_lr, 3 * cfg.scratch_lr],
+                                     progress=False)
     assert set(results["methods"]) == {"mandril", "scratch"}
     cell = results["methods"]["mandril"]["splits"]["test_new_sprites"]["2"]
     # The step size and count are the meta-val picks, recomputed here by hand, and the
@@ -348,15 +349,16 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert best == pytest.approx(val[lr][:, step].mean())
     assert f"{lr:g} {best:.2f}" in report.picks(results)
     with pytest.raises(ValueError, match="adapt_lrs must be distinct"):
-        report.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
-                             out=str(tmp_path / "x"), adapt_lrs=[], progress=False)
+        evaluate.evaluate_runs([str(tmp_path / "m")], data_dir=str(data_dir), demos=[2],
+                               out=str(tmp_path / "x"), adapt_lrs=[], progress=False)
     mean, ci = cell["evd_test_hard"]
     assert mean >= -1e-3 and ci >= 0
     saved = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert saved["data_seed"] == 11 and saved["demos"] == [2]
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
     assert rows[0] == "method,split,demos,metric,mean,ci95" and len(rows) > 2 * 2 * 4
-    assert sum(",evd_soft," in r for r in rows) == sum(",evd_hard," in r for r in rows) == 12
+    assert sum("evd_test_soft" in r for r in rows) == sum("evd_test_hard" in r for r in rows) == 4
+    assert sum(r.startswith("reference:") for r in rows) == 2 * 12
     text = report.table(results)
     assert "mandril" in text and "ref: goal-unknown oracle" in text and "MandRIL prior" in text
     # The soft table carries the soft references (the true reward's is the expert's own,
@@ -381,7 +383,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     other = results["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
     diff = np.subtract(other["tasks_evd_test_hard"], cell["tasks_evd_test_hard"])
     mean, ci = diff.mean(), 1.96 * diff.std(ddof=1) / np.sqrt(len(diff))
-    assert f"{mean:+6.2f}+-{ci:4.2f}{'*' if abs(mean) > ci else ' '}" in \
+    assert f"{mean:+7.2f}+-{ci:.2f}{'*' if abs(mean) > ci else ''}" in \
         paired.splitlines()[-1].split(" | ")[2]
     # The markdown tables (the README's) carry the same figures, the lowest method
     # mean of each column in bold.
@@ -442,9 +444,14 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     (tmp_path / "bad.json").write_text('{"methods": {}')
     assert cli.main(["table", str(tmp_path / "bad.json")]) == 2
     assert cli.main(["table", str(tmp_path / "none.json")]) == 2
-    with pytest.raises(ValueError, match="not a SpriteWorld results file"):
+    with pytest.raises(ValueError, match="not a jmandril results file"):
         (tmp_path / "h.json").write_text('{"methods": {}}')
         report.load_results(tmp_path / "h.json")
+    houses = json.loads(json.dumps(results))
+    houses["env"], houses["references"] = "houses", {"test": {}, "unseen": {}}
+    (tmp_path / "hs.json").write_text(json.dumps(houses))
+    with pytest.raises(ValueError, match="holds houses results; this needs spriteworld"):
+        report.load_results(tmp_path / "hs.json")
     (tmp_path / "r.json").write_text('{"methods": {}, "demos": [1], "references": {}}')
     with pytest.raises(ValueError, match="no references for test_new_positions"):
         report.load_results(tmp_path / "r.json")
@@ -452,14 +459,14 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     # of a run scores exactly what the run scores.
     shutil.copytree(tmp_path / "m", tmp_path / "m2")
     runs = [str(tmp_path / "m"), str(tmp_path / "m2")]
-    both = report.evaluate_runs(runs, data_dir=str(data_dir), demos=[2], scratch=False,
-                                adapt_lrs=rates, out=str(tmp_path / "eval2"), progress=False)
+    both = evaluate.evaluate_runs(runs, data_dir=str(data_dir), demos=[2], baselines=False,
+                                  adapt_lrs=rates, out=str(tmp_path / "eval2"), progress=False)
     assert set(both["methods"]) == {f"mandril:{r}" for r in runs}
     first, second = (both["methods"][f"mandril:{r}"]["splits"] for r in runs)
     assert first == second == results["methods"]["mandril"]["splits"]
     assert report._prior(both, "test_new_sprites", "test") is not None
     self_paired = report.paired_table(both, against=f"mandril:{runs[0]}").splitlines()[-1]
-    assert self_paired.count("+0.00+-0.00 ") == 2 and "*" not in self_paired
+    assert self_paired.count("+0.00+-0.00") == 2 and "*" not in self_paired
     # The command line pairs against the first MandRIL run when there are several, and
     # rejects step sizes it cannot read with one line.
     capsys.readouterr()
@@ -471,7 +478,14 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
                      "--out", str(tmp_path / "eval4")]) == 2
     assert "--adapt-lrs takes comma-separated step sizes" in capsys.readouterr().err
     with pytest.raises(ValueError, match="more than once"):
-        report.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2], out=str(tmp_path))
+        evaluate.evaluate_runs(runs[:1] * 2, data_dir=str(data_dir), demos=[2],
+                               out=str(tmp_path))
+    # The page: every table, the command that regenerates it, the files beside it.
+    written = report.write_page(tmp_path / "eval", tmp_path / "docs" / "sw.md", "CMD")
+    page = (tmp_path / "docs" / "sw.md").read_text()
+    assert "Regenerate this page: `CMD`" in page and md[1] in page
+    assert results["measured"]["date"] in page and "core" in results["measured"]["machine"]
+    assert {p.name for p in written} >= {"sw.md", "sw.json", "sw.csv"}
 
 
 def test_expert_starts_target_is_the_demos_in_expectation(data_dir):

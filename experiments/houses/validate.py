@@ -4,7 +4,7 @@
       [--adapt-lr 1e-4,3e-4]
 
 Validation = the last `val_tasks` environments of `train`, which training never sees
-(`methods_houses.load_val`). For each run (MandRIL or pre-trained IRL) it adapts on the
+(`envs.houses.methods.load_val`). For each run (MandRIL or pre-trained IRL) it adapts on the
 5 demos with the run's rule (`adapt_steps` plain SGD at `inner_lr`, or at each rate of
 --adapt-lr, for trying meta-test rates other than the meta-trained one), and beside them
 per-task IRL from the Glorot init (SGD + momentum, the first run's config, up to
@@ -16,11 +16,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-import jax
 import numpy as np
 
-from jmandril import config as config_lib
-from jmandril import evaluate_houses as E
 from jmandril import train
 from jmandril.envs.houses import methods as M
 
@@ -37,14 +34,13 @@ def curves(runs: list[str], data: str, *, scratch_steps: int,
         first_cfg = first_cfg or cfg
         val = M.load_val(data, cfg)
         for lr in adapt_lrs or [cfg.inner_lr]:
-            rule_cfg = config_lib.from_dict({**cfg.to_json(), "inner_lr": lr})
-            res = E.evaluate_split(rule_cfg, {method: params}, val, key=jax.random.key(0),
-                                   methods=(method,), desc=run)
-            out[f"{run} ({method}, rate {lr:g})"] = res[f"{method}_curve"].mean(0)
-    cfg = config_lib.from_dict({**first_cfg.to_json(), "scratch_steps": scratch_steps})
-    res = E.evaluate_split(cfg, {}, val, key=jax.random.key(0), methods=("scratch",),
-                           desc="per-task IRL")
-    out["per-task IRL"] = res["scratch_curve"].mean(0)
+            res = M.adapt(method, cfg, params, val, num_demos=cfg.train_demos, lr=lr,
+                          split_index=-1)
+            out[f"{run} ({method}, rate {lr:g})"] = res["success"].mean(0)
+    cfg = first_cfg.replace(scratch_steps=scratch_steps)
+    res = M.adapt("scratch", cfg, None, val, num_demos=cfg.train_demos, lr=cfg.scratch_lr,
+                  split_index=-1)
+    out["per-task IRL"] = res["success"].mean(0)
     return out
 
 

@@ -8,7 +8,7 @@ import argparse
 import time
 from pathlib import Path
 
-from jmandril import config, report, train
+from jmandril import config, evaluate, report, train
 from jmandril.envs.spriteworld import dataset
 
 
@@ -41,7 +41,7 @@ def main() -> None:
     demos = [int(n) for n in args.demos.split(",")]
     out = Path(args.out) / "eval"
     # The config's step-size grids, not those stored with a run trained before they existed.
-    results = report.evaluate_runs([str(run)], data_dir=args.data, demos=demos, out=str(out),
+    results = evaluate.evaluate_runs([str(run)], data_dir=args.data, demos=demos, out=str(out),
                                    adapt_lrs=list(cfg.adapt_lrs) or None,
                                    scratch_lrs=list(cfg.scratch_lrs) or None)
     print("[4/4] drawing the pictures", flush=True)

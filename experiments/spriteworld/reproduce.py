@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from jmandril import config, report, train
+from jmandril import config, evaluate, report, train
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import METHODS
 
@@ -41,7 +41,7 @@ def main() -> None:
     demos = [int(n) for n in args.demos.split(",")]
     out = Path(args.out) / "eval-all"
     # The config's step-size grids, not those stored with runs trained before they existed.
-    results = report.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out),
+    results = evaluate.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out),
                                    adapt_lrs=list(cfg.adapt_lrs) or None,
                                    scratch_lrs=list(cfg.scratch_lrs) or None)
     for env in ("test", "train"):

@@ -173,52 +173,13 @@ def jax_process_index() -> int:
     return jax.process_index()
 
 
-def _run_env(run: str) -> str:
-    import json
-    from pathlib import Path
-
-    try:
-        return json.loads((Path(run) / "run.json").read_text())["config"].get("env",
-                                                                               "spriteworld")
-    except (OSError, ValueError, KeyError):
-        return "spriteworld"  # the SpriteWorld path reports a missing or bad run clearly
-
-
-def _evaluate_houses(args: argparse.Namespace) -> None:
-    from pathlib import Path
-
-    from jmandril import evaluate_houses as E
-    from jmandril.io import write_json, write_text
-
-    data_dir = args.data or "data/houses-cpu"
-    data = E.load_splits(data_dir, args.eval_envs)
-    cfg, raw = E.evaluate_runs(args.runs, data, seed=args.seed)
-    steps = E.choose_steps(E.validation_curves(args.runs, data_dir, seed=args.seed))
-    print(f"adaptation steps chosen on validation: {steps}")
-    res = E.at_steps(raw, steps)
-    methods = [m for m in ("mandril", "pretrain", "scratch", "bc", "dagger") if m in res["test"]]
-    tab = E.table([res], methods + list(E.REFERENCES))
-    out = Path(args.out)
-    write_json(out / "results.json", {"runs": args.runs, "data": data_dir, "seed": args.seed,
-                                      "config": cfg.to_json(), "chosen_steps": steps,
-                                      "table": tab,
-                                      "table_at_config_steps": E.table([raw], list(steps))})
-    write_text(out / "results.csv", E.csv_text(tab))
-    write_text(out / "results.md", E.markdown(tab))
-    E.plot({m: tab[m] for m in methods}, out / "houses_success.png")
-    print(E.markdown(tab))
-    print(f"wrote {out}/results.json, results.csv, results.md, houses_success.png")
-
-
 def _evaluate(args: argparse.Namespace) -> None:
-    from jmandril import config, report
+    from pathlib import Path
 
-    if args.runs and _run_env(args.runs[0]) == "houses":
-        _evaluate_houses(args)
-        return
+    from jmandril import config, evaluate, report
 
-    demos = [int(n) for n in args.demos.split(",")]
-    scratch_cfg = config.load(args.scratch_config) if args.scratch_config else None
+    demos = None if args.demos is None else _counts(args.demos, "--demos")
+    baseline_cfg = config.load(args.scratch_config) if args.scratch_config else None
     rates = {}
     for flag in ("adapt_lrs", "scratch_lrs"):
         text = getattr(args, flag)
@@ -227,10 +188,27 @@ def _evaluate(args: argparse.Namespace) -> None:
         except ValueError:
             raise ValueError(f"--{flag.replace('_', '-')} takes comma-separated step sizes, "
                              f"got {text!r}") from None
-    results = report.evaluate_runs(args.runs, data_dir=args.data or "data/spriteworld",
-                                   demos=demos, out=args.out,
-                                   scratch=not args.no_scratch, scratch_config=scratch_cfg,
-                                   **rates)
+    if args.eval_envs < 0:
+        raise ValueError(f"--eval-envs must be >= 0 (0: every environment), got "
+                         f"{args.eval_envs}.")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a directory for the results.")
+    env = _runs_env(args.runs, baseline_cfg)
+    data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[env]
+    results = evaluate.evaluate_runs(
+        args.runs, data_dir=data, out=args.out, demos=demos, baselines=not args.no_scratch,
+        baseline_config=baseline_cfg, seed=args.seed, eval_limit=args.eval_envs, **rates)
+    if env == "houses":
+        names = list(results["methods"]) + ["expert", "zero_reward"]
+        tab = report.houses_table([results], names)
+        from jmandril.io import write_text
+
+        write_text(out / "results.md", report.houses_markdown(tab))
+        report.plot_houses({m: tab[m] for m in results["methods"]}, out / "houses_success.png")
+        print(report.houses_markdown(tab))
+        print(f"wrote {out}/results.json, results.csv, results.md, houses_success.png")
+        return
     print(report.table(results))
     # Paired against the first MandRIL run (named "mandril:RUN" where there are several).
     mandril = next((name for name, per in results["methods"].items()
@@ -239,11 +217,42 @@ def _evaluate(args: argparse.Namespace) -> None:
         print(report.paired_table(results, against=mandril))
     print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
-    for env in ("test", "train"):
-        report.plot(results, f"{args.out}/evd_{env}_env.png", metric_env=env)
+    print(report.LEGEND)
+    for env_name in ("test", "train"):
+        report.plot(results, f"{args.out}/evd_{env_name}_env.png", metric_env=env_name)
     report.plot(results, f"{args.out}/evd_test_env_soft.png", metric_env="test", kind="soft")
     print(f"wrote {args.out}/results.json, results.csv, evd_test_env.png, evd_train_env.png, "
           "evd_test_env_soft.png")
+
+
+def _counts(text: str, flag: str) -> list[int]:
+    try:
+        counts = [int(n) for n in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated counts such as 1,5,20, got "
+                         f"{text!r}.") from None
+    if not counts or min(counts) < 1:
+        raise ValueError(f"{flag} counts must be >= 1, got {text!r}.")
+    return counts
+
+
+def _runs_env(runs: list[str], baseline_cfg) -> str:
+    """The environment of the runs (read from their run.json), before anything loads."""
+    import json
+    from pathlib import Path
+
+    envs = set()
+    for run in runs:
+        path = Path(run) / "run.json"
+        try:
+            envs.add(json.loads(path.read_text())["config"].get("env", "spriteworld"))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            raise ValueError(f"{run} is not a jmandril run directory (no readable "
+                             "run.json).") from None
+    if len(envs) > 1:
+        raise ValueError(f"the runs are of several environments ({', '.join(sorted(envs))}); "
+                         "evaluate one environment at a time.")
+    return envs.pop() if envs else (baseline_cfg.env if baseline_cfg else "spriteworld")
 
 
 def _table(args: argparse.Namespace) -> None:
@@ -431,11 +440,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("runs", nargs="*", help="run directories")
     ev.add_argument("--data", default=None,
                     help="data set (default data/spriteworld, or data/houses-cpu for Houses runs)")
-    ev.add_argument("--demos", default="1,2,3,5,10,20",
-                    help="SpriteWorld: comma-separated demo counts to adapt on")
+    ev.add_argument("--demos", default=None,
+                    help="comma-separated demo counts to adapt on (default: SpriteWorld "
+                         "1,2,3,5,10,20; Houses 5, every demo an environment has)")
     ev.add_argument("--out", required=True,
                     help="directory for results.json, results.csv and the plots")
-    ev.add_argument("--no-scratch", action="store_true", help="skip learning from scratch")
+    ev.add_argument("--no-scratch", action="store_true",
+                    help="skip the untrained baselines (learning from scratch; Houses: "
+                         "also BC and DAgger)")
     ev.add_argument("--scratch-config", default=None,
                     help="config for the scratch baseline (default: the first run's)")
     ev.add_argument("--adapt-lrs", default=None, metavar="LR,LR,...",
@@ -445,9 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SpriteWorld: Adam step sizes scratch tries on meta-val (default: "
                          "the config's scratch_lrs, else scratch_lr)")
     ev.add_argument("--eval-envs", type=int, default=0,
-                    help="Houses: the first N environments of each split (0: all)")
-    ev.add_argument("--seed", type=int, default=0,
-                    help="Houses: seed of the from-scratch baselines (per-task IRL, BC, DAgger)")
+                    help="score the first N tasks of each test split (0: all)")
+    ev.add_argument("--seed", type=int, default=None,
+                    help="seed of the untrained baselines' inits (default: the first run's "
+                         "config seed)")
     ev.set_defaults(func=_evaluate)
 
     tb = commands.add_parser(

@@ -1,5 +1,6 @@
-"""The environment-family protocol: what training needs of SpriteWorld, Houses, or a
-family of your own (in the spirit of jumanji's `Environment` and gymnax's `EnvParams`).
+"""The environment-family protocol: what training and evaluation need of SpriteWorld,
+Houses, or a family of your own (in the spirit of jumanji's `Environment` and gymnax's
+`EnvParams`).
 
 A family module (`jmandril.envs.spriteworld.methods`, `jmandril.envs.houses.methods`)
 exports `FAMILY`, a `Family` of pure functions over its own data types. `train`
@@ -24,6 +25,49 @@ Split = Any
 
 
 @dataclasses.dataclass(frozen=True)
+class Scoring:
+    """How a family's methods adapt to a task's demos and are scored (`evaluate`).
+
+    Attributes:
+      val_split, test_splits: the split adaptation is picked on, and those scored.
+      metrics: the per-task metrics an adaptation records.
+      picks: kind -> the metric (on `val_split`) that picks that kind's step size and
+        step count; each metric is reported at its kind's pick (`metric_kind`).
+      metric_kind: metric -> kind.
+      higher_is_better: whether the picking metrics are maximised (else minimised).
+      baselines: the untrained methods evaluated beside trained runs.
+      load: (data_dir, split, cfg, limit) -> the split on the device (its first
+        `limit` tasks; 0: all).
+      max_demos: split -> the most demos a task offers for adaptation.
+      rates: (method, cfg) -> the step sizes its adaptation tries (empty: it does not
+        adapt; its demos are an input, or it is scored once).
+      adapt: (method, cfg, params, data, *, num_demos, lr, score_steps, seed,
+        split_index) -> {metric: [N, K]} after each of `score_steps` (K of them; one
+        column for a method that does not adapt). `params` None: from scratch.
+      references: (data_dir, split, data) -> {name: [N]} reference scores.
+      groups: (data) -> {group: [N] bool}: task groups tables also report.
+      full_curves: whether meta-test also records the mean of every step (curves).
+      default_demos: the demo counts evaluated by default (empty: the most there are).
+    """
+
+    val_split: str
+    test_splits: tuple[str, ...]
+    metrics: tuple[str, ...]
+    picks: dict[str, str]
+    metric_kind: dict[str, str]
+    higher_is_better: bool
+    baselines: tuple[str, ...]
+    load: Callable[..., Split]
+    max_demos: Callable[[Split], int]
+    rates: Callable[[str, Config], list[float]]
+    adapt: Callable[..., dict]
+    references: Callable[..., dict]
+    groups: Callable[[Split], dict]
+    full_curves: bool = False
+    default_demos: tuple[int, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
 class Family:
     """An environment family, as training sees it.
 
@@ -39,6 +83,7 @@ class Family:
       slot_loss: (method, cfg) -> `parallel.SlotLoss`: loss(params, key, stratum, slot),
         one meta-batch slot's loss, its task drawn inside `jit` from its stratum.
       validate: (method, cfg, params, val) -> the validation score (lower is better).
+      scoring: how meta-test adapts and scores (`Scoring`).
     """
 
     name: str
@@ -51,6 +96,7 @@ class Family:
     init_params: Callable[[str, Config, jax.Array], chex.ArrayTree]
     slot_loss: Callable[[str, Config], SlotLoss]
     validate: Callable[[str, Config, chex.ArrayTree, Split], float]
+    scoring: Scoring
 
 
 def get(env: str) -> Family:

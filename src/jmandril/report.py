@@ -1,5 +1,6 @@
-"""Evaluation over runs: adapt every method on the meta-test splits for each number
-of demos, pick the adaptation step count on meta-val, and write results.json / .csv.
+"""Tables, plots and pages from results.json (`evaluate.evaluate_runs`): SpriteWorld's
+EVD against demonstrations (the paper's Figs. 4, 5, 7) and Houses' success rates in
+Table 5's layout.
 """
 
 from __future__ import annotations
@@ -7,199 +8,23 @@ from __future__ import annotations
 import csv
 import io
 import json
-import subprocess
-import time
-from collections import Counter
 from pathlib import Path
 
-import jax
 import numpy as np
-from tqdm.auto import tqdm
 
-from jmandril import __version__, evaluate, plotting
-from jmandril import config as config_lib
+from jmandril import evaluate, plotting
 from jmandril import train as train_lib
-from jmandril.config import Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import methods
-from jmandril.io import write_json, write_text
+from jmandril.io import write_text
 
-TEST_SPLITS = ("test_new_positions", "test_new_sprites")
+TEST_SPLITS = methods.TEST_SPLITS
 KINDS = ("hard", "soft")
 
 
-def _code_version() -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
-        return f"{__version__}+{rev}"
-    except (OSError, subprocess.CalledProcessError):
-        return __version__
-
-
-def _measured() -> dict:
-    """When and where results were measured, for the pages that print them."""
-    import datetime
-    import os
-    import platform
-
-    return {"date": datetime.date.today().isoformat(),
-            "machine": f"{os.cpu_count()}-core {platform.machine()} {platform.system()}, "
-                       f"{jax.default_backend()} backend ({jax.devices()[0].device_kind})"}
-
-
-def _adapt(name, method, cfg: Config, params, data, n, seed, lr, **kw):
-    if name == "scratch":
-        return methods.adapt_and_score(method, cfg, None, data, num_demos=n,
-                                        steps=cfg.scratch_steps, lr=lr, optimizer="adam",
-                                        key=jax.random.key(seed), **kw)
-    return methods.adapt_and_score(method, cfg, params, data, num_demos=n,
-                                    steps=cfg.adapt_steps, lr=lr, **kw)
-
-
-def _rates(name: str, cfg: Config, adapt_lrs, scratch_lrs) -> list[float]:
-    """The step sizes one gradient method's adaptation tries on meta-val."""
-    if name == "scratch":
-        return list(scratch_lrs or cfg.scratch_lrs or (cfg.scratch_lr,))
-    return list(adapt_lrs or cfg.adapt_lrs or (cfg.inner_lr,))
-
-
-def _best_mean_ci(evd: np.ndarray) -> tuple[float, float]:
-    """Mean +- 95% CI over tasks at the best step count of evd [N, steps + 1]; NaN
-    where the adaptation diverged at every count."""
-    try:
-        return evaluate.mean_ci(evd[:, evaluate.pick_step(evd)])
-    except ValueError:
-        return float("nan"), float("nan")
-
-
-def evaluate_runs(
-    run_dirs: list[str],
-    *,
-    data_dir: str,
-    demos: list[int],
-    out: str,
-    scratch: bool = True,
-    scratch_config: Config | None = None,
-    adapt_lrs: list[float] | None = None,
-    scratch_lrs: list[float] | None = None,
-    progress: bool = True,
-) -> dict:
-    """Evaluates runs (and learning from scratch) on both test splits; writes results.
-
-    For each method and demo count, the adaptation's step size (from `adapt_lrs`, or
-    `scratch_lrs` for scratch; None: the config's grid) and step count are picked on
-    meta-val, separately for the hard and the soft policy.
-    """
-    t0 = time.perf_counter()
-    manifest = dataset_lib.read_manifest(data_dir)
-    twice = sorted(run for run, k in Counter(map(str, run_dirs)).items() if k > 1)
-    if twice:
-        raise ValueError(f"run directories given more than once: {twice}.")
-    for name, rates in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs)):
-        if rates is not None and (not rates or config_lib.bad_step_sizes(rates)):
-            raise ValueError(f"{name} must be distinct step sizes > 0, got {rates}.")
-    loaded = [(run, *train_lib.load_params(run, "best")) for run in run_dirs]
-    repeated = Counter(method for _, method, _, _ in loaded)
-    # Results are keyed by name: several runs of one method (seeds, variants) are
-    # told apart by their directories rather than overwriting each other.
-    entries = [(method if repeated[method] == 1 else f"{method}:{run}", method, cfg, params, run)
-               for run, method, cfg, params in loaded]
-    if scratch:
-        cfg = scratch_config or (entries[0][2] if entries else Config())
-        entries.append(("scratch", "mandril", cfg, None, None))
-    if not entries:
-        raise ValueError("nothing to evaluate: give run directories or keep --scratch.")
-    splits = {s: dataset_lib.load_split(data_dir, s) for s in ("meta_val",) + TEST_SPLITS}
-    device = {s: methods.to_device(v) for s, v in splits.items()}
-    results = {"methods": {}, "references": {}, "demos": demos, "data": str(data_dir),
-               "data_seed": manifest["seed"], "code_version": _code_version(),
-               "measured": _measured()}
-    for split in TEST_SPLITS:
-        ref = methods.reference_evds(device[split], splits[split].unit_cells)
-        results["references"][split] = {k: evaluate.mean_ci(v) for k, v in ref.items()}
-    bar = tqdm(total=len(entries) * len(demos), desc="evaluating", disable=not progress,
-               dynamic_ncols=True, unit="cell")
-    for name, method, cfg, params, run in entries:
-        conditional = methods.is_conditional(method)
-        rates = [] if conditional else _rates(name, cfg, adapt_lrs, scratch_lrs)
-        per = {"run": run, "method": "scratch" if run is None else method,
-               "config": cfg.to_json(), "splits": {}, "rates_tried": rates,
-               "chosen_steps": {}, "chosen_steps_soft": {}, "chosen_lr": {},
-               "chosen_lr_soft": {}, "meta_val": {}}
-        for n in demos:
-            if conditional:  # the demos are an input: nothing to adapt, nothing to pick
-                picked = {kind: (cfg.inner_lr, 0) for kind in KINDS}
-                per["meta_val"][str(n)] = {}
-            else:
-                # Only the test environment's EVDs pick, so meta-val scores only it.
-                val = {lr: _adapt(name, method, cfg, params, device["meta_val"], n, cfg.seed,
-                                  lr, test_only=True) for lr in rates}
-                # Each policy's step size and count are picked on meta-val by its own
-                # test-env EVD.
-                picked = {kind: evaluate.pick_rate_and_step(
-                    {lr: v[f"evd_test_{kind}"] for lr, v in val.items()}) for kind in KINDS}
-                # Each step size's meta-val EVD at its own best count.
-                per["meta_val"][str(n)] = {
-                    f"{lr:g}": {kind: _best_mean_ci(v[f"evd_test_{kind}"]) for kind in KINDS}
-                    for lr, v in val.items()}
-            for kind, suffix in (("hard", ""), ("soft", "_soft")):
-                lr, step = picked[kind]
-                per["chosen_lr" + suffix][str(n)] = None if conditional else lr
-                per["chosen_steps" + suffix][str(n)] = step
-            for split in TEST_SPLITS:
-                # Meta-test is scored only before adapting and at the picked counts.
-                columns = {}  # (step size, step count) -> {metric: [N]}
-                for lr in dict.fromkeys(lr for lr, _ in picked.values()):
-                    steps_at = sorted({0} | {t for r, t in picked.values() if r == lr})
-                    scores = _adapt(name, method, cfg, params, device[split], n, cfg.seed + 1,
-                                    lr, score_steps=steps_at)
-                    for j, t in enumerate(steps_at):
-                        columns[lr, t] = {k: v[:, j] for k, v in scores.items()}
-                at = {k: columns[picked[_metric_parts(k)[1]]][k] for k in methods.METRICS}
-                cell = per["splits"].setdefault(split, {})
-                cell[str(n)] = {k: evaluate.mean_ci(v) for k, v in at.items()}
-                # Per task (same task order for every method): for paired differences.
-                cell[str(n)].update({f"tasks_{k}": v.tolist() for k, v in at.items()})
-                prior = columns[picked["hard"][0], 0]  # step 0: the same at every size
-                cell[str(n)].update({f"prior_{k}": evaluate.mean_ci(prior[k])
-                                     for k in methods.METRICS})
-            if progress:
-                lr, step = picked["hard"]
-                bar.write(f"  {name:>9} {_demos(n):<9} " +
-                          (" " * 20 if conditional else f"lr={lr:<6g} step={step:<3} ") +
-                          "  ".join(f"{s}: {per['splits'][s][str(n)]['evd_test_hard'][0]:6.2f}"
-                                    for s in TEST_SPLITS))
-            bar.update()
-        results["methods"][name] = per
-    bar.close()
-    results["seconds"] = time.perf_counter() - t0
-    out = Path(out)
-    write_json(out / "results.json", results)
-    write_text(out / "results.csv", to_csv(results))
-    return results
-
-
-def to_csv(results: dict) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["method", "split", "demos", "metric", "mean", "ci95"])
-    for name, per in results["methods"].items():
-        for split, cells in per["splits"].items():
-            for n, metrics in cells.items():
-                for metric in methods.METRICS:
-                    mean, ci = metrics[metric]
-                    w.writerow([name, split, n, metric, f"{mean:.4f}", f"{ci:.4f}"])
-    for split, refs in results["references"].items():
-        for k, (mean, ci) in refs.items():
-            kind = "soft" if k.endswith("_soft") else "hard"
-            w.writerow([f"reference:{k.removesuffix('_soft')}", split, "", f"evd_{kind}",
-                        f"{mean:.4f}", f"{ci:.4f}"])
-    return buf.getvalue()
-
-
-def load_results(path: str | Path) -> dict:
-    """Reads a results.json written by `evaluate_runs`, with clear errors."""
+def read_results(path: str | Path, env: str | None = None) -> dict:
+    """Reads a results.json written by `evaluate.evaluate_runs` (a directory holding one,
+    or its path), with clear errors; `env` requires that environment's."""
     path = Path(path)
     if path.is_dir():
         path = path / "results.json"
@@ -208,17 +33,25 @@ def load_results(path: str | Path) -> dict:
                                 "writes DIR/results.json.")
     try:
         results = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path} is not valid JSON ({err}); re-run `jmandril evaluate`.") \
-            from err
+            from None
     missing = [k for k in ("methods", "references", "demos") if k not in results] \
         if isinstance(results, dict) else ["methods", "references", "demos"]
+    found = results.get("env", "spriteworld") if not missing else None
+    splits = HOUSES_SPLITS if found == "houses" else TEST_SPLITS
     if not missing:
-        missing = [f"references for {s}" for s in TEST_SPLITS if s not in results["references"]]
+        missing = [f"references for {s}" for s in splits if s not in results["references"]]
     if missing:
-        raise ValueError(f"{path} is not a SpriteWorld results file (no {', '.join(missing)}); "
-                         "Houses results are printed by `jmandril evaluate` itself.")
+        raise ValueError(f"{path} is not a jmandril results file (no {', '.join(missing)}).")
+    if env is not None and found != env:
+        raise ValueError(f"{path} holds {found} results; this needs {env} results.")
     return results
+
+
+def load_results(path: str | Path) -> dict:
+    """Reads a SpriteWorld results.json (see `read_results`)."""
+    return read_results(path, "spriteworld")
 
 
 def _metric_parts(metric: str) -> tuple[str, str]:
@@ -643,3 +476,142 @@ def _copy(src: Path, dst: Path) -> None:
 
     with atomic_path(dst) as tmp:
         Path(tmp).write_bytes(src.read_bytes())
+
+
+# ---- Houses: Table 5's layout -------------------------------------------------------
+
+HOUSES_SPLITS = {"test": "TEST", "unseen": "UNSEEN HOUSES"}
+GROUPS = ("PICK", "NAV", "TOTAL")
+HOUSES_NAMES = {"mandril": "MandRIL (ours)", "pretrain": "pre-trained IRL",
+                "scratch": "per-task IRL", "bc": "behavioural cloning", "dagger": "DAgger",
+                "expert": "expert (reference)", "zero_reward": "zero reward (reference)"}
+
+
+def _houses_tasks(results: dict, name: str, split: str) -> np.ndarray | None:
+    """A method's (or reference's) per-environment success at its pick, [N]."""
+    if name in results["methods"]:
+        cells = results["methods"][name]["splits"][split]
+        return np.asarray(next(iter(cells.values()))["tasks_success"], np.float64)
+    refs = results.get("reference_tasks", {}).get(split, {})
+    return np.asarray(refs[name], np.float64) if name in refs else None
+
+
+def houses_table(per_seed: list[dict], names: list[str]) -> dict:
+    """Mean (over seeds) success in % per split and group, and its std over seeds.
+
+    Args:
+      per_seed: each seed's Houses results.
+
+    Returns:
+      {name: {split: {group: {"mean": %, "std": %, "envs": environments per seed}}}}.
+    """
+    out = {}
+    for name in names:
+        out[name] = {}
+        for split in HOUSES_SPLITS:
+            out[name][split] = {}
+            for group in GROUPS:
+                vals, count = [], 0
+                for res in per_seed:
+                    tasks = _houses_tasks(res, name, split)
+                    if tasks is None:
+                        continue
+                    idx = (np.arange(tasks.size) if group == "TOTAL"
+                           else np.asarray(res["groups"][split][group], int))
+                    if idx.size:  # a group may be empty in a small evaluation
+                        vals.append(100.0 * float(tasks[idx].mean()))
+                        count = int(idx.size)
+                if vals:
+                    out[name][split][group] = {"mean": float(np.mean(vals)),
+                                               "std": float(np.std(vals)), "envs": count}
+    return out
+
+
+def houses_markdown(tab: dict, names: dict[str, str] | None = None) -> str:
+    """Table 5's layout as a Markdown table (mean over seeds, +- std)."""
+    names = HOUSES_NAMES if names is None else names
+    head = "| method | " + " | ".join(f"{HOUSES_SPLITS[s]} {g}" for s in HOUSES_SPLITS
+                                     for g in GROUPS) + " |"
+    lines = [head, "|" + "---|" * (1 + len(HOUSES_SPLITS) * len(GROUPS))]
+    for method, by_split in tab.items():
+        cells = []
+        for s in HOUSES_SPLITS:
+            for g in GROUPS:
+                v = by_split.get(s, {}).get(g)
+                cells.append(f"{v['mean']:.1f} ± {v['std']:.1f}" if v else "–")
+        lines.append(f"| {names.get(method, method)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def houses_csv(tab: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "split", "group", "mean_success_pct", "std_over_seeds_pct", "envs"])
+    for method, by_split in tab.items():
+        for s, by_group in by_split.items():
+            for g, v in by_group.items():
+                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['std']:.3f}", v["envs"]])
+    return buf.getvalue()
+
+
+def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
+    """{method: {split: {step: mean TOTAL success %}}} over seeds and environments, for
+    every method that adapts (the curves at its picked step size)."""
+    out = {}
+    for name in per_seed[0]["methods"]:
+        for split in HOUSES_SPLITS:
+            curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
+                "curve_success") for r in per_seed]
+            if curves and all(c is not None and len(c) > 1 for c in curves):
+                mean = 100 * np.mean(curves, 0)
+                out.setdefault(name, {})[split] = {int(k): float(mean[k]) for k in steps
+                                                   if k < mean.size}
+    return out
+
+
+def plot_houses(tab: dict, path, names: dict[str, str] | None = None) -> None:
+    """Bar chart of `houses_table` (mean over seeds, std as error bars), a panel a split."""
+    plt = plotting.pyplot()
+    names = HOUSES_NAMES if names is None else names
+    fig, axes = plt.subplots(1, len(HOUSES_SPLITS), figsize=(5.5 * len(HOUSES_SPLITS), 3.6),
+                             sharey=True)
+    shown = list(tab)
+    width = 0.8 / len(shown)
+    for ax, split in zip(axes, HOUSES_SPLITS, strict=True):
+        for j, m in enumerate(shown):
+            vals = [tab[m][split].get(g, {"mean": np.nan, "std": 0.0}) for g in GROUPS]
+            x = np.arange(len(GROUPS)) + (j - (len(shown) - 1) / 2) * width
+            ax.bar(x, [v["mean"] for v in vals], width, yerr=[v["std"] for v in vals],
+                   label=names.get(m, m), capsize=2, color=plotting.colour(m))
+        ax.set_xticks(np.arange(len(GROUPS)), GROUPS)
+        ax.set_title(HOUSES_SPLITS[split])
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("success rate (%)")
+    fig.suptitle("Success rate, mean over seeds (error bars: std over seeds)", fontsize=9)
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    plotting.save_png(fig, path, dpi=120)
+
+
+def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None = None) -> None:
+    """TOTAL success (mean over seeds and environments) against adaptation steps."""
+    plt = plotting.pyplot()
+    names = HOUSES_NAMES if names is None else names
+    fig, axes = plt.subplots(1, len(HOUSES_SPLITS), figsize=(5.0 * len(HOUSES_SPLITS), 3.4),
+                             sharey=True)
+    for ax, split in zip(axes, HOUSES_SPLITS, strict=True):
+        for name in per_seed[0]["methods"]:
+            curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
+                "curve_success") for r in per_seed]
+            if not curves or any(c is None or len(c) < 2 for c in curves):
+                continue
+            mean = 100 * np.mean(curves, 0)
+            ax.plot(np.arange(mean.size), mean, marker=".", label=names.get(name, name),
+                    color=plotting.colour(name))
+        ax.set_title(HOUSES_SPLITS[split])
+        ax.set_xlabel("adaptation steps on the 5 demos")
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("success rate (%), TOTAL")
+    axes[-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
+    plotting.save_png(fig, path, dpi=120)

@@ -75,6 +75,8 @@ def make_train_step(fam: family_lib.Family, method: str, cfg: Config, data, mesh
     strata) inside `jit`, split over the mesh's devices (`parallel.make_value_and_grad`).
     metrics holds the scalars "loss" and "grad_norm" (on the device).
     """
+    # Every leaf of the strata leads with the batch's B slots.
+    chex.assert_tree_shape_prefix(data, (cfg.batch_size,))
     tx = make_optimizer(cfg)
     value_and_grad = parallel.make_value_and_grad(
         fam.slot_loss(method, cfg), mesh, batch_size=cfg.batch_size, chunk=cfg.task_chunk,
@@ -88,6 +90,10 @@ def make_train_step(fam: family_lib.Family, method: str, cfg: Config, data, mesh
         return new, optax.tree.norm(grads)
 
     def step(state: TrainState, key: jax.Array):
+        chex.assert_shape(state.step, ())
+        if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+            raise TypeError(f"train_step takes a typed PRNG key (jax.random.key), got "
+                            f"{key.dtype}.")
         loss, grads = value_and_grad(state.params, key, data)
         state, grad_norm = apply_update(state, grads)
         return state, {"loss": loss, "grad_norm": grad_norm}

@@ -13,7 +13,7 @@
             expert's actions (as many expert labels as demonstrated steps).
 
 mandril and pretrain are meta-/pre-trained by `jmandril train` (config env
-"houses"); every method adapts per test environment in `evaluate_houses`. The metric
+"houses"); every method adapts per test environment in `adapt` (`evaluate`). The metric
 is the success rate P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the
 policy that is optimal (hard value iteration) under the learned reward, or of the
 policy itself for bc and dagger.
@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,6 +76,17 @@ class HouseSplit:
     @property
     def num_envs(self) -> int:
         return self.init.shape[0]
+
+    def check(self, prefix: tuple[int, ...] | None = None) -> None:
+        """Asserts the fields' shapes agree, [*P, ...] with P = `prefix` (default: the
+        start distribution's leading axes); raises AssertionError naming the field."""
+        p = self.init.shape[:-1] if prefix is None else tuple(prefix)
+        S = self.init.shape[-1]
+        chex.assert_shape([self.init, self.success, self.expert_counts], (*p, S))
+        chex.assert_shape(self.next_state, (*p, S, 5))
+        chex.assert_shape(self.demo_states, (*p, None, task_lib.HORIZON + 1))
+        chex.assert_shape(self.demo_actions, (*p, None, task_lib.HORIZON))
+        chex.assert_shape(self.kind, p)
 
 
 def env_mdp(row: HouseSplit) -> mdp_lib.TabularMDP:
@@ -204,6 +216,7 @@ def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
         raise ValueError(f"{method!r} is not trained; train one of {TRAIN_METHODS}.")
 
     def fn(params, key, stratum: HouseSplit, slot):
+        stratum.check()
         key = jax.random.fold_in(key, slot)
         i = jax.random.randint(key, (), 0, stratum.num_envs)
         row = jax.tree_util.tree_map(lambda x: x[i], stratum)
@@ -368,7 +381,95 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     return float(policy_success(row, policy_net().apply(params, row.code)))
 
 
+# ---- The scoring protocol (`family.Scoring`) --------------------------------------
+
+TEST_SPLITS = ("test", "unseen")
+IRL_METHODS = ("mandril", "pretrain", "scratch")  # the methods with a curve over steps
+
+
+def load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> HouseSplit:
+    """A split on the device: "val" (the training environments validation keeps), or a
+    test split's first `limit` environments (0: all)."""
+    if split == "val":
+        return load_val(data_dir, cfg)
+    if limit < 0:
+        raise ValueError(f"eval_envs must be >= 0 (0: every environment), got {limit}.")
+    n = dataset_lib.read_manifest(data_dir)["splits"][split]["num_envs"]
+    rows = np.arange(min(n, limit) if limit else n)
+    return to_device(load_fields(data_dir, split, rows))
+
+
+def _rates(method: str, cfg: Config) -> list[float]:
+    if method in ("bc", "dagger"):
+        return []
+    if method == "scratch":
+        return list(cfg.scratch_lrs or (cfg.scratch_lr,))
+    return list(cfg.adapt_lrs or (cfg.inner_lr,))
+
+
+def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int, lr: float,
+          score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False):
+    """Each environment's success after adapting on its demos, {"success": [N, K]}.
+
+    mandril / pretrain adapt `params` by `adapt_steps` of SGD at `lr`; scratch adapts a
+    Glorot init by `scratch_steps` of SGD with momentum; bc / dagger fit a policy (one
+    column). Environment i's key is fold_in(fold_in(fold_in(key(seed), 2), split), i),
+    with split = split_index (validation: after the test splits).
+    """
+    del test_only  # one metric, of the environment the demos come from
+    data.check()
+    split = len(TEST_SPLITS) if split_index < 0 else split_index
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 2), split)
+    hs = cfg.houses
+    curves = []
+    for i in range(data.num_envs):
+        row, k = _row(data, i), jax.random.fold_in(key, i)
+        if method in ("mandril", "pretrain"):
+            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos)
+        elif method == "scratch":
+            curve = adapt_irl(init_params("scratch", cfg, k), row,
+                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos)
+        elif method in ("bc", "dagger"):
+            rounds = num_demos if method == "dagger" else 0
+            curve = np.array([clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
+                                    steps=hs.bc_steps, lr=hs.bc_lr, dagger_rounds=rounds,
+                                    dagger_steps=hs.dagger_steps)])
+        else:
+            raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
+        curves.append(curve)
+    curves = np.stack(curves)
+    if score_steps is not None and curves.shape[1] > 1:
+        curves = curves[:, list(score_steps)]
+    return {"success": curves}
+
+
+def references(data_dir: str, split: str, data: HouseSplit) -> dict[str, np.ndarray]:
+    """The expert's and the zero reward's success in each environment, [N] each."""
+    del data_dir, split
+    out = {"expert": [], "zero_reward": []}
+    for i in range(data.num_envs):
+        row = _row(data, i)
+        log_pi, _ = _expert(row.next_state, row.init, row.success)
+        out["expert"].append(float(task_lib.success_rate(env_mdp(row), row.success, log_pi)))
+        out["zero_reward"].append(float(reward_success(row, jnp.zeros_like(row.success))))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def groups(data: HouseSplit) -> dict[str, np.ndarray]:
+    """Table 5's task groups: PICK and NAV environments."""
+    pick = np.asarray(data.kind) == task_lib.PICK_TO_ROOM
+    return {"PICK": pick, "NAV": ~pick}
+
+
+SCORING = family.Scoring(
+    val_split="val", test_splits=TEST_SPLITS, metrics=("success",), picks={"hard": "success"},
+    metric_kind={"success": "hard"}, higher_is_better=True,
+    baselines=("scratch", "bc", "dagger"), load=load_eval,
+    max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
+    references=references, groups=groups, full_curves=True)
+
 FAMILY = family.Family(
     name="houses", methods=TRAIN_METHODS, val_key=VAL_KEY, default_data="data/houses-cpu",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
-    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate)
+    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
+    scoring=SCORING)

@@ -2,8 +2,9 @@
 
 Modules: `sprites` (the unit library), `terrain` (tiles and the seamless traversal),
 `task` (placing units, true cost, rendering, the shared grid MDP), `dataset`
-(generation, the versioned on-disk format, loading), `symmetry` (the grid's 8
-rotations and mirrors: training-time augmentation, the equivariant CNN).
+(generation, the versioned on-disk format, loading), `show` (pictures), and `methods`
+(the four methods, meta-test adaptation and EVD: the family that training and
+evaluation drive).
 """
 
 from jmandril.envs.spriteworld.dataset import (

@@ -56,6 +56,16 @@ class DeviceSplit:
     def num_tasks(self) -> int:
         return self.image.shape[0]
 
+    def check(self, prefix: tuple[int, ...] | None = None) -> None:
+        """Asserts the fields' shapes agree, [*P, E, ...] with P = `prefix` (default: the
+        image's leading axis); raises AssertionError naming the field otherwise."""
+        p = self.image.shape[:-4] if prefix is None else tuple(prefix)
+        chex.assert_shape(self.image, (*p, 2, task_lib.IMAGE_PX, task_lib.IMAGE_PX, 3))
+        S = task_lib.GRID * task_lib.GRID
+        chex.assert_shape([self.init, self.cost, self.expert_counts], (*p, 2, S))
+        chex.assert_shape(self.demo_states, (*p, 2, None, task_lib.HORIZON + 1))
+        chex.assert_type(self.demo_states, jnp.int32)
+
     @property
     def num_demos(self) -> int:
         return self.demo_states.shape[2]
@@ -125,6 +135,7 @@ def sample_slot(
       train_states: [cfg.train_demos, T+1] the D_tr demos (the conditional models'
         extra input).
     """
+    stratum.check()
     mdp = task_lib.spriteworld_mdp()
     key_task, key_demos = jax.random.split(key)
     i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
@@ -278,6 +289,7 @@ def adapt_and_score(
       scoring). With `keep_rewards` (non-conditional methods), also "reward_test"
       [N, K, S], the test environment's learned reward at the same step counts.
     """
+    data.check()
     half = data.num_demos // 2
     if not 1 <= num_demos <= half:
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
@@ -468,7 +480,55 @@ def load_val(data_dir: str, cfg: Config) -> DeviceSplit:
     return to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
 
 
+# ---- The scoring protocol (`family.Scoring`) --------------------------------------
+
+TEST_SPLITS = ("test_new_positions", "test_new_sprites")
+
+
+def _load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> DeviceSplit:
+    del cfg
+    return to_device(dataset_lib.load_split(data_dir, split), limit or None)
+
+
+def _rates(method: str, cfg: Config) -> list[float]:
+    if is_conditional(method):
+        return []
+    if method == "scratch":
+        return list(cfg.scratch_lrs or (cfg.scratch_lr,))
+    return list(cfg.adapt_lrs or (cfg.inner_lr,))
+
+
+def _adapt(method: str, cfg: Config, params, data: DeviceSplit, *, num_demos: int, lr: float,
+           score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False):
+    """`adapt_and_score` by the method's rule: learning from scratch is Adam from a
+    Glorot init per task, keyed by `seed` (meta-val) or `seed + 1` (meta-test);
+    the others adapt `params` by SGD."""
+    if method == "scratch":
+        key = jax.random.key(seed if split_index < 0 else seed + 1)
+        return adapt_and_score("mandril", cfg, None, data, num_demos=num_demos,
+                               steps=cfg.scratch_steps, lr=lr, optimizer="adam", key=key,
+                               score_steps=score_steps, test_only=test_only)
+    # lr None: a conditional method, scored once (its demos are an input).
+    return adapt_and_score(method, cfg, params, data, num_demos=num_demos,
+                           steps=cfg.adapt_steps, lr=cfg.inner_lr if lr is None else lr,
+                           score_steps=score_steps, test_only=test_only)
+
+
+def _references(data_dir: str, split: str, data: DeviceSplit) -> dict[str, np.ndarray]:
+    cells = dataset_lib.load_split(data_dir, split).unit_cells
+    return reference_evds(data, cells)
+
+
+SCORING = family.Scoring(
+    val_split="meta_val", test_splits=TEST_SPLITS, metrics=METRICS,
+    picks={"hard": "evd_test_hard", "soft": "evd_test_soft"},
+    metric_kind={m: m.split("_")[2] for m in METRICS}, higher_is_better=False,
+    baselines=("scratch",), load=_load_eval, max_demos=lambda data: data.num_demos // 2,
+    rates=_rates, adapt=_adapt, references=_references, groups=lambda data: {},
+    default_demos=(1, 2, 3, 5, 10, 20))
+
 FAMILY = family.Family(
     name="spriteworld", methods=METHODS, val_key=VAL_KEY, default_data="data/spriteworld",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
-    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate)
+    load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
+    scoring=SCORING)
