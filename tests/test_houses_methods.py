@@ -137,7 +137,7 @@ def _cfg(**kw):
     return config.from_dict(base)
 
 
-@pytest.mark.slow  # a whole training run (session 18: keeps make test under 10 min)
+@pytest.mark.slow  # a whole training run: kept out of make test's 10 minutes
 def test_houses_training_validates_checkpoints_and_resumes(tiny_data, tmp_path):
     cfg = _cfg()
     out = tmp_path / "run"

@@ -79,7 +79,7 @@ def test_two_processes_equal_one_process_with_eight_devices(eight_device_runs, d
     _, _, one = train.load_state(str(out / "mandril-eight"), "latest")
     # Parameters and optimiser state agree to float32 sums in another order. best_evd
     # is a hard-policy EVD, a step function of the parameters: a 1e-6 difference may
-    # flip one validation task's argmax (0.08 apart in session 18's CI), so it is
+    # flip one validation task's argmax (0.08 apart has been seen in CI), so it is
     # checked against the run's own logged validation instead.
     pick = lambda s: (s["params"], s["opt_state"])  # noqa: E731
     for x, y in zip(jax.tree_util.tree_leaves(pick(two)), jax.tree_util.tree_leaves(pick(one)),

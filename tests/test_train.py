@@ -420,7 +420,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     c["evd_test_hard"] = evaluate.mean_ci(c["tasks_evd_test_hard"])
     assert f"NaN (1/{len(c['tasks_evd_test_hard'])})" in report.table(broken)
     assert f"NaN (1/{len(c['tasks_evd_test_hard'])})" in report.paired_table(broken)
-    # Results written before session 9 kept the prior as the step curve's first entry.
+    # Older results kept the prior as the step curve's first entry.
     for c in old["methods"]["mandril"]["splits"]["test_new_sprites"].values():
         c["curve_evd_test_soft"] = [c.pop("prior_evd_test_soft")[0], 99.0]
     assert report._prior(old, "test_new_sprites", "test", "soft") == pytest.approx(prior)

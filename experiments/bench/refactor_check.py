@@ -90,11 +90,22 @@ def collect(jm: list[str], root: Path, flat: bool) -> dict:
     figures.update({f"houses.train.{k}": v for k, v in _metrics(hs_run).items()})
     _run(jm + ["evaluate", str(hs_run), "--data", str(hs), "--out", str(hs_eval),
                "--eval-envs", "2"])
-    table = json.loads((hs_eval / "results.json").read_text())["table"]
-    for method, by_split in table.items():
-        for split, by_group in by_split.items():
-            for group, v in by_group.items():
-                figures[f"houses.eval.{method}.{split}.{group}"] = v["mean"]
+    res = json.loads((hs_eval / "results.json").read_text())
+    if "table" in res:  # the layout before the evaluation protocol
+        for method, by_split in res["table"].items():
+            for split, by_group in by_split.items():
+                for group, v in by_group.items():
+                    figures[f"houses.eval.{method}.{split}.{group}"] = v["mean"]
+        return figures
+    for split, groups in res["groups"].items():
+        tasks = {m: next(iter(per["splits"][split].values()))["tasks_success"]
+                 for m, per in res["methods"].items()}
+        tasks.update(res["reference_tasks"][split])
+        for method, values in tasks.items():
+            for group, idx in {**groups, "TOTAL": list(range(len(values)))}.items():
+                if idx:
+                    figures[f"houses.eval.{method}.{split}.{group}"] = (
+                        100.0 * sum(values[i] for i in idx) / len(idx))
     return figures
 
 

@@ -311,7 +311,7 @@ def _prior(results: dict, split: str, env: str, kind: str = "hard") -> float | N
     for cell in per["splits"][split].values():
         if f"prior_evd_{env}_{kind}" in cell:
             values.append(cell[f"prior_evd_{env}_{kind}"][0])
-        elif f"curve_evd_{env}_{kind}" in cell:  # results written before session 9
+        elif f"curve_evd_{env}_{kind}" in cell:  # older results kept the prior in the curve
             values.append(cell[f"curve_evd_{env}_{kind}"][0])
     return float(np.mean(values)) if values else None
 
@@ -356,7 +356,7 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
     fig.suptitle(f"EVD against demonstrations, lower is better ({note})", fontsize=9)
     # Outside the panels, so that it never covers the data.
     axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
     plotting.save_png(fig, out)
 
 
@@ -410,7 +410,8 @@ def plot_rewards(
     fig.suptitle(f"{split}, task 0-{tasks - 1}: rewards learned from {demos} demos of the "
                  "training environment, shown in the test environment (light = attractive)",
                  fontsize=9)
-    fig.tight_layout()
+    # Room for the title above the first row's panel titles, however many rows.
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / fig.get_figheight()))
     plotting.save_png(fig, out)
 
 

@@ -73,7 +73,8 @@ def show_dataset(
         gy, gx = np.nonzero(goal)
         axes[row, 1].scatter(gx, gy, marker="*", s=12, c="cyan")
     fig.suptitle(f"SpriteWorld {split}: goal cells starred on the cost map", fontsize=10)
-    fig.tight_layout()
+    # Room for the title above the first row's panel titles, however many rows.
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / fig.get_figheight()))
     _save(fig, out)
 
 
