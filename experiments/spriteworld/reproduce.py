@@ -47,12 +47,15 @@ def main() -> None:
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
+    if "mandril" in args.methods.split(","):
+        report.plot_rewards(str(Path(args.out) / "mandril"), args.data, str(out / "rewards.png"))
     print(report.table(results))
     print(report.paired_table(results))
     print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
+    print(f"the results page: jmandril table {out} --page docs/results/spriteworld.md")
 
 
 if __name__ == "__main__":
