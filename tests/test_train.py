@@ -106,7 +106,8 @@ def test_the_paper_config_trains_unchanged_on_a_cpu(tmp_path):
     sizes = {"meta_train": 16, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
     sw.generate(tmp_path / "data", seed=11, sizes=sizes, num_demos=4, progress=False)
     cfg = config.load("paper", meta_steps=1, eval_every=1, checkpoint_every=1)
-    assert (cfg.widths, cfg.batch_size, cfg.task_map) == ((256, 128, 64, 64), 16, "vmap")
+    assert (cfg.spriteworld.widths, cfg.batch_size, cfg.task_map) == ((256, 128, 64, 64), 16,
+                                                                     "vmap")
     summary = train.train("mandril", cfg, data_dir=str(tmp_path / "data"),
                           out=str(tmp_path / "run"), progress=False)
     assert summary["finished_step"] == 1 and np.isfinite(summary["best_val_evd_test_hard"])
