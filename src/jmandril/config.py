@@ -353,6 +353,7 @@ def load(name_or_path: str, **overrides) -> Config:
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: a config is a JSON object of keys, got "
                           f"{type(raw).__name__}.")
+    given = sorted(k for k, v in overrides.items() if v is not None)
     for key, value in overrides.items():
         if value is None:
             continue
@@ -360,7 +361,8 @@ def load(name_or_path: str, **overrides) -> Config:
             raw[key] = {**raw.get(key, {}), **value}
         else:
             raw[key] = value
-    return from_dict(raw, source=str(path))
+    source = f"{path} with overrides {given}" if given else str(path)
+    return from_dict(raw, source=source)
 
 
 __all__ = ["Config", "ConfigError", "SpriteWorldConfig", "HousesConfig", "load", "from_dict",
