@@ -279,9 +279,16 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
         assert results["table"][m]["test"]["TOTAL"]["mean"] == pytest.approx(
             100 * np.mean(cell["tasks_success"]))
     first = (out / "results.csv").read_text()
-    # A rerun finds the trained runs and the saved evaluation and gives the same table.
-    assert mod.main(argv) == 0
+    # A rerun finds the trained runs and the saved evaluation and gives the same table,
+    # and writes the results page with the command at its top.
+    page = tmp_path / "docs" / "houses.md"
+    assert mod.main(argv + ["--page", str(page)]) == 0
     assert (out / "results.csv").read_text() == first
+    text = page.read_text()
+    assert "Regenerate this page: `" in text and "--page" in text
+    assert results["table"]["mandril"]["test"]["TOTAL"]["mean"] is not None
+    assert "| MandRIL (ours) |" in text and "TOTAL success against adaptation steps" in text
+    assert (page.parent / "houses_success.png").stat().st_size > 0
     assert "training" not in capsys.readouterr().out.split("paper (Table 5)")[-1]
     # `jmandril evaluate` on Houses runs gives the same numbers for that seed.
     from jmandril import cli

@@ -23,7 +23,7 @@ from jmandril import config as config_lib
 from jmandril import evaluate, report
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
-from jmandril.io import write_json, write_text
+from jmandril.io import atomic_path, write_json, write_text
 
 PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV / TOTAL
     "dagger": (1.0, 12.8, 7.5, 7.4, 15.5, 11.8),
@@ -90,13 +90,16 @@ def main(argv=None) -> int:
             for s, c in by_split.items()))
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
     if args.page:
-        _write_page(Path(args.page), per_seed, md, curves, chosen, out)
+        command = " ".join([".venv/bin/python experiments/houses/reproduce.py",
+                            *(sys.argv[1:] if argv is None else argv)])
+        _write_page(Path(args.page), per_seed, md, curves, chosen, out, command)
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0
 
 
-def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, out: Path) -> None:
+def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, out: Path,
+                command: str) -> None:
     """The results page: its command, when and where, the table, the curves, the plots."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = per_seed[0].get("measured", {})
@@ -110,10 +113,11 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, out: 
     paper = "\n".join(f"| *paper, {report.HOUSES_NAMES[m].split(' (')[0]} (Table 5, SUNCG)* | "
                       + " | ".join(f"*{v}*" for v in vals) + " |" for m, vals in PAPER.items())
     for name in ("houses_success.png", "houses_adaptation.png"):
-        (page.parent / name).write_bytes((out / name).read_bytes())
+        with atomic_path(page.parent / name) as tmp:
+            tmp.write_bytes((out / name).read_bytes())
     text = f"""# Houses results
 
-Regenerate this page: `{' '.join(sys.argv)}`.
+Regenerate this page: `{command}`.
 
 Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
