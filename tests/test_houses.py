@@ -1,3 +1,5 @@
+import json
+
 import chex
 import jax
 import numpy as np
@@ -115,7 +117,7 @@ def houses_data(tmp_path_factory):
 def test_the_same_seed_gives_identical_bytes(houses_data, tmp_path):
     again = tmp_path / "again"
     dataset.generate(again, seed=3, preset="small", progress=False)
-    for name in ("houses.npz", "train.npz", "test.npz", "unseen.npz"):
+    for name in ("houses.npz", "train.npz", "test.npz", "unseen.npz", "manifest.json"):
         assert (houses_data / name).read_bytes() == (again / name).read_bytes(), name
     with pytest.raises(FileExistsError):
         dataset.generate(again, seed=3, preset="small", progress=False)
@@ -166,6 +168,25 @@ def test_bad_data_sets_get_clear_errors(houses_data, tmp_path):
     (bad / "manifest.json").write_text('{"format": "jmandril-houses", "version": 0}')
     with pytest.raises(dataset.DataError, match="version 0"):
         dataset.load_houses(bad)
+    # Valid JSON of the wrong shape: each named by its field, also through the CLI.
+    manifest = json.loads((houses_data / "manifest.json").read_text())
+    shapes = {
+        "splits is missing": lambda m: m.pop("splits"),
+        "splits must be dict": lambda m: m.update(splits=[]),
+        r"splits.train.num_envs is missing": lambda m: m["splits"]["train"].pop("num_envs"),
+        "files must be dict": lambda m: m.update(files=None),
+        "house_size must be int": lambda m: m.update(house_size=12.0),
+    }
+    from jmandril import cli
+
+    for message, mutate in shapes.items():
+        broken = json.loads(json.dumps(manifest))
+        mutate(broken)
+        (bad / "manifest.json").write_text(json.dumps(broken))
+        with pytest.raises(dataset.DataError, match=message):
+            dataset.load_split(bad, "train")
+    assert cli.main(["show", "houses", str(bad), "--out", str(tmp_path / "x.png")]) == 2
+    assert not (tmp_path / "x.png").exists()
     with pytest.raises(dataset.DataError, match="not a Houses data set"):
         dataset.load_split(tmp_path, "train")
     with pytest.raises(dataset.DataError, match="unknown split"):

@@ -199,6 +199,27 @@ def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path):
     with pytest.raises(sw.DataError, match="format version 0"):
         sw.load_split(old, "meta_val")
 
+    (old / "manifest.json").write_text(json.dumps({**manifest, "version": "1"}))
+    with pytest.raises(sw.DataError, match="format version '1', this jmandril reads version 1"):
+        sw.load_split(old, "meta_val")
+    # Valid JSON of the wrong shape: each named by its field.
+    shapes = {
+        "splits is missing": lambda m: m.pop("splits"),
+        "splits must be dict": lambda m: m.update(splits=list(m["splits"])),
+        r"splits.meta_val.sha256 is missing": lambda m: m["splits"]["meta_val"].pop("sha256"),
+        r"splits.meta_val.num_tasks must be int, got '4'":
+            lambda m: m["splits"]["meta_val"].update(num_tasks="4"),
+        "num_demos is missing": lambda m: m.pop("num_demos"),
+        "seed must be int, got True": lambda m: m.update(seed=True),
+        r"splits.meta_val must be an object": lambda m: m["splits"].update(meta_val=[]),
+    }
+    for message, mutate in shapes.items():
+        bad = json.loads(json.dumps(manifest))
+        mutate(bad)
+        (old / "manifest.json").write_text(json.dumps(bad))
+        with pytest.raises(sw.DataError, match=message):
+            sw.load_split(old, "meta_val")
+
     foreign = copy("foreign")
     (foreign / "manifest.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(sw.DataError, match="not a jmandril-spriteworld manifest"):

@@ -171,7 +171,8 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
 
 
 def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_checkpoint(data_dir, tmp_path):
-    with pytest.raises(train.TrainingError, match="non-finite .* at step 1"):
+    with pytest.raises(train.TrainingError,
+                       match="non-finite .* at step 1; no checkpoint was saved before it"):
         train.train("mandril", _cfg(inner_lr=1e30, outer_lr=1e30), data_dir=str(data_dir),
                     out=str(tmp_path / "nan"), progress=False)
     assert not (tmp_path / "nan" / "checkpoints" / "latest").exists() or not list(

@@ -45,12 +45,15 @@ def _data_spriteworld(args: argparse.Namespace) -> None:
 
 
 def _data_houses(args: argparse.Namespace) -> None:
+    import time
+
     from jmandril.envs.houses import dataset
 
     preset = "small" if args.small else args.preset
     print(f"generating Houses ({preset} preset, seed {args.seed}) into {args.out}")
+    t0 = time.perf_counter()
     manifest = dataset.generate(args.out, seed=args.seed, preset=preset)
-    print(f"done in {manifest['seconds']:.1f} s: " + ", ".join(
+    print(f"done in {time.perf_counter() - t0:.1f} s: " + ", ".join(
         f"{k} {v['num_envs']} ({v['pick']} PICK, expert success {100 * v['expert_success']:.1f}%)"
         for k, v in manifest["splits"].items()))
 
@@ -494,8 +497,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as err:
-        # Bad input and stopped runs end with one clear line, not a traceback.
+    except (ValueError, TypeError, OSError, RuntimeError) as err:
+        # Bad input, unwritable paths and stopped runs end with one clear line, not a
+        # traceback; JMANDRIL_DEBUG=1 shows the traceback, for a bug report.
+        if os.environ.get("JMANDRIL_DEBUG") == "1":
+            raise
         print(f"jmandril {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -123,13 +123,16 @@ class DataError(ValueError):
 
 
 def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
-                  command: str) -> dict:
+                  command: str, fields: dict | None = None,
+                  split_fields: dict | None = None) -> dict:
     """Reads and checks a data set's manifest.json; raises DataError naming the problem.
 
     Args:
       fmt, version: the format name and the version this code reads.
       name: the data set's name in messages ("SpriteWorld").
       command: the CLI that regenerates it ("jmandril data spriteworld").
+      fields: top-level key -> the type it must have (ints are not bools).
+      split_fields: key -> type, for every entry of the manifest's "splits" object.
     """
     root = Path(root)
     hint = f"regenerate it with `{command} --out {root}`"
@@ -143,6 +146,29 @@ def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
     if not isinstance(manifest, dict) or manifest.get("format") != fmt:
         raise DataError(f"{path} is not a {fmt} manifest; {hint}.")
     if manifest.get("version") != version:
-        raise DataError(f"{root} has format version {manifest.get('version')}, this jmandril "
-                        f"reads version {version}; {hint}.")
+        raise DataError(f"{root} has format version {manifest.get('version')!r}, this jmandril "
+                        f"reads version {version!r}; {hint}.")
+    _check_fields(manifest, fields or {}, path, hint)
+    if split_fields:
+        _check_fields(manifest, {"splits": dict}, path, hint)
+        if not manifest["splits"]:
+            raise DataError(f"{path}: splits is empty; {hint}.")
+        for split, entry in manifest["splits"].items():
+            if not isinstance(entry, dict):
+                raise DataError(f"{path}: splits.{split} must be an object, got "
+                                f"{type(entry).__name__}; {hint}.")
+            _check_fields(entry, split_fields, path, hint, prefix=f"splits.{split}.")
     return manifest
+
+
+def _check_fields(obj: dict, fields: dict, path: Path, hint: str, prefix: str = "") -> None:
+    for key, tp in fields.items():
+        if key not in obj:
+            raise DataError(f"{path}: {prefix}{key} is missing; {hint}.")
+        value = obj[key]
+        ok = (isinstance(value, tp) and not (tp is int and isinstance(value, bool))
+              if tp is not float else
+              isinstance(value, (int, float)) and not isinstance(value, bool))
+        if not ok:
+            raise DataError(f"{path}: {prefix}{key} must be {getattr(tp, '__name__', tp)}, got "
+                            f"{value!r}; {hint}.")

@@ -240,10 +240,12 @@ def train(
         loss, grad_norm = (float(x) for x in parallel.to_host(
             (metrics["loss"], metrics["grad_norm"])))
         if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+            good = latest.latest_step()
+            kept = (f"the last good checkpoint (step {good}) is intact" if good is not None
+                    else "no checkpoint was saved before it")
             raise TrainingError(
                 f"non-finite {'loss' if not math.isfinite(loss) else 'gradient'} at step "
-                f"{step + 1}; the last good checkpoint (step {latest.latest_step()}) is intact."
-            )
+                f"{step + 1}; {kept}.")
         state = new_state
         done = step + 1
         row = {"step": done, "loss": loss, "grad_norm": grad_norm}

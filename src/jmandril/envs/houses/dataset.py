@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
 from pathlib import Path
 
 import jax
@@ -125,7 +124,6 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}.")
     cfg = PRESETS[preset]
-    t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     n_train, n_unseen = cfg["houses"], cfg["unseen_houses"]
     n_val, val_envs = cfg.get("val_houses", 0), cfg.get("val_envs", 0)
@@ -181,7 +179,7 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
                 "num_envs": len(rows), "pick": int((arrays["kind"] == 2).sum()),
                 "expert_success": float(arrays["expert_success"].mean())}
         bar.close()
-        manifest["seconds"] = round(time.perf_counter() - t0, 1)
+        # No timings in the manifest: the same seed gives the same bytes, manifest too.
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return manifest
 
@@ -197,8 +195,11 @@ def _stack(rows: list[dict]) -> dict[str, np.ndarray]:
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
-    return io_lib.read_manifest(root, fmt=FORMAT, version=VERSION, name="Houses",
-                                command="jmandril data houses")
+    return io_lib.read_manifest(
+        root, fmt=FORMAT, version=VERSION, name="Houses", command="jmandril data houses",
+        fields={"seed": int, "files": dict, "num_houses": int, "house_size": int,
+                "horizon": int, "val_envs": int, "num_val_houses": int},
+        split_fields={"num_envs": int})
 
 
 def _load(root: Path, name: str, manifest: dict, verify_hash: bool) -> dict[str, np.ndarray]:

@@ -216,8 +216,10 @@ def _arrays(data: Split) -> dict[str, np.ndarray]:
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
-    return io_lib.read_manifest(root, fmt=FORMAT, version=VERSION, name="SpriteWorld",
-                                command="jmandril data spriteworld")
+    return io_lib.read_manifest(
+        root, fmt=FORMAT, version=VERSION, name="SpriteWorld",
+        command="jmandril data spriteworld", fields={"seed": int, "num_demos": int},
+        split_fields={"num_tasks": int, "sha256": str})
 
 
 def load_split(
