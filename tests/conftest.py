@@ -94,7 +94,7 @@ def tiny_deterministic():
     return nxt, init, r
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def data_dir(tmp_path_factory):
     """A tiny SpriteWorld data set shared by the training tests."""
     from jmandril.envs import spriteworld as sw
@@ -103,3 +103,23 @@ def data_dir(tmp_path_factory):
     sizes = {"meta_train": 12, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
     sw.generate(root, seed=11, sizes=sizes, num_demos=4, progress=False)
     return root
+
+
+@pytest.fixture
+def rejects_mutated_manifests():
+    """check(root, manifest, cases, load): for each {message: mutate} case, writes a
+    mutated copy of `manifest` to root/manifest.json and asserts that load(root) raises
+    a DataError matching the message."""
+    import json
+
+    from jmandril.io import DataError
+
+    def check(root, manifest, cases, load):
+        for message, mutate in cases.items():
+            broken = json.loads(json.dumps(manifest))
+            mutate(broken)
+            (root / "manifest.json").write_text(json.dumps(broken))
+            with pytest.raises(DataError, match=message):
+                load(root)
+
+    return check

@@ -155,7 +155,7 @@ def test_splits_have_the_preset_sizes_unseen_houses_stay_unseen_and_the_expert_s
     assert picks == dataset.PRESETS["small"]["pick"]
 
 
-def test_bad_data_sets_get_clear_errors(houses_data, tmp_path):
+def test_bad_data_sets_get_clear_errors(houses_data, tmp_path, rejects_mutated_manifests):
     import shutil
 
     bad = tmp_path / "bad"
@@ -179,12 +179,7 @@ def test_bad_data_sets_get_clear_errors(houses_data, tmp_path):
     }
     from jmandril import cli
 
-    for message, mutate in shapes.items():
-        broken = json.loads(json.dumps(manifest))
-        mutate(broken)
-        (bad / "manifest.json").write_text(json.dumps(broken))
-        with pytest.raises(dataset.DataError, match=message):
-            dataset.load_split(bad, "train")
+    rejects_mutated_manifests(bad, manifest, shapes, lambda r: dataset.load_split(r, "train"))
     assert cli.main(["show", "houses", str(bad), "--out", str(tmp_path / "x.png")]) == 2
     assert not (tmp_path / "x.png").exists()
     with pytest.raises(dataset.DataError, match="not a Houses data set"):

@@ -180,7 +180,8 @@ def test_demo_goal_stats_count_hand_made_demos_and_agree_with_the_expert(data_di
     assert abs(sampled - exact) < 4 * stats["steps_on_goal"].std() / np.sqrt(72)
 
 
-def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path):
+def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path,
+                                                     rejects_mutated_manifests):
     import shutil
 
     def copy(name):
@@ -213,12 +214,7 @@ def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path):
         "seed must be int, got True": lambda m: m.update(seed=True),
         r"splits.meta_val must be an object": lambda m: m["splits"].update(meta_val=[]),
     }
-    for message, mutate in shapes.items():
-        bad = json.loads(json.dumps(manifest))
-        mutate(bad)
-        (old / "manifest.json").write_text(json.dumps(bad))
-        with pytest.raises(sw.DataError, match=message):
-            sw.load_split(old, "meta_val")
+    rejects_mutated_manifests(old, manifest, shapes, lambda r: sw.load_split(r, "meta_val"))
 
     foreign = copy("foreign")
     (foreign / "manifest.json").write_text(json.dumps({"format": "something-else"}))

@@ -194,9 +194,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     if args.eval_envs < 0:
         raise ValueError(f"--eval-envs must be >= 0 (0: every environment), got "
                          f"{args.eval_envs}.")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; give a directory for the results.")
+    out = Path(args.out)  # evaluate_runs checks it before anything loads
     env = _runs_env(args.runs, baseline_cfg)
     data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[env]
     results = evaluate.evaluate_runs(

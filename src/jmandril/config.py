@@ -163,8 +163,7 @@ def _is(value, tp) -> bool:
 
 
 def _hints(cls) -> dict:
-    return typing.get_type_hints(cls, vars(typing) | {"SpriteWorldConfig": SpriteWorldConfig,
-                                                      "HousesConfig": HousesConfig})
+    return typing.get_type_hints(cls)  # the annotations are strings (`__future__`)
 
 
 def _check_types(obj, prefix: str) -> list[str]:

@@ -234,7 +234,8 @@ def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_inde
         steps_at = sorted({0} | {t for r, t in picked.values() if r == lr})
         if sc.full_curves:  # every step, for the curves; columns read off it
             scores = sc.adapt(e.method, e.cfg, e.params, data, lr=lr, **kw)
-            curve = curve or {k: v.mean(0).tolist() for k, v in scores.items()}
+            if curve is None:  # the curve at the first kind's picked step size
+                curve = {k: v.mean(0).tolist() for k, v in scores.items()}
             scores = {k: v[:, steps_at] for k, v in scores.items()}
         else:  # only before adapting and at the picked counts
             scores = sc.adapt(e.method, e.cfg, e.params, data, lr=lr, score_steps=steps_at,

@@ -19,7 +19,6 @@ from jmandril.envs.spriteworld import methods
 from jmandril.io import write_text
 
 TEST_SPLITS = methods.TEST_SPLITS
-KINDS = ("hard", "soft")
 
 
 def read_results(path: str | Path, env: str | None = None) -> dict:
