@@ -1,3 +1,5 @@
+import json
+
 import chex
 import flax.linen as nn
 import jax
@@ -61,19 +63,38 @@ def test_reward_cnn_maps_an_image_to_400_rewards_and_matches_flax_conv():
         net.apply(params, image[None])
 
 
-def test_conditional_nets_take_demos_and_return_rewards():
-    image = jnp.zeros((80, 80, 3), jnp.float32)
+def test_conditional_nets_read_the_demos_with_their_environment():
+    image = jax.random.uniform(jax.random.key(3), (80, 80, 3))
+    demo_image = jax.random.uniform(jax.random.key(4), (80, 80, 3))
     demos = jnp.array([[0, 21, 42, 63] + [63] * 12, [399] * 16])
     vis = nets.visitation_channel(demos)
     chex.assert_shape(vis, (80, 80, 1))
     assert float(vis[0:4, 0:4].mean()) > float(vis[40:44, 40:44].mean())
-    for net in (nets.DemoConditionalCNN((4, 4, 4, 4)),
+    # A zero weight masks a demo out: one shape serves every demo count.
+    np.testing.assert_allclose(nets.visitation_channel(demos, jnp.array([1.0, 0.0])),
+                               nets.visitation_channel(demos[:1]), atol=1e-7)
+    for net in (nets.DemoConditionalCNN((4, 4, 4, 4), embedding=4),
                 nets.LSTMConditionalCNN((4, 4, 4, 4), hidden=8, embedding=4)):
-        params = net.init(jax.random.key(0), image, demos)
-        out = net.apply(params, image, demos)
+        params = net.init(jax.random.key(0), image, demo_image, demos)
+        # FiLM starts at zero (the plain CNN): perturb it so that the demos can matter.
+        params = jax.tree_util.tree_map_with_path(
+            lambda path, p: p + 0.5 if "Dense" in jax.tree_util.keystr(path) else p, params)
+        out = net.apply(params, image, demo_image, demos)
         chex.assert_shape(out, (400,))
-        other = net.apply(params, image, demos[:1])
-        assert not np.allclose(out, other)  # the demos matter
+        assert not np.allclose(out, net.apply(params, image, demo_image, demos[:1]))
+        assert not np.allclose(out, net.apply(params, image, image, demos))  # its image too
+        np.testing.assert_allclose(
+            net.apply(params, image, demo_image, demos, jnp.array([1.0, 0.0])),
+            net.apply(params, image, demo_image, demos[:1]), rtol=1e-5, atol=1e-6)
+
+
+def test_weighted_demo_target_is_the_target_of_the_kept_demos():
+    mdp = grid_mdp(3, 3, moves=8, horizon=4)
+    states = jnp.array([[0, 1, 2, 5, 8], [4, 4, 4, 4, 4], [6, 7, 8, 8, 8]])
+    weighted = maml.demo_target(mdp, None, states, jnp.array([0.5, 0.0, 0.5]))
+    kept = maml.demo_target(mdp, None, states[jnp.array([0, 2])])
+    np.testing.assert_allclose(weighted.start, kept.start, atol=1e-7)
+    np.testing.assert_allclose(weighted.counts, kept.counts, atol=1e-7)
 
 
 def _tiny_problem():
@@ -188,3 +209,26 @@ def test_the_training_gradient_equals_value_and_grad_of_the_batch_meta_loss(chun
         with pytest.raises(ValueError, match="must divide"):
             parallel.make_value_and_grad(slot_loss, parallel.make_mesh(1, 3), batch_size=3,
                                          chunk=2)
+
+
+
+@pytest.mark.parametrize("kind", ["democond", "lstm"])
+def test_briefly_trained_conditional_net_finds_the_goal_the_demos_show(kind):
+    # conditional_check.py: a two-colour family where only the demos' environment says
+    # which unit is the goal; trained as the experiment trains them, each net must rank
+    # the goal above the other unit on >= 90% of held-out tasks in new layouts, where a
+    # net blind to the demos gets about half (checked there too). A subprocess, for
+    # XLA's default optimisation (the suite's level 0 runs this training ~15x slower).
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    script = Path(__file__).with_name("conditional_check.py")
+    proc = subprocess.run([sys.executable, str(script), kind], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["conditional"] >= 0.9, result
+    assert result["blind"] <= 0.75, result

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, planning, train
+from jmandril import config, evaluate, irl, planning, report, train
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
 
@@ -507,10 +507,121 @@ def test_expert_starts_target_is_the_demos_in_expectation(data_dir):
     # task and demo as with d_tr "demos" (same key), and the test target unchanged.
     for seed in range(4):
         key = jax.random.key(seed)
-        task, states = sample(key, split, _cfg(d_tr="expert_starts"))
-        plain, plain_states = sample(key, split, _cfg(d_tr="demos"))
+        task, states, _ = sample(key, split, _cfg(d_tr="expert_starts"))
+        plain, plain_states, _ = sample(key, split, _cfg(d_tr="demos"))
         np.testing.assert_array_equal(states, plain_states)
         np.testing.assert_array_equal(task.train.start, plain.train.start)
         np.testing.assert_array_equal(task.test.counts, plain.test.counts)
         assert float(task.train.counts.sum()) == pytest.approx(mdp.horizon, abs=1e-4)
         assert not np.allclose(task.train.counts, plain.train.counts)  # expectation, not the demo
+
+
+def _fake_results(seed: int, shift: float, n: int = 6) -> dict:
+    """A SpriteWorld results dict of evaluate_runs's layout, with made-up task scores."""
+    rng = np.random.default_rng(seed)
+    splits = report.TEST_SPLITS
+    refs = {s: {f"{r}_{e}{k}": rng.uniform(5, 20, n).tolist() for r in report.REFERENCES
+                for e in ("train", "test") for k in ("", "_soft")} for s in splits}
+    res = {"env": "spriteworld", "demos": [1, 2], "data": "d", "data_seed": 0, "seed": seed,
+           "code_version": "x", "measured": {"date": "2026-01-01", "machine": "2-core test"},
+           "reference_tasks": refs, "groups": {s: {} for s in splits},
+           "references": {s: {k: list(evaluate.mean_ci(v)) for k, v in refs[s].items()}
+                          for s in splits}, "methods": {}}
+    for j, name in enumerate(("mandril_expert", "scratch", "democond")):
+        cells = {}
+        for s in splits:
+            cells[s] = {}
+            for d in ("1", "2"):
+                cell = {}
+                for m in methods.METRICS:
+                    tasks = (rng.uniform(0, 20, n) + shift * j).tolist()
+                    cell[m], cell[f"tasks_{m}"] = list(evaluate.mean_ci(tasks)), tasks
+                    cell[f"prior_{m}"] = [10.0, 1.0]
+                cells[s][d] = cell
+        lr = None if name == "democond" else 0.01
+        res["methods"][name] = {
+            "run": f"r{seed}/{name}", "method": name.split("_")[0], "config": {},
+            "rates_tried": [] if lr is None else [lr], "splits": cells, "meta_val": {},
+            "chosen_lr": {"1": lr, "2": lr}, "chosen_steps": {"1": seed, "2": 3},
+            "chosen_lr_soft": {"1": lr, "2": lr}, "chosen_steps_soft": {"1": 1, "2": 2}}
+    return res
+
+
+def test_pooled_seeds_give_bootstrap_intervals_and_the_page_and_json_agree(tmp_path):
+    per_seed = [_fake_results(s, shift=2.0) for s in (0, 1, 2)]
+    pooled = evaluate.pool_seeds(per_seed, rename={"mandril_expert": "mandril"},
+                                 out=str(tmp_path / "all"))
+    assert pooled["seeds"] == [0, 1, 2] and list(pooled["methods"])[0] == "mandril"
+    cell = pooled["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
+    tasks = np.array([r["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
+                      ["tasks_evd_test_hard"] for r in per_seed])
+    assert cell["evd_test_hard"][0] == pytest.approx(tasks.mean())
+    np.testing.assert_allclose(cell["per_seed_evd_test_hard"], tasks.mean(1))
+    low, high = cell["ci_evd_test_hard"]
+    assert low < tasks.mean() < high and cell["evd_test_hard"][1] == pytest.approx((high - low) / 2)
+    zero = np.array(pooled["reference_tasks"]["test_new_sprites"]["zero_test"])
+    assert cell["tail_evd_test_hard"] == pytest.approx((tasks > zero).mean())
+    assert pooled["methods"]["scratch"]["chosen_steps"]["1"] == [0, 1, 2]
+    # The bootstrap carries the seeds' spread: seeds that disagree widen the interval,
+    # a seed's constant offset on every task cannot hide in the tasks' spread.
+    same = np.tile(np.linspace(0, 1, 8), (3, 1))
+    apart = same + np.array([[0.0], [5.0], [10.0]])
+    m0, l0, h0 = evaluate.interval(same)
+    m1, l1, h1 = evaluate.interval(apart)
+    assert h1 - l1 > 5 * (h0 - l0) and m1 == pytest.approx(m0 + 5)
+    assert evaluate.interval(apart) == (m1, l1, h1)  # seeded: the same figures every time
+    # One seed: the normal interval over tasks (what a single evaluation reports).
+    m, lo, hi = evaluate.interval(same[:1])
+    assert (m, (hi - lo) / 2) == pytest.approx(evaluate.mean_ci(same[0]))
+    # Tables, the paired table (over seeds and tasks), the tails and the picks print.
+    assert "paired over seeds and tasks" in report.paired_table(pooled)
+    assert "democond s2" in report.picks(pooled)
+    assert "share of tasks" in report.tails(pooled)
+    # The page and its JSON come from the same results: every headline cell's mean is
+    # the page's figure for it, and every paired difference the paired table's.
+    report.plot(pooled, str(tmp_path / "all" / "evd_test_env.png"))
+    written = report.write_page(tmp_path / "all", tmp_path / "docs" / "sw.md", "CMD")
+    assert {p.name for p in written} >= {"sw.md", "sw.json", "sw_full.json", "sw.csv",
+                                         "sw_evd_test_env.png"}
+    page = (tmp_path / "docs" / "sw.md").read_text()
+    head = json.loads((tmp_path / "docs" / "sw.json").read_text())
+    assert head["seeds"] == [0, 1, 2] and head["command"] == "CMD"
+    assert {c["method"] for c in head["cells"]} == {"mandril", "scratch", "democond"}
+    first = page.split("<!-- evd_test_hard (")[1].split("<!--")[0]  # the test-env table
+    rows = {line.split(" | ")[0][2:]: line for line in first.splitlines()
+            if line.startswith("| ") and "±" in line}
+    for c in head["cells"]:
+        if c["metric"] == "evd_test_hard":
+            assert f"{c['mean']:.2f}±" in rows[report.LABELS[c["method"]]]
+    paired = report.paired_table(pooled, markdown=True)
+    for c in head["paired"]:
+        if c["metric"] == "evd_test_hard":
+            assert c["ci_low"] <= c["diff_mean"] <= c["ci_high"]
+            assert f"{c['diff_mean']:+.2f}±" in paired
+    assert head["references"]["zero"]["test_new_sprites"]["evd_test_hard"] == \
+        pooled["references"]["test_new_sprites"]["zero_test"][0]
+    csv_rows = (tmp_path / "docs" / "sw.csv").read_text().splitlines()
+    assert csv_rows[0].endswith("ci_low,ci_high,per_seed") and len(csv_rows[1].split(";")) == 3
+    with pytest.raises(ValueError, match="differ in demos"):
+        evaluate.pool_seeds([per_seed[0], {**per_seed[1], "demos": [1]}])
+
+
+def test_the_d_tr_rule_reads_meta_val_at_each_seeds_pick():
+    # docs/protocol.md rule 5, by hand: expert's seed means at its picks are 5 and 7 over
+    # the two demo counts (mean 6); demos' are 6.02 and 6 (mean 6.01): within 0.05, so
+    # the paper's form stays the default. Lower expert figures make expert the default.
+    def run(form, scores):
+        return {"method": "mandril", "config": {"spriteworld": {"d_tr": form}},
+                "chosen_lr": {"1": [0.01, 0.001], "2": [0.01, 0.01]},
+                "meta_val": [{"1": {"0.01": {"hard": [scores[0], 0]}, "0.001": {"hard": [99, 0]}},
+                              "2": {"0.01": {"hard": [scores[1], 0]}}},
+                             {"1": {"0.01": {"hard": [99, 0]}, "0.001": {"hard": [scores[0], 0]}},
+                              "2": {"0.01": {"hard": [scores[1], 0]}}}]}
+    results = {"demos": [1, 2], "methods": {"mandril": run("expert", (5.0, 7.0)),
+                                            "mandril_demos": run("demos", (6.02, 6.0))}}
+    assert report.meta_val_score(results["methods"]["mandril"], [1, 2]) == pytest.approx(6.0)
+    assert report.d_tr_rule(results).endswith("the default is 'demos'")
+    results["methods"]["mandril"] = run("expert", (4.0, 7.0))
+    assert report.d_tr_rule(results).endswith("the default is 'expert'")
+    del results["methods"]["mandril_demos"]
+    assert "needs a MandRIL run of each form" in report.d_tr_rule(results)

@@ -27,8 +27,9 @@ def main() -> None:
     else:
         dataset.read_manifest(args.data)  # fail early and clearly on a bad data set
         print(f"[1/4] using the data set in {args.data}")
-    run = Path(args.out) / "mandril"
     cfg = config.load(args.config)
+    # The run `make reproduce` makes first (its seed, its D_tr form), so it is reused there.
+    run = Path(args.out) / f"seed{cfg.seed}" / f"mandril_{cfg.spriteworld.d_tr}"
     if (run / "summary.json").exists():  # train() checks its config and reuses it
         print(f"[2/4] {run} is finished; reusing it")
     else:
@@ -39,9 +40,10 @@ def main() -> None:
     print("[3/4] adapting on the meta-test tasks (MandRIL and learning from scratch)",
           flush=True)
     demos = [int(n) for n in args.demos.split(",")]
-    out = Path(args.out) / "eval"
+    out = Path(args.out) / "quickstart"
     # The config's step-size grids, not those stored with a run trained before they existed.
-    results = evaluate.evaluate_runs([str(run)], data_dir=args.data, demos=demos, out=str(out),
+    results = evaluate.evaluate_runs([str(run)], names=["mandril"], data_dir=args.data,
+                                   demos=demos, out=str(out),
                                    adapt_lrs=list(cfg.adapt_lrs) or None,
                                    scratch_lrs=list(cfg.scratch_lrs) or None)
     print("[4/4] drawing the pictures", flush=True)

@@ -1,56 +1,61 @@
-"""`make reproduce`: the whole SpriteWorld experiment on one config.
+"""`make reproduce`: the whole SpriteWorld experiment at the config's pre-registered seeds.
 
-data (if missing) -> train mandril, pretrain, democond, lstm (finished runs are
-skipped, interrupted ones resumed) -> evaluate every method and learning from scratch
-on both meta-test splits for each number of demos -> results.json/csv, EVD plots.
-Prints the time it took. The `paper` config runs unchanged on a GPU.
+data (if missing) -> at every seed train MandRIL with the config's D_tr and with the
+other form (sampled demos <-> exact expert visitations), pre-training, and the two
+conditional baselines (their outer rate tuned on meta-val at the first seed); finished
+runs are skipped, interrupted ones resumed -> evaluate every run and learning from
+scratch on both meta-test splits for each number of demos (each seed's results cached
+in OUT/seedN/eval) -> pool the seeds (bootstrap over seeds and tasks) into
+OUT/eval-all/results.json/csv, EVD plots, and the tables. Prints the time it took.
+`--seeds 0` runs one seed; the `paper` config runs unchanged on a GPU.
 """
 
 import argparse
 import time
 from pathlib import Path
 
-from jmandril import config, evaluate, report, train
+from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
-from jmandril.envs.spriteworld.methods import METHODS
+from jmandril.envs.spriteworld.methods import headline_names, run_specs
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/spriteworld")
     parser.add_argument("--out", default="runs/spriteworld-cpu")
     parser.add_argument("--config", default="cpu")
     parser.add_argument("--demos", default="1,2,3,5,10,20")
-    parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", default="",
+                        help="comma-separated training seeds (default: the config's seeds)")
+    parser.add_argument("--train-only", action="store_true",
+                        help="train every run, evaluate nothing")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config key (use a fresh --out)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if not Path(args.data).exists():
-        dataset.generate(args.data, seed=args.seed)
-    cfg = config.load(args.config, **config.parse_overrides(args.set))
-    runs = []
-    for method in args.methods.split(","):
-        run = Path(args.out) / method
-        runs.append(str(run))
-        finished = (run / "summary.json").exists()  # train() checks its config, reuses it
-        print(f"{run} is finished; reusing it" if finished else f"training {method} into {run}")
-        train.train(method, cfg, data_dir=args.data, out=str(run),
-                    resume=(run / "run.json").exists(), config_name=args.config)
+        dataset.generate(args.data, seed=0)
+    overrides = config.parse_overrides(args.set)
+    cfg = config.load(args.config, **overrides)
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else list(cfg.train_seeds)
     demos = [int(n) for n in args.demos.split(",")]
+    per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
+                                  specs=run_specs(cfg), demos=demos, overrides=overrides,
+                                  train_only=args.train_only)
+    if args.train_only:
+        print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
+        return
     out = Path(args.out) / "eval-all"
-    # The config's step-size grids, not those stored with runs trained before they existed.
-    results = evaluate.evaluate_runs(runs, data_dir=args.data, demos=demos, out=str(out),
-                                   adapt_lrs=list(cfg.adapt_lrs) or None,
-                                   scratch_lrs=list(cfg.scratch_lrs) or None)
+    results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg), out=str(out))
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
-    if "mandril" in args.methods.split(","):
-        report.plot_rewards(str(Path(args.out) / "mandril"), args.data, str(out / "rewards.png"))
+    first = Path(args.out) / f"seed{seeds[0]}" / f"mandril_{cfg.spriteworld.d_tr}"
+    report.plot_rewards(str(first), args.data, str(out / "rewards.png"))
     print(report.table(results))
     print(report.paired_table(results))
+    print(report.tails(results))
+    print(report.d_tr_rule(results))
     print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))

@@ -162,7 +162,12 @@ def _train(args: argparse.Namespace) -> None:
     from jmandril import train
 
     overrides = config.parse_overrides(args.set)
-    cfg = config.load(args.config, meta_steps=args.meta_steps, **overrides)
+    if args.meta_steps is not None:
+        if overrides.get("meta_steps", args.meta_steps) != args.meta_steps:
+            raise config.ConfigError(f"--meta-steps {args.meta_steps} and --set meta_steps="
+                                     f"{overrides['meta_steps']} disagree; give one.")
+        overrides["meta_steps"] = args.meta_steps
+    cfg = config.load(args.config, **overrides)
     data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[cfg.env]
     summary = train.train(args.method, cfg, data_dir=data, out=args.out,
                           resume=args.resume, config_name=args.config, devices=args.devices)

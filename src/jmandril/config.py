@@ -20,7 +20,11 @@ ENVS = ("spriteworld", "houses")
 TRAINED = {"spriteworld": ("mandril", "pretrain", "democond", "lstm"),
            "houses": ("mandril", "pretrain")}
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
-EVAL_ONLY = ("adapt_lrs", "scratch_lrs")
+EVAL_ONLY = ("adapt_lrs", "scratch_lrs", "scratch_score_steps", "adapt_steps", "scratch_steps",
+             "scratch_lr")
+# Keys that only `reproduce` reads (which runs to make), per section too.
+REPRODUCE_ONLY = ("seeds",)
+SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs",)}
 D_TR = ("demos", "expert", "expert_starts")
 D_TEST = ("same_env", "other_env")
 TASK_MAPS = ("unroll", "vmap", "map")
@@ -45,17 +49,29 @@ class SpriteWorldConfig:
       "expert" (its cached exact expert visitations, from the whole start
       distribution) or "expert_starts" (the expert's exact visitations from the
       start states of `train_demos` sampled demos).
+    train_demos_max: with d_tr "demos", each task's D_tr holds a number of demos drawn
+      uniformly from [train_demos, train_demos_max] (0: always train_demos).
     d_test: "same_env" (other demos of the training environment, disjoint from D_tr)
       or "other_env" (the cached expert visitations of the task's second environment:
       the same units at new positions, as meta-test is scored).
     lstm_hidden, lstm_embedding: the LSTM-conditional baseline's sizes.
+    cond_embedding: the conditional baselines' task embedding (FiLM input) size.
+    cond_demos: [min, max] demos the conditional baselines see per training task,
+      drawn uniformly, so that they learn to use more.
+    cond_outer_lrs: outer rates `reproduce` tries for the conditional baselines at
+      its first seed, keeping the one with the best meta-val score for every seed
+      (empty: outer_lr).
     """
 
     widths: tuple[int, int, int, int] = (256, 128, 64, 64)
     d_tr: str = "demos"
+    train_demos_max: int = 0
     d_test: str = "other_env"
     lstm_hidden: int = 128
     lstm_embedding: int = 64
+    cond_embedding: int = 64
+    cond_demos: tuple[int, int] = (1, 20)
+    cond_outer_lrs: tuple[float, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +96,9 @@ class Config:
     adapt_lrs, scratch_lrs: meta-test adaptation step sizes tried on validation, each
       method and demo count picking its own (with its step count); empty: inner_lr
       (SGD) / scratch_lr.
+    scratch_score_steps: the step counts (<= scratch_steps) at which learning from
+      scratch is scored on validation, to pick its count; empty: every step.
+    seeds: the training seeds `reproduce` runs, fixed before any run (empty: seed).
     """
 
     description: str = ""
@@ -98,12 +117,14 @@ class Config:
     scratch_steps: int = 20
     adapt_lrs: tuple[float, ...] = ()
     scratch_lrs: tuple[float, ...] = ()
+    scratch_score_steps: tuple[int, ...] = ()
     eval_every: int = 100
     val_tasks: int = 32
     checkpoint_every: int = 100
     task_map: str = "unroll"
     task_chunk: int = 0
     seed: int = 0
+    seeds: tuple[int, ...] = ()
     spriteworld: SpriteWorldConfig = SpriteWorldConfig()
     houses: HousesConfig = HousesConfig()
 
@@ -125,6 +146,11 @@ class Config:
         out = dataclasses.asdict(self)
         out.pop("houses" if self.env == "spriteworld" else "spriteworld")
         return out
+
+    @property
+    def train_seeds(self) -> tuple[int, ...]:
+        """The seeds `reproduce` trains: `seeds`, else (seed,)."""
+        return self.seeds or (self.seed,)
 
     def replace(self, **changes) -> Config:
         return dataclasses.replace(self, **changes)
@@ -195,6 +221,12 @@ def _check_values(c: Config) -> list[str]:
         if bad_step_sizes(getattr(c, name)):
             out.append(f"{name} must be distinct finite step sizes > 0, "
                        f"got {list(getattr(c, name))}")
+    steps = list(c.scratch_score_steps)
+    if steps and (steps != sorted(set(steps)) or steps[0] < 0 or steps[-1] > c.scratch_steps):
+        out.append(f"scratch_score_steps must be increasing step counts in [0, scratch_steps "
+                   f"= {c.scratch_steps}], got {steps}")
+    if len(set(c.seeds)) != len(c.seeds) or any(s < 0 for s in c.seeds):
+        out.append(f"seeds must be distinct ints >= 0, got {list(c.seeds)}")
     if c.env not in ENVS:
         out.append(f"env must be one of {', '.join(map(repr, ENVS))}, got {c.env!r}")
     if c.task_map not in TASK_MAPS:
@@ -212,7 +244,16 @@ def _check_values(c: Config) -> list[str]:
     if sw.d_test not in D_TEST:
         out.append(f"spriteworld.d_test must be one of {', '.join(map(repr, D_TEST))}, "
                    f"got {sw.d_test!r}")
-    for name in ("lstm_hidden", "lstm_embedding"):
+    if sw.train_demos_max and sw.train_demos_max < c.train_demos:
+        out.append(f"spriteworld.train_demos_max ({sw.train_demos_max}) must be 0 or >= "
+                   f"train_demos ({c.train_demos})")
+    if not 1 <= sw.cond_demos[0] <= sw.cond_demos[1]:
+        out.append(f"spriteworld.cond_demos must be [min, max] with 1 <= min <= max, got "
+                   f"{list(sw.cond_demos)}")
+    if bad_step_sizes(sw.cond_outer_lrs):
+        out.append(f"spriteworld.cond_outer_lrs must be distinct finite step sizes > 0, "
+                   f"got {list(sw.cond_outer_lrs)}")
+    for name in ("lstm_hidden", "lstm_embedding", "cond_embedding"):
         if getattr(sw, name) < 1:
             out.append(f"spriteworld.{name} must be >= 1, got {getattr(sw, name)}")
     if not 0 <= hs.momentum < 1:

@@ -60,6 +60,14 @@ def pick_rate_and_step(evds: dict[float, np.ndarray]) -> tuple[float, int]:
     return best[1], best[2]
 
 
+def _eligible(curves: dict) -> list:
+    """The step sizes that may be picked: those on which no validation task's
+    adaptation diverged at any step (all of them, where every one diverged somewhere)."""
+    clean = [lr for lr, c in curves.items()
+             if "diverged" not in c or not np.asarray(c["diverged"]).any()]
+    return clean or list(curves)
+
+
 def mean_ci(x: np.ndarray) -> tuple[float, float]:
     """Mean and the half-width of its 95% confidence interval (normal, 1.96 s.e.)."""
     x = np.asarray(x, np.float64)
@@ -110,9 +118,11 @@ def _best_mean_ci(curve: np.ndarray, higher: bool) -> tuple[float, float]:
 
 
 def load_entries(run_dirs: list[str], *, baselines: bool = True,
-                 baseline_config: Config | None = None) -> tuple[str, list[Entry]]:
-    """The runs' best checkpoints, and the family's baselines (with `baseline_config`,
-    else the first run's config); returns the runs' env and the entries."""
+                 baseline_config: Config | None = None, names: list[str] | None = None,
+                 ) -> tuple[str, list[Entry]]:
+    """The runs' best checkpoints (named `names`, else by method), and the family's
+    baselines (with `baseline_config`, else the first run's config); returns the runs'
+    env and the entries."""
     from jmandril import train as train_lib
 
     twice = sorted(run for run, k in Counter(map(str, run_dirs)).items() if k > 1)
@@ -127,8 +137,11 @@ def load_entries(run_dirs: list[str], *, baselines: bool = True,
     env = envs[0] if envs else cfg0.env
     repeated = Counter(method for _, method, _, _ in loaded)
     # Several runs of one method (seeds, variants) are told apart by their directories.
-    entries = [Entry(method if repeated[method] == 1 else f"{method}:{run}", method, cfg,
-                     params, str(run)) for run, method, cfg, params in loaded]
+    if names is not None and (len(names) != len(loaded) or len(set(names)) != len(names)):
+        raise ValueError(f"give one distinct name per run, got {names} for {len(loaded)} runs.")
+    entries = [Entry(names[j] if names else method if repeated[method] == 1
+                     else f"{method}:{run}", method, cfg, params, str(run))
+               for j, (run, method, cfg, params) in enumerate(loaded)]
     if baselines:
         entries += [Entry(b, b, cfg0) for b in family_lib.get(env).scoring.baselines]
     if not entries:
@@ -190,16 +203,25 @@ def evaluate_entries(
                 picked = {kind: (None, 0) for kind in kinds}
                 per["meta_val"][str(n)] = {}
             else:
-                # Only the picking metrics are needed on validation.
+                # Only the picking metrics are needed on validation, at the family's
+                # step counts (None: every step).
+                grid = sc.score_grid(e.method, e.cfg)
                 curves = {lr: sc.adapt(e.method, e.cfg, e.params, val, num_demos=n, lr=lr,
-                                       seed=s, split_index=-1, test_only=True)
+                                       seed=s, split_index=-1, test_only=True,
+                                       **({} if grid is None else {"score_steps": grid}))
                           for lr in rates}
-                picked = {kind: pick_rate_and_step(
-                    {lr: sign * c[sc.picks[kind]] for lr, c in curves.items()})
-                    for kind in kinds}
+                eligible = _eligible(curves)
+                picked = {}
+                for kind in kinds:
+                    lr, j = pick_rate_and_step(
+                        {lr: sign * curves[lr][sc.picks[kind]] for lr in eligible})
+                    picked[kind] = (lr, j if grid is None else grid[j])
                 per["meta_val"][str(n)] = {
                     f"{lr:g}": {kind: _best_mean_ci(c[sc.picks[kind]], sc.higher_is_better)
-                                for kind in kinds} for lr, c in curves.items()}
+                                for kind in kinds}
+                    | ({"diverged": int(np.asarray(c["diverged"]).any(1).sum())}
+                       if "diverged" in c else {})
+                    for lr, c in curves.items()}
             for kind in kinds:
                 lr, step = picked[kind]
                 per["chosen_lr" + _suffix(kind)][str(n)] = lr
@@ -244,6 +266,9 @@ def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_inde
             columns[lr, t] = {k: v[:, j] for k, v in scores.items()}
     at = {k: columns[picked[sc.metric_kind[k]]][k] for k in sc.metrics}
     cell = {k: mean_ci(v) for k, v in at.items()}
+    for kind, pick in picked.items():  # tasks whose adaptation hit a non-finite step
+        if "diverged" in columns[pick]:
+            cell["diverged" + _suffix(kind)] = int(np.asarray(columns[pick]["diverged"]).sum())
     cell.update({f"tasks_{k}": np.asarray(v).tolist() for k, v in at.items()})
     first = next(iter(picked.values()))[0]
     prior = columns[first, 0]  # step 0: the unadapted net, the same at every step size
@@ -253,24 +278,136 @@ def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_inde
     return cell
 
 
+BOOT_REPS = 10_000  # bootstrap resamples; its generator is seeded, so CIs are reproducible
+
+
+def interval(x, *, reps: int = BOOT_REPS) -> tuple[float, float, float]:
+    """Mean and 95% CI (low, high) of scores x [N] (over tasks: normal, 1.96 s.e.) or
+    x [S, N] (seeds x tasks: a two-level bootstrap, resampling seeds and tasks, so the
+    interval carries both sources of spread). NaN anywhere gives NaN."""
+    x = np.asarray(x, np.float64)
+    if x.ndim == 1 or x.shape[0] == 1:
+        mean, half = mean_ci(x.reshape(-1))
+        return mean, mean - half, mean + half
+    if x.ndim != 2 or not x.size:
+        raise ValueError(f"interval takes scores [N] or [seeds, N], got shape {x.shape}.")
+    if not np.isfinite(x).all():
+        return float("nan"), float("nan"), float("nan")
+    s, n = x.shape
+    rng = np.random.default_rng(0)
+    seeds = rng.integers(0, s, (reps, s))
+    tasks = rng.integers(0, n, (reps, n))
+    rows = x[:, tasks].mean(-1).T  # [reps, S]: each seed's mean over the drawn tasks
+    stats = np.take_along_axis(rows, seeds, axis=1).mean(1)
+    low, high = np.percentile(stats, [2.5, 97.5])
+    return float(x.mean()), float(low), float(high)
+
+
+def pool_seeds(per_seed: list[dict], *, rename: dict[str, str] | None = None,
+               out: str | None = None) -> dict:
+    """Pools per-seed results (`evaluate_runs`, one per training seed, the same tasks)
+    into one results dict of the same layout: each cell's metric is [mean over seeds
+    and tasks, half-width of its 95% CI] with `ci_<metric>` [low, high] (`interval`),
+    `per_seed_<metric>` (each seed's mean), `tasks_<metric>` [S][N], `tail_<metric>`
+    (the share of seed-task pairs whose score is worse than the zero reward's on that
+    task, where the family has a zero reference), and the picks per seed. `rename`
+    maps run names to table names. Writes OUT/results.json/csv with `out`."""
+    if not per_seed:
+        raise ValueError("no per-seed results to pool.")
+    first = per_seed[0]
+    for r in per_seed[1:]:
+        for key in ("env", "demos", "data_seed"):
+            if r.get(key) != first.get(key):
+                raise ValueError(f"per-seed results differ in {key}: {first.get(key)!r} vs "
+                                 f"{r.get(key)!r}; pool results of one evaluation only.")
+        if list(r["methods"]) != list(first["methods"]):
+            raise ValueError("per-seed results hold different methods: "
+                             f"{list(first['methods'])} vs {list(r['methods'])}.")
+    rename = rename or {}
+    keep = ("env", "demos", "data", "data_seed", "code_version", "measured", "references",
+            "reference_tasks", "groups")
+    pooled = {k: first[k] for k in keep if k in first}
+    pooled["seeds"] = [r.get("seed") for r in per_seed]
+    pooled["seconds_per_seed"] = [r.get("seconds") for r in per_seed]
+    pooled["runs"] = [r.get("runs") for r in per_seed]
+    pooled["methods"] = {}
+    for name in first["methods"]:
+        pers = [r["methods"][name] for r in per_seed]
+        per = {"method": pers[0]["method"], "runs": [p["run"] for p in pers],
+               "config": pers[0]["config"], "rates_tried": pers[0]["rates_tried"],
+               "splits": {}, "meta_val": [p.get("meta_val", {}) for p in pers]}
+        for key in pers[0]:
+            if key.startswith(("chosen_steps", "chosen_lr")):
+                per[key] = {n: [p[key][n] for p in pers] for n in pers[0][key]}
+        for split, cells in pers[0]["splits"].items():
+            per["splits"][split] = {
+                n: _pool_cell([p["splits"][split][n] for p in pers],
+                              first["reference_tasks"].get(split, {}))
+                for n in cells}
+        pooled["methods"][rename.get(name, name)] = per
+    if out is not None:
+        write_json(Path(out) / "results.json", pooled)
+        write_text(Path(out) / "results.csv", to_csv(pooled))
+    return pooled
+
+
+def _zero_key(metric: str) -> str | None:
+    """The zero reward's reference key of a SpriteWorld-style metric "evd_<env>_<kind>"."""
+    parts = metric.split("_")
+    if len(parts) != 3 or parts[0] != "evd":
+        return None
+    return f"zero_{parts[1]}" + ("_soft" if parts[2] == "soft" else "")
+
+
+def _pool_cell(cells: list[dict], refs: dict) -> dict:
+    out = {}
+    for key in cells[0]:
+        if not key.startswith("tasks_"):
+            continue
+        metric = key[len("tasks_"):]
+        tasks = np.asarray([c[key] for c in cells], np.float64)  # [S, N]
+        mean, low, high = interval(tasks)
+        out[metric] = [mean, (high - low) / 2]
+        out[f"ci_{metric}"] = [low, high]
+        out[f"per_seed_{metric}"] = tasks.mean(1).tolist()
+        out[key] = tasks.tolist()
+        zero = _zero_key(metric)
+        if zero in refs:
+            out[f"tail_{metric}"] = float((tasks > np.asarray(refs[zero])[None]).mean())
+        if f"prior_{metric}" in cells[0]:
+            out[f"prior_{metric}"] = [float(np.mean([c[f"prior_{metric}"][0] for c in cells])),
+                                      float("nan")]
+    for key in cells[0]:
+        if key.startswith("diverged"):
+            out[key] = int(sum(c[key] for c in cells))
+    return out
+
+
 def to_csv(results: dict) -> str:
-    """One row per method, split, demo count and metric (mean, 95% CI half-width)."""
+    """One row per method, split, demo count and metric: mean, the 95% CI's half-width,
+    low and high ends, and (pooled results) each seed's mean, ';'-separated."""
     import csv
     import io
 
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["method", "split", "demos", "metric", "mean", "ci95"])
+    w.writerow(["method", "split", "demos", "metric", "mean", "ci95", "ci_low", "ci_high",
+                "per_seed"])
     for name, per in results["methods"].items():
         for split, cells in per["splits"].items():
             for n, metrics in cells.items():
                 for metric, v in metrics.items():
-                    if metric.startswith(("tasks_", "prior_", "curve_")):
+                    if not (isinstance(v, list) and len(v) == 2) or metric.startswith(
+                            ("tasks_", "prior_", "curve_", "ci_", "per_seed_")):
                         continue
-                    w.writerow([name, split, n, metric, f"{v[0]:.4f}", f"{v[1]:.4f}"])
+                    low, high = metrics.get(f"ci_{metric}", (v[0] - v[1], v[0] + v[1]))
+                    seeds = ";".join(f"{x:.4f}" for x in metrics.get(f"per_seed_{metric}", []))
+                    w.writerow([name, split, n, metric, f"{v[0]:.4f}", f"{v[1]:.4f}",
+                                f"{low:.4f}", f"{high:.4f}", seeds])
     for split, refs in results["references"].items():
         for k, (mean, ci) in refs.items():
-            w.writerow([f"reference:{k}", split, "", "", f"{mean:.4f}", f"{ci:.4f}"])
+            w.writerow([f"reference:{k}", split, "", "", f"{mean:.4f}", f"{ci:.4f}",
+                        f"{mean - ci:.4f}", f"{mean + ci:.4f}", ""])
     return buf.getvalue()
 
 
@@ -279,6 +416,7 @@ def evaluate_runs(
     baselines: bool = True, baseline_config: Config | None = None,
     adapt_lrs: list[float] | None = None, scratch_lrs: list[float] | None = None,
     seed: int | None = None, eval_limit: int = 0, progress: bool = True,
+    names: list[str] | None = None,
 ) -> dict:
     """Evaluates runs of one environment beside its baselines; writes OUT/results.json
     and OUT/results.csv, and returns the results.
@@ -294,7 +432,8 @@ def evaluate_runs(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; give a directory for the results.")
-    env, entries = load_entries(run_dirs, baselines=baselines, baseline_config=baseline_config)
+    env, entries = load_entries(run_dirs, baselines=baselines, baseline_config=baseline_config,
+                                names=names)
     grids = {k: tuple(v) for k, v in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs))
              if v is not None}
     if grids:
@@ -315,48 +454,122 @@ def evaluate_runs(
     return results
 
 
-def reproduce(
-    config: str, *, data_dir: str, out: str, seeds: list[int], methods: list[str] | None = None,
-    demos: list[int] | None = None, eval_limit: int = 0, overrides: dict | None = None,
-    progress: bool = True,
-) -> list[dict]:
-    """Trains every method of the config's family at each seed (finished runs are kept,
-    interrupted ones resumed) and evaluates each seed's runs beside the baselines
-    (seeded alike); returns each seed's results, kept in OUT/seedN/eval/results.json
-    so that a rerun reads them back."""
+RunSpec = family_lib.RunSpec
+
+TUNE_RULE = ("each outer rate is trained at the config's first seed; the rate with the "
+             "lowest best validation score (the family's val_key, the checkpoint kept) is "
+             "used at every seed; ties go to the first rate listed")
+
+
+def _spec_config(base: Config, spec: RunSpec, seed: int, outer_lr: float | None) -> Config:
+    cfg = base if not spec.overrides else config_lib.from_dict(
+        _merged(base.to_json(), spec.overrides), source=f"run {spec.name}")
+    cfg = cfg.replace(seed=seed)
+    return cfg if outer_lr is None else cfg.replace(outer_lr=outer_lr)
+
+
+def _merged(raw: dict, overrides: dict) -> dict:
+    out = dict(raw)
+    for k, v in overrides.items():
+        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
+    return out
+
+
+def _run_dir(root: Path, spec: RunSpec, outer_lr: float | None) -> Path:
+    return root / (spec.name if outer_lr is None else f"{spec.name}-lr{outer_lr:g}")
+
+
+def _train_one(method, cfg, run: Path, data_dir, config_name, progress):
     from jmandril import train as train_lib
 
+    if progress:
+        done = (run / "summary.json").is_file()  # train() checks and reuses it
+        print(f"{run} is finished; reusing it" if done
+              else f"training {method}, seed {cfg.seed} -> {run}", flush=True)
+    return train_lib.train(method, cfg, data_dir=data_dir, out=str(run),
+                           resume=(run / "run.json").is_file(), config_name=config_name,
+                           progress=progress)
+
+
+def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir: str,
+               out: str, config_name: str = "", progress: bool = True) -> dict[int, list[str]]:
+    """Trains every spec at every seed into OUT/seedN/NAME (finished runs are kept,
+    interrupted ones resumed); returns {seed: run directories, in spec order}.
+
+    A spec with outer rates is tuned first (`TUNE_RULE`) at the config's first seed,
+    into OUT/seedF/NAME-lrR; the picks are written to OUT/tuning.json.
+    """
+    fam = family_lib.get(base.env)
+    first = base.train_seeds[0]
+    picked, tuning = {}, {}
+    for spec in specs:
+        if spec.method not in fam.methods:
+            raise ValueError(f"unknown method {spec.method!r} for env {base.env!r}; choose "
+                             f"from {', '.join(fam.methods)}.")
+        if len(spec.outer_lrs) < 2:
+            picked[spec.name] = spec.outer_lrs[0] if spec.outer_lrs else None
+            continue
+        scores = {}
+        for lr in spec.outer_lrs:
+            cfg = _spec_config(base, spec, first, lr)
+            summary = _train_one(spec.method, cfg, _run_dir(Path(out) / f"seed{first}", spec, lr),
+                                 data_dir, config_name, progress)
+            scores[lr] = float(summary[f"best_{fam.val_key}"])
+        best = min(spec.outer_lrs, key=lambda lr: (scores[lr], spec.outer_lrs.index(lr)))
+        picked[spec.name] = best
+        tuning[spec.name] = {"seed": first, "val_key": fam.val_key, "rule": TUNE_RULE,
+                             "scores": {f"{lr:g}": v for lr, v in scores.items()},
+                             "picked": best}
+    if tuning:
+        write_json(Path(out) / "tuning.json", tuning)
+    runs = {}
+    for seed in seeds:
+        root = Path(out) / f"seed{seed}"
+        runs[seed] = []
+        for spec in specs:
+            lr = picked[spec.name]
+            run = _run_dir(root, spec, lr if len(spec.outer_lrs) > 1 else None)
+            _train_one(spec.method, _spec_config(base, spec, seed, lr), run, data_dir,
+                       config_name, progress)
+            runs[seed].append(str(run))
+    return runs
+
+
+def reproduce(
+    config: str, *, data_dir: str, out: str, seeds: list[int] | None = None,
+    methods: list[str] | None = None, specs: list[RunSpec] | None = None,
+    demos: list[int] | None = None, eval_limit: int = 0, overrides: dict | None = None,
+    progress: bool = True, train_only: bool = False,
+) -> list[dict]:
+    """Trains every run (`specs`, else one per method of the config's family) at each
+    seed (default: the config's `seeds`) with `train_runs`, and evaluates each seed's
+    runs beside the baselines (seeded alike); returns each seed's results, kept in
+    OUT/seedN/eval/results.json so that a rerun reads them back."""
     base = config_lib.load(config, **(overrides or {}))
     fam = family_lib.get(base.env)
-    methods = list(methods or fam.methods)
-    unknown = [m for m in methods if m not in fam.methods]
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown} for env {base.env!r}; choose from "
-                         f"{', '.join(fam.methods)}.")
+    if specs is None:
+        methods = list(methods or fam.methods)
+        specs = [RunSpec(m, m) for m in methods]
+    seeds = list(base.train_seeds if seeds is None else seeds)
+    runs = train_runs(base, specs, seeds, data_dir=data_dir, out=out, config_name=config,
+                      progress=progress)
+    if train_only:
+        return []
+    names = [spec.name for spec in specs]
     per_seed = []
     for seed in seeds:
-        cfg = base.replace(seed=seed)
         root = Path(out) / f"seed{seed}"
-        runs = []
-        for method in methods:
-            run = root / method
-            runs.append(str(run))
-            if progress:
-                done = (run / "summary.json").is_file()  # train() checks and reuses it
-                print(f"{run} is finished; reusing it" if done
-                      else f"training {method}, seed {seed} -> {run}", flush=True)
-            train_lib.train(method, cfg, data_dir=data_dir, out=str(run),
-                            resume=(run / "run.json").is_file(), config_name=config,
-                            progress=progress)
         saved = root / "eval" / "results.json"
         if saved.is_file():
             results = json.loads(saved.read_text())
-            if results.get("runs") != runs or results.get("demos") != (demos or results["demos"]):
+            if results.get("runs") != runs[seed] or results.get("demos") != (
+                    demos or results["demos"]):
                 raise ValueError(f"{saved} holds another evaluation (runs or demos differ); "
                                  "remove it or choose another --out.")
         else:
-            results = evaluate_runs(runs, data_dir=data_dir, out=str(root / "eval"), demos=demos,
-                                    baseline_config=cfg, seed=seed, eval_limit=eval_limit,
-                                    progress=progress)
+            results = evaluate_runs(runs[seed], names=names, data_dir=data_dir,
+                                    out=str(root / "eval"), demos=demos,
+                                    baseline_config=base.replace(seed=seed), seed=seed,
+                                    eval_limit=eval_limit, progress=progress)
         per_seed.append(results)
     return per_seed

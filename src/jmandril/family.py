@@ -47,6 +47,9 @@ class Scoring:
       references: (data_dir, split, data) -> {name: [N]} reference scores.
       groups: (data) -> {group: [N] bool}: task groups tables also report.
       full_curves: whether meta-test also records the mean of every step (curves).
+      score_grid: (method, cfg) -> the step counts validation scores and picks among
+        (None: every step). An adaptation may also return "diverged" [N, K] bool (a
+        task hit a non-finite step and kept its last finite parameters).
       default_demos: the demo counts evaluated by default (empty: the most there are).
     """
 
@@ -64,6 +67,7 @@ class Scoring:
     references: Callable[..., dict]
     groups: Callable[[Split], dict]
     full_curves: bool = False
+    score_grid: Callable[[str, Config], list[int] | None] = lambda method, cfg: None
     default_demos: tuple[int, ...] = ()
 
 
@@ -104,3 +108,15 @@ def get(env: str) -> Family:
     if env not in ENVS:
         raise ValueError(f"unknown env {env!r}; choose one of {', '.join(ENVS)}.")
     return importlib.import_module(f"jmandril.envs.{env}.methods").FAMILY
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One trained run of `reproduce`: its name (in the results, and its directory),
+    its method, config overrides beyond the base config, and the outer rates tuned
+    for it (the first seed trains each; every seed uses the best on validation)."""
+
+    name: str
+    method: str
+    overrides: dict = dataclasses.field(default_factory=dict)
+    outer_lrs: tuple[float, ...] = ()

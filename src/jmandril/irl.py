@@ -60,18 +60,24 @@ def maxent_nll(
     return -jnp.mean(trajectory_log_likelihood(log_policy, states, actions))
 
 
-def demo_visitation_counts(mdp: TabularMDP, states: jax.Array) -> jax.Array:
+def demo_visitation_counts(mdp: TabularMDP, states: jax.Array,
+                           weights: jax.Array | None = None) -> jax.Array:
     """Returns the demos' mean discounted visitation counts mu_D, [S].
 
     Args:
       mdp: the MDP (for S, T and gamma).
       states: [N, T+1] int; the final state s_T collects no reward and is ignored.
+      weights: [N] demo weights summing to 1 (default: uniform, 1/N); zeros mask
+        padding demos out.
     """
     chex.assert_rank(states, 2)
     chex.assert_shape(states, (None, mdp.horizon + 1))
-    weights = planning.discounts(mdp, mdp.init.dtype)
+    discounts = planning.discounts(mdp, mdp.init.dtype)
     onehot = jax.nn.one_hot(states[:, :-1], mdp.num_states, dtype=mdp.init.dtype)
-    return jnp.einsum("t,nts->s", weights, onehot) / states.shape[0]
+    if weights is None:
+        return jnp.einsum("t,nts->s", discounts, onehot) / states.shape[0]
+    chex.assert_shape(weights, (states.shape[0],))
+    return jnp.einsum("n,t,nts->s", weights.astype(onehot.dtype), discounts, onehot)
 
 
 def maxent_nll_from_visitations(

@@ -60,11 +60,22 @@ def inner_sgd(lr: float) -> optax.GradientTransformation:
     return optax.sgd(lr)
 
 
-def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array) -> IRLTarget:
-    """Builds the target of demos [N, T+1]: their start distribution and counts."""
+def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array,
+                weights: jax.Array | None = None) -> IRLTarget:
+    """Builds the target of demos [N, T+1]: their start distribution and counts.
+
+    `weights` [N] (sum 1; default uniform) lets padded demos (weight 0) share one shape
+    with every demo count inside `jit`.
+    """
     chex.assert_rank(states, 2)
-    start = jax.nn.one_hot(states[:, 0], mdp.num_states, dtype=mdp.init.dtype).mean(0)
-    return IRLTarget(inputs=inputs, start=start, counts=irl.demo_visitation_counts(mdp, states))
+    onehot = jax.nn.one_hot(states[:, 0], mdp.num_states, dtype=mdp.init.dtype)
+    if weights is None:
+        start = onehot.mean(0)
+    else:
+        chex.assert_shape(weights, (states.shape[0],))
+        start = weights.astype(onehot.dtype) @ onehot
+    return IRLTarget(inputs=inputs, start=start,
+                     counts=irl.demo_visitation_counts(mdp, states, weights))
 
 
 def irl_loss(

@@ -130,14 +130,23 @@ class RewardCNN(nn.Module):
     widths: Sequence[int] = (256, 128, 64, 64)
 
     @nn.compact
-    def __call__(self, image: jax.Array) -> jax.Array:
-        """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400]."""
+    def __call__(self, image: jax.Array, film: jax.Array | None = None) -> jax.Array:
+        """Maps an image [80, 80, C] (float, ~[0, 1]) to rewards [400].
+
+        `film` [2 * widths[3]] (optional) modulates the last hidden layer,
+        h -> h * (1 + gamma) + beta (FiLM, Perez et al. 2018): the conditional
+        baselines' task embedding enters here.
+        """
         chex.assert_rank(image, 3)
         w1, w2, w3, w4 = self.widths
         x = nn.relu(Conv(w1, 8, stride=2, padding=3)(image[None]))
         x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
         x = nn.relu(Conv(w3, 3, padding=1)(x))
         x = nn.relu(Conv(w4, 3, padding=1)(x))
+        if film is not None:
+            chex.assert_shape(film, (2 * w4,))
+            gamma, beta = jnp.split(film, 2)
+            x = x * (1.0 + gamma) + beta
         # No bias on the reward: with a fixed horizon the MaxEnt loss is invariant to a
         # constant shift of the reward, so that bias's gradient is exactly zero in
         # theory and rounding noise in practice, which Adam's normalised steps would
@@ -146,36 +155,95 @@ class RewardCNN(nn.Module):
         return x.reshape(-1)
 
 
-def visitation_channel(demo_states: jax.Array, *, grid: int = 20, image_px: int = 80):
-    """Returns the demos' state-visitation map upsampled bilinearly, [80, 80, 1].
-
-    Args:
-      demo_states: [N, T+1] int states of N demos (all T+1 states are counted).
-    """
-    chex.assert_rank(demo_states, 2)
-    counts = jax.nn.one_hot(demo_states, grid * grid).sum((0, 1)) / demo_states.shape[0]
-    counts = counts.reshape(grid, grid, 1)
-    return jax.image.resize(counts, (image_px, image_px, 1), method="bilinear")
-
-
-class DemoConditionalCNN(nn.Module):
-    """The demo-conditional baseline: the visitation map is an extra input channel."""
+class Trunk(nn.Module):
+    """The four hidden convolutions of Table 2 (the same shapes as RewardCNN's), for
+    the conditional baselines' demo encoders: [80, 80, C] -> [20, 20, widths[3]]."""
 
     widths: Sequence[int] = (256, 128, 64, 64)
 
     @nn.compact
-    def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
-        """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
-        x = jnp.concatenate([image, visitation_channel(demo_states)], axis=-1)
-        return RewardCNN(self.widths)(x)
+    def __call__(self, image: jax.Array) -> jax.Array:
+        chex.assert_rank(image, 3)
+        w1, w2, w3, w4 = self.widths
+        x = nn.relu(Conv(w1, 8, stride=2, padding=3)(image[None]))
+        x = nn.relu(Conv(w2, 4, stride=2, padding=1)(x))
+        x = nn.relu(Conv(w3, 3, padding=1)(x))
+        return nn.relu(Conv(w4, 3, padding=1)(x))[0]
+
+
+def demo_weights(demo_states: jax.Array, weights: jax.Array | None) -> jax.Array:
+    """The demos' weights [N] (sum 1): `weights`, else uniform. Zero weights mask out
+    padding demos, so one shape serves every number of demos inside `jit`."""
+    n = demo_states.shape[0]
+    if weights is None:
+        return jnp.full((n,), 1.0 / n, jnp.float32)
+    chex.assert_shape(weights, (n,))
+    return weights
+
+
+def visitation_channel(demo_states: jax.Array, weights: jax.Array | None = None, *,
+                       grid: int = 20, image_px: int = 80):
+    """Returns the demos' state-visitation map, a fraction of the T+1 steps per cell
+    (weighted mean over demos), upsampled bilinearly, [image_px, image_px, 1].
+
+    Args:
+      demo_states: [N, T+1] int states of N demos (all T+1 states are counted).
+      weights: [N] demo weights summing to 1 (default: uniform).
+    """
+    chex.assert_rank(demo_states, 2)
+    w = demo_weights(demo_states, weights)
+    onehot = jax.nn.one_hot(demo_states, grid * grid)  # [N, T+1, S]
+    counts = jnp.einsum("n,nts->s", w, onehot) / demo_states.shape[1]
+    counts = counts.reshape(grid, grid, 1)
+    return jax.image.resize(counts, (image_px, image_px, 1), method="bilinear")
+
+
+def _film(embedding: jax.Array, width: int) -> jax.Array:
+    # Glorot, not zero-initialised: a zero FiLM layer passes no gradient to the encoder,
+    # and on a two-colour test family the nets then sat about twice as long at chance.
+    return nn.Dense(2 * width, kernel_init=GLOROT, param_dtype=jnp.float32)(embedding)
+
+
+class DemoConditionalCNN(nn.Module):
+    """The demo-conditional baseline: the demos are encoded *with their own
+    environment*. A trunk reads the demo environment's image and its visitation map
+    (4 channels); its features pooled over the whole grid and over the visited cells
+    (weighted by visits) and a dense layer give a task embedding, which conditions the
+    reward CNN on the scored environment's image through FiLM.
+
+    (With the global average alone, the goal's few cells are 1% of the pool: on a
+    two-colour test family the net took about three times as many steps to rank the
+    goal above the other unit.)
+    """
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+    embedding: int = 64
+    grid: int = 20
+
+    @nn.compact
+    def __call__(self, image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
+                 weights: jax.Array | None = None) -> jax.Array:
+        """Maps the scored image [80, 80, C], the demos' image [80, 80, C], demos
+        [N, T+1] (weights [N]) to rewards [400] (for a `grid` of 20 cells a side)."""
+        chex.assert_equal_shape([image, demo_image])
+        vis = visitation_channel(demo_states, weights, grid=self.grid,
+                                 image_px=demo_image.shape[0])
+        x = jnp.concatenate([demo_image, vis], -1)
+        feats = Trunk(self.widths)(x).reshape(self.grid * self.grid, -1)
+        w = demo_weights(demo_states, weights)
+        where = jnp.einsum("n,nts->s", w, jax.nn.one_hot(demo_states, self.grid ** 2))
+        pooled = jnp.concatenate([feats.mean(0), where @ feats / demo_states.shape[1]])
+        e = nn.relu(nn.Dense(self.embedding, kernel_init=GLOROT, param_dtype=jnp.float32)(
+            pooled))
+        return RewardCNN(self.widths)(image, film=_film(e, self.widths[3]))
 
 
 class LSTMConditionalCNN(nn.Module):
-    """The LSTM-conditional baseline (appendix A.1, after Zaremba et al. 2014).
-
-    An LSTM reads the embedded (x, y) of each demo's states; its final hidden state,
-    averaged over demos, predicts a 20x20 spatial map that is upsampled and fed to the
-    base CNN as an extra channel.
+    """The LSTM-conditional baseline (appendix A.1, after Zaremba et al. 2014), reading
+    what the demos saw: a trunk maps the demo environment's image to features per
+    cell; an LSTM reads, along each demo, the features of the cells it visits with
+    their embedded (x, y); its final hidden state, averaged over demos (weighted),
+    conditions the reward CNN on the scored image through FiLM.
     """
 
     widths: Sequence[int] = (256, 128, 64, 64)
@@ -184,20 +252,23 @@ class LSTMConditionalCNN(nn.Module):
     grid: int = 20
 
     @nn.compact
-    def __call__(self, image: jax.Array, demo_states: jax.Array) -> jax.Array:
-        """Maps an image [80, 80, C] and demos [N, T+1] to rewards [400]."""
+    def __call__(self, image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
+                 weights: jax.Array | None = None) -> jax.Array:
+        """Maps the scored image [80, 80, C], the demos' image [80, 80, C], demos
+        [N, T+1] (weights [N]) to rewards [400]."""
         chex.assert_rank(demo_states, 2)
+        chex.assert_equal_shape([image, demo_image])
+        w = demo_weights(demo_states, weights)
+        feats = Trunk(self.widths)(demo_image).reshape(self.grid * self.grid, -1)
         ys, xs = jnp.divmod(demo_states, self.grid)
         coords = jnp.stack([ys, xs], -1).astype(jnp.float32) / (self.grid - 1)  # [N, T+1, 2]
-        embedded = nn.Dense(self.embedding, kernel_init=GLOROT, param_dtype=jnp.float32)(coords)
+        # float32 like the LSTM's carry, whatever the image's precision.
+        seen = jnp.concatenate([feats[demo_states], coords], -1).astype(jnp.float32)
+        embedded = nn.Dense(self.embedding, kernel_init=GLOROT, param_dtype=jnp.float32)(seen)
         cell = nn.OptimizedLSTMCell(self.hidden, kernel_init=GLOROT, param_dtype=jnp.float32)
         final, _ = nn.RNN(cell, return_carry=True)(embedded)
-        summary = final[1].mean(0)  # hidden state h, averaged over demos
-        to_map = nn.Dense(self.grid * self.grid, kernel_init=GLOROT, param_dtype=jnp.float32)
-        spatial = to_map(summary)
-        spatial = spatial.reshape(self.grid, self.grid, 1)
-        channel = jax.image.resize(spatial, image.shape[:2] + (1,), method="bilinear")
-        return RewardCNN(self.widths)(jnp.concatenate([image, channel], axis=-1))
+        summary = jnp.einsum("n,nh->h", w, final[1])  # hidden state h, weighted over demos
+        return RewardCNN(self.widths)(image, film=_film(summary, self.widths[3]))
 
 
 def image_to_input(image: jax.Array) -> jax.Array:

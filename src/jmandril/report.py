@@ -105,13 +105,13 @@ def _head(title: str, demos: list[str]) -> list[str]:
 
 def _summary(cell: dict, metric: str) -> Cell:
     mean, ci = cell[metric]
-    tasks = np.asarray(cell.get(f"tasks_{metric}", []), np.float64)
-    return mean, ci, int(np.isnan(tasks).sum()), len(tasks)
+    tasks = np.asarray(cell.get(f"tasks_{metric}", []), np.float64)  # [N] or [seeds, N]
+    return mean, ci, int(np.isnan(tasks).sum()), tasks.size
 
 
 def _nan_text(cell: Cell) -> str | None:
     """"NaN (k/N)": how many tasks' adaptations diverged, where any did."""
-    mean, _, nans, total = cell
+    mean, _, nans, total = cell[:4]
     return f"NaN ({nans}/{total})" if not np.isfinite(mean) and total else None
 
 
@@ -191,7 +191,7 @@ def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = F
         if ci is None:
             return f"{mean:.2f}"
         if signed:
-            return f"{mean:+.2f}±{ci:.2f}" + ("*" if abs(mean) > ci else "")
+            return f"{mean:+.2f}±{ci:.2f}" + ("*" if _excludes_zero(cell) else "")
         return f"{mean:.2f}±{ci:.2f}"
 
     lines = [f"<!-- {title} -->", "| " + " | ".join(header) + " |",
@@ -203,9 +203,15 @@ def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = F
     return "\n".join(lines)
 
 
+def _excludes_zero(cell) -> bool:
+    """Whether a paired cell's CI excludes 0 (its own flag, else |mean| > half-width)."""
+    return bool(cell[4]) if len(cell) > 4 else abs(cell[0]) > cell[1]
+
+
 def per_task(results: dict, method: str, split: str, demos: int | str,
              metric: str = "evd_test_hard") -> np.ndarray:
-    """One method's per-task `metric` [N] at its picked step, with clear errors for a
+    """One method's per-task `metric` at its picked step, [N] (or [seeds, N] for pooled
+    results, `evaluate.pool_seeds`), with clear errors for a
     method, split or demo count the results lack, or results without per-task EVDs."""
     _metric_parts(metric)
     if method not in results["methods"]:
@@ -247,11 +253,14 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
             cells = []
             for n, r in zip(demos, ref[split], strict=True):
                 diff = per_task(results, name, split, n, metric) - r
-                cells.append((*evaluate.mean_ci(diff), int(np.isnan(diff).sum()), len(diff)))
+                mean, low, high = evaluate.interval(diff)
+                cells.append((mean, (high - low) / 2, int(np.isnan(diff).sum()), diff.size,
+                              bool(low > 0 or high < 0)))
             per_split.append(cells)
         rows.append((name, per_split, True))
-    title = (f"{metric}: method minus {against}, paired over tasks (mean +- 95% CI; "
-             f"* = CI excludes 0; > 0: {against} is better)")
+    pooled = "seeds and tasks" if "seeds" in results else "tasks"
+    title = (f"{metric}: method minus {against}, paired over {pooled} (mean +- 95% CI "
+             f"half-width; * = CI excludes 0; > 0: {against} is better)")
     if markdown:
         return _markdown(title, results["demos"], rows, signed=True)
 
@@ -260,13 +269,80 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
         mean, ci = cell[:2]
         if nan:
             return f"{nan:>{CELL_W}}"
-        return f"{mean:+7.2f}+-{ci:.2f}{'*' if abs(mean) > ci else ''}".ljust(CELL_W)
+        return f"{mean:+7.2f}+-{ci:.2f}{'*' if _excludes_zero(cell) else ''}".ljust(CELL_W)
 
     lines = _head(title, demos)
     for name, per_split, _ in rows:
         lines.append(f"{name:>{NAME_W}} | " + " | ".join(
             "  ".join(text(c) for c in split_cells) for split_cells in per_split))
     return "\n".join(lines)
+
+
+def tails(results: dict, metric: str = "evd_test_hard", *, markdown: bool = False) -> str:
+    """The share of tasks (seed-task pairs, for pooled results) on which each method's
+    `metric` is worse than the zero reward's on the same task, per split and demos."""
+    demos = [str(n) for n in results["demos"]]
+    rows = []
+    for name, per in results["methods"].items():
+        shares = []
+        for split in TEST_SPLITS:
+            cells = per["splits"][split]
+            shares.append([cells[n].get(f"tail_{metric}", _tail(results, cells[n], split,
+                                                                 metric)) for n in demos])
+        rows.append((name, shares))
+    title = (f"{metric}: share of tasks scored worse than the zero reward on the same task "
+             "(lower is better)")
+    if markdown:
+        header = ["method"] + [f"{label}: {n}" if j == 0 else n
+                               for label in ("new positions", "new sprites")
+                               for j, n in enumerate(demos)]
+        lines = [f"<!-- {title} -->", "| " + " | ".join(header) + " |",
+                 "|" + "---|" * len(header)]
+        for name, shares in rows:
+            lines.append("| " + " | ".join([LABELS.get(name, name)] + [
+                f"{100 * v:.0f}%" for split in shares for v in split]) + " |")
+        return "\n".join(lines)
+    lines = _head(title, demos)
+    for name, shares in rows:
+        lines.append(f"{name:>{NAME_W}} | " + " | ".join(
+            "  ".join(f"{100 * v:6.1f}%".ljust(CELL_W) for v in split) for split in shares))
+    return "\n".join(lines)
+
+
+def _tail(results: dict, cell: dict, split: str, metric: str) -> float:
+    env, kind = _metric_parts(metric)
+    zero = results.get("reference_tasks", {}).get(split, {}).get(_ref_key("zero", env, kind))
+    if zero is None or f"tasks_{metric}" not in cell:
+        return float("nan")
+    tasks = np.asarray(cell[f"tasks_{metric}"], np.float64)
+    return float((tasks > np.asarray(zero, np.float64)).mean())
+
+
+def meta_val_score(per: dict, demos: list) -> float:
+    """A method's mean over `demos` of its seed-mean meta-val hard EVD at its picked step
+    size and count (docs/protocol.md, rule 5)."""
+    vals = per["meta_val"] if isinstance(per["meta_val"], list) else [per["meta_val"]]
+    lrs = per["chosen_lr"]
+    out = []
+    for n in map(str, demos):
+        picked = lrs[n] if isinstance(lrs[n], list) else [lrs[n]]
+        out.append(np.mean([v[n][f"{lr:g}"]["hard"][0]
+                            for v, lr in zip(vals, picked, strict=True)]))
+    return float(np.mean(out))
+
+
+def d_tr_rule(results: dict) -> str:
+    """Rule 5 of docs/protocol.md applied to the MandRIL runs in the results: which D_tr
+    form is the default, and the figures that decide it."""
+    forms = {per["config"].get("spriteworld", {}).get("d_tr"): (name, per)
+             for name, per in results["methods"].items() if per.get("method") == "mandril"}
+    if not {"expert", "demos"} <= set(forms):
+        return "(the D_tr rule needs a MandRIL run of each form, expert and demos)"
+    scores = {form: meta_val_score(per, results["demos"]) for form, (_, per) in forms.items()}
+    winner = "expert" if scores["expert"] < scores["demos"] - 0.05 else "demos"
+    return ("MandRIL's D_tr by meta-val (mean over demo counts of the seed-mean hard EVD at "
+            "the pick): " + ", ".join(f"{f} ({forms[f][0]}) {v:.2f}" for f, v in scores.items())
+            + f" -> the default is {winner!r}")
 
 
 def picks(results: dict) -> str:
@@ -278,23 +354,34 @@ def picks(results: dict) -> str:
     for name, per in results["methods"].items():
         # Results written before the step size was picked used the config's.
         fixed = None if methods.is_conditional(per.get("method", name)) else \
-            per["config"]["scratch_lr" if per.get("method") == "scratch" else "inner_lr"]
-        cells = []
-        for n in demos:
-            parts = []
-            for suffix in ("", "_soft"):
-                lr = per.get("chosen_lr" + suffix, {n: fixed})[n]  # None: conditional
-                step = per["chosen_steps" + suffix][n]
-                parts.append(f"{'-' if lr is None else f'{lr:g}'}@{step}")
-            cells.append(f"{' | '.join(parts):>21}")
-        lines.append(f"{name:>{NAME_W}} | " + "  ".join(cells))
+            per["config"].get("scratch_lr" if per.get("method") == "scratch" else "inner_lr")
+        seeds = results.get("seeds") or [None]
+        for j, seed in enumerate(seeds):
+            cells = []
+            for n in demos:
+                parts = []
+                for suffix in ("", "_soft"):
+                    lr = per.get("chosen_lr" + suffix, {n: fixed})[n]  # None: conditional
+                    step = per["chosen_steps" + suffix][n]
+                    if seed is not None:  # pooled results: one pick per seed
+                        lr, step = lr[j], step[j]
+                    parts.append(f"{'-' if lr is None else f'{lr:g}'}@{step}")
+                cells.append(f"{' | '.join(parts):>21}")
+            label = name if seed is None else f"{name} s{seed}"
+            lines.append(f"{label:>{NAME_W}} | " + "  ".join(cells))
     # Why: each step size's meta-val hard EVD at its own best step count.
     for name, per in results["methods"].items():
-        for n in demos:
-            by_rate = per.get("meta_val", {}).get(n)
-            if by_rate and len(by_rate) > 1:
-                lines.append(f"  {name} {n} demo(s), meta-val hard EVD by step size: " + ", ".join(
-                    f"{lr} {v['hard'][0]:.2f}" for lr, v in by_rate.items()))
+        vals = per.get("meta_val", {})
+        for j, by_demos in enumerate(vals if isinstance(vals, list) else [vals]):
+            seed = f" s{results['seeds'][j]}" if isinstance(vals, list) else ""
+            for n in demos:
+                by_rate = by_demos.get(n)
+                if by_rate and len(by_rate) > 1:
+                    lines.append(f"  {name}{seed} {n} demo(s), meta-val hard EVD by step size: "
+                                 + ", ".join(f"{lr} {v['hard'][0]:.2f}"
+                                             + (f" ({v['diverged']} diverged)"
+                                                if v.get("diverged") else "")
+                                             for lr, v in by_rate.items()))
     return "\n".join(lines)
 
 
@@ -414,6 +501,53 @@ def plot_rewards(
     plotting.save_png(fig, out)
 
 
+HEADLINE_METHODS = ("mandril", "pretrain", "democond", "lstm", "scratch")
+REFERENCES = ("zero", "goal_unknown_oracle", "true")
+
+
+def headline(results: dict) -> dict:
+    """The results in the machine-readable headline layout (docs/results/spriteworld.json):
+    seeds; cells {method, split, demos, metric, mean, ci_low, ci_high, per_seed, tail};
+    paired {method, split, demos, metric, diff_mean, ci_low, ci_high} (method minus
+    MandRIL, over the same seeds and tasks); references {name: {split: {metric: mean}}};
+    and the same cells and pairs for runs beside the headline methods ("variants")."""
+    demos = [str(n) for n in results["demos"]]
+    out = {"seeds": results.get("seeds", [results.get("seed")]),
+           "measured": results.get("measured", {}), "code_version": results.get("code_version"),
+           "data_seed": results.get("data_seed"), "cells": [], "paired": [],
+           "references": {}, "variants": {"cells": [], "paired": []}}
+    for name, per in results["methods"].items():
+        where = out if name in HEADLINE_METHODS else out["variants"]
+        for split in TEST_SPLITS:
+            for n in demos:
+                cell = per["splits"][split][n]
+                for metric in methods.METRICS:
+                    mean, half = cell[metric]
+                    low, high = cell.get(f"ci_{metric}", (mean - half, mean + half))
+                    where["cells"].append({
+                        "method": name, "split": split, "demos": int(n), "metric": metric,
+                        "mean": mean, "ci_low": low, "ci_high": high,
+                        "per_seed": cell.get(f"per_seed_{metric}", [mean]),
+                        "tail": cell.get(f"tail_{metric}", _tail(results, cell, split, metric)),
+                        "diverged": cell.get("diverged" + ("_soft" if "soft" in metric else ""),
+                                             0)})
+                    if name == "mandril" or "mandril" not in results["methods"]:
+                        continue
+                    diff = (per_task(results, name, split, n, metric)
+                            - per_task(results, "mandril", split, n, metric))
+                    d_mean, d_low, d_high = evaluate.interval(diff)
+                    where["paired"].append({
+                        "method": name, "split": split, "demos": int(n), "metric": metric,
+                        "diff_mean": d_mean, "ci_low": d_low, "ci_high": d_high})
+    for ref in REFERENCES:
+        out["references"][ref] = {split: {
+            m: results["references"][split][_ref_key(ref, *_metric_parts(m))][0]
+            for m in methods.METRICS
+            if _ref_key(ref, *_metric_parts(m)) in results["references"][split]}
+            for split in TEST_SPLITS}
+    return out
+
+
 PLOTS = {"evd_test_env.png": "Test-environment EVD (hard policy) against demonstrations",
          "evd_train_env.png": "Training-environment EVD (hard policy), the paper's Fig. 7",
          "evd_test_env_soft.png": "Test-environment EVD of the soft (MaxEnt) policy",
@@ -439,20 +573,22 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         f"Measured {measured.get('date', '(date not recorded)')} on "
         f"{measured.get('machine', '(machine not recorded)')}; jmandril "
         f"{results.get('code_version', '?')}; data seed {results.get('data_seed', '?')}. "
-        f"Every method's config: `{stem}.json` beside this page.",
-        "Expected value difference (EVD) of the learned reward's optimal policy, mean ± 95% "
-        "CI over each split's tasks, lower is better; **bold**: the lowest method mean in "
-        "its column. NaN (k/N): k of N tasks' adaptations diverged. Paired tables give "
-        "each method minus MandRIL over the same tasks (* where the CI excludes 0).",
+        f"The headline in machine-readable form: `{stem}.json` beside this page (every "
+        f"cell, paired difference and reference); every method's config and per-task "
+        f"scores: `{stem}_full.json`; `{stem}.csv`.",
+        _spread_text(results),
         "## Test environment, hard policy (the paper's Figs. 4/5)",
         table(results, "evd_test_hard", markdown=True),
         paired_table(results, "evd_test_hard", markdown=True),
+        "### Tail: tasks scored worse than the zero reward",
+        tails(results, "evd_test_hard", markdown=True),
         "## Training environment, hard policy (Fig. 7)",
         table(results, "evd_train_hard", markdown=True),
         "## Test environment, soft policy",
         table(results, "evd_test_soft", markdown=True),
         "## What validation picked",
-        "```\n" + picks(results) + "\n" + PICKS_LEGEND + "\n```",
+        "```\n" + d_tr_rule(results) + "\n\n" + picks(results) + "\n" + PICKS_LEGEND
+        + "\n```",
         "```\n" + LEGEND + "\n```",
     ]
     written = []
@@ -462,13 +598,32 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
             _copy(src.parent / name, target)
             written.append(target)
             parts.append(f"![{caption}]({target.name})")
-    for name in ("results.json", "results.csv"):
-        if (src.parent / name).is_file():
-            target = page.with_name(f"{stem}.{name.split('.')[1]}")
-            _copy(src.parent / name, target)
-            written.append(target)
+    full = page.with_name(f"{stem}_full.json")
+    _copy(src, full)
+    summary = page.with_name(f"{stem}.json")
+    write_text(summary, json.dumps({"command": command, **headline(results)}, indent=1) + "\n")
+    written += [full, summary]
+    if (src.parent / "results.csv").is_file():
+        target = page.with_name(f"{stem}.csv")
+        _copy(src.parent / "results.csv", target)
+        written.append(target)
     write_text(page, "\n\n".join(parts) + "\n")
     return [page] + written
+
+
+def _spread_text(results: dict) -> str:
+    seeds = results.get("seeds")
+    what = ("Expected value difference (EVD) of the learned reward's optimal policy, lower "
+            "is better; **bold**: the lowest method mean in its column. NaN (k/N): k of N "
+            "tasks' adaptations diverged.")
+    if seeds and len(seeds) > 1:
+        return (what + f" Each cell: the mean over training seeds {seeds} (fixed before any "
+                "run) and each split's tasks, ± the half-width of a 95% bootstrap interval "
+                "that resamples seeds and tasks (its ends are in the JSON). Paired tables "
+                "give each method minus MandRIL over the same seeds and tasks (* where the "
+                "interval excludes 0).")
+    return (what + " Mean ± 95% CI over each split's tasks. Paired tables give each method "
+            "minus MandRIL over the same tasks (* where the CI excludes 0).")
 
 
 def _copy(src: Path, dst: Path) -> None:

@@ -121,8 +121,13 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
     except (TypeError, ValueError):
         return out + [f"config: {raw!r} is not a valid config"]
     now = meta["config"]
+    free = ("description",) + config_lib.EVAL_ONLY + config_lib.REPRODUCE_ONLY
+    for section, keys in config_lib.SECTION_REPRODUCE_ONLY.items():
+        for cfg in (old, now):
+            if isinstance(cfg.get(section), dict):
+                cfg[section] = {k: v for k, v in cfg[section].items() if k not in keys}
     out += [f"{k}: {old.get(k)!r} vs {now.get(k)!r}" for k in sorted(set(old) | set(now))
-            if k not in ("description",) + config_lib.EVAL_ONLY and old.get(k) != now.get(k)]
+            if k not in free and old.get(k) != now.get(k)]
     return out
 
 

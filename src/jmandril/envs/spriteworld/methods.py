@@ -9,8 +9,10 @@ so no host round trip happens per step.
   mandril   Table 2 CNN on the image; MAML meta-objective (`maml.batch_meta_loss`).
   pretrain  the same CNN trained on every meta-train task's loss (averaged gradient),
             fine-tuned per test task with the same inner rule.
-  democond  the CNN with the demos' visitation map as a fourth channel; no inner loop.
-  lstm      the CNN with an LSTM-predicted spatial map as a fourth channel.
+  democond  the CNN conditioned (FiLM) on an embedding of the demos' environment
+            image and visitation map; no inner loop.
+  lstm      the CNN conditioned (FiLM) on an LSTM's reading of the image features
+            along the demos' paths in their environment; no inner loop.
 """
 
 from __future__ import annotations
@@ -93,7 +95,7 @@ def make_net(method: str, cfg: Config):
     if method in ("mandril", "pretrain"):
         return nets.RewardCNN(widths)
     if method == "democond":
-        return nets.DemoConditionalCNN(widths)
+        return nets.DemoConditionalCNN(widths, embedding=sw.cond_embedding)
     if method == "lstm":
         return nets.LSTMConditionalCNN(widths, hidden=sw.lstm_hidden,
                                        embedding=sw.lstm_embedding)
@@ -104,12 +106,23 @@ def is_conditional(method: str) -> bool:
     return method in ("democond", "lstm")
 
 
+def cond_inputs(image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
+                weights: jax.Array | None = None) -> tuple:
+    """A conditional method's inputs: the scored environment's image [80, 80, 3], the
+    demos' environment image [80, 80, 3] (uint8), its demos [N, T+1] and their weights
+    [N] (None: uniform)."""
+    if weights is None:
+        weights = jnp.full((demo_states.shape[0],), 1.0 / demo_states.shape[0], jnp.float32)
+    return (image, demo_image, demo_states, weights)
+
+
 def reward_fn(method: str, cfg: Config):
     """Returns (params, inputs) -> reward [S] for the method's net."""
     net = make_net(method, cfg)
     if is_conditional(method):
         return lambda params, inputs: net.apply(
-            params, nets.image_to_input(inputs[0]), inputs[1])
+            params, nets.image_to_input(inputs[0]), nets.image_to_input(inputs[1]),
+            inputs[2], inputs[3])
     return lambda params, image: net.apply(params, nets.image_to_input(image))
 
 
@@ -117,23 +130,34 @@ def init_params(method: str, cfg: Config, key: jax.Array):
     net = make_net(method, cfg)
     image = jnp.zeros((80, 80, 3))
     if is_conditional(method):
-        return net.init(key, image, jnp.zeros((1, task_lib.HORIZON + 1), jnp.int32))
+        return net.init(key, image, image, jnp.zeros((1, task_lib.HORIZON + 1), jnp.int32),
+                        jnp.ones((1,)))
     return net.init(key, image)
 
 
+def _demo_mask(key: jax.Array, low: int, high: int, size: int) -> jax.Array:
+    """Weights [size] of a demo count drawn uniformly from [low, high]: 1/n on the
+    first n, zero after (the padding)."""
+    n = jax.random.randint(key, (), low, high + 1)
+    return jnp.where(jnp.arange(size) < n, 1.0 / n, 0.0).astype(jnp.float32)
+
+
 def sample_slot(
-    key: jax.Array, stratum: DeviceSplit, cfg: Config
-) -> tuple[maml.MetaTask, jax.Array]:
+    key: jax.Array, stratum: DeviceSplit, cfg: Config, method: str = "mandril",
+) -> tuple[maml.MetaTask, jax.Array, jax.Array]:
     """Draws one batch slot's task from its stratum (no host round trip; jittable).
 
     Args:
       key: the slot's key (`fold_in(step_key, slot)`).
       stratum: the slot's candidate tasks, leaves [K, ...].
+      method: the method trained (its demo counts: D_tr's for MandRIL, cfg.train_demos
+        to spriteworld.train_demos_max; the conditional models', spriteworld.cond_demos).
 
     Returns:
       task: MetaTask; train target per d_tr, test target per d_test (cfg.spriteworld).
-      train_states: [cfg.train_demos, T+1] the D_tr demos (the conditional models'
-        extra input).
+      states: [K/2, T+1] the training environment's demos, in a random order, from
+        which D_tr is taken (the conditional models' extra input).
+      weights: [K/2] the demos' weights, 1/n on the first n drawn, 0 after.
     """
     stratum.check()
     mdp = task_lib.spriteworld_mdp()
@@ -141,13 +165,19 @@ def sample_slot(
     i = jax.random.randint(key_task, (), 0, stratum.num_tasks)
     sw = cfg.spriteworld
     half = stratum.num_demos // 2  # demos [0, half) adapt; [half, K) are disjoint, for D_test
-    pick = jax.random.choice(key_demos, half, (cfg.train_demos,), replace=False)
-    states = stratum.demo_states[i, 0][pick]
+    key_order, key_count = jax.random.split(key_demos)
+    states = stratum.demo_states[i, 0][jax.random.permutation(key_order, half)]
+    if is_conditional(method):
+        low, high = sw.cond_demos
+    else:
+        low, high = cfg.train_demos, sw.train_demos_max or cfg.train_demos
+    weights = _demo_mask(key_count, min(low, half), min(high, half), half)
     image0 = stratum.image[i, 0]
     if sw.d_tr == "demos":
-        train = maml.demo_target(mdp, image0, states)
+        train = maml.demo_target(mdp, image0, states, weights)
     elif sw.d_tr == "expert_starts":
-        train = expert_target_from_starts(mdp, image0, stratum.cost[i, 0], states[:, 0])
+        train = expert_target_from_starts(mdp, image0, stratum.cost[i, 0],
+                                          states[: cfg.train_demos, 0])
     else:
         train = maml.IRLTarget(image0, stratum.init[i, 0], stratum.expert_counts[i, 0])
     if sw.d_test == "same_env":
@@ -155,7 +185,7 @@ def sample_slot(
     else:
         test = maml.IRLTarget(stratum.image[i, 1], stratum.init[i, 1],
                               stratum.expert_counts[i, 1])
-    return maml.MetaTask(train=train, test=test), states
+    return maml.MetaTask(train=train, test=test), states, weights
 
 
 def expert_target_from_starts(mdp, inputs, cost: jax.Array, starts: jax.Array
@@ -177,19 +207,20 @@ def expert_target_from_starts(mdp, inputs, cost: jax.Array, starts: jax.Array
 
 
 def task_loss(method: str, cfg: Config):
-    """Returns loss(params, task, train_states) -> scalar: one task's training loss."""
+    """Returns loss(params, task, states, weights) -> scalar: one task's training loss."""
     mdp = task_lib.spriteworld_mdp()
     fn = reward_fn(method, cfg)
 
-    def loss(params, task: maml.MetaTask, train_states: jax.Array) -> jax.Array:
+    def loss(params, task: maml.MetaTask, states: jax.Array, weights: jax.Array) -> jax.Array:
         if method == "mandril":
             return maml.meta_loss(params, mdp, fn, task, inner_steps=cfg.inner_steps,
                                   inner_lr=cfg.inner_lr, first_order=cfg.first_order)
         if method == "pretrain":  # one net fitted to both of every task's environments
             return 0.5 * (maml.irl_loss(params, mdp, fn, task.train)
                           + maml.irl_loss(params, mdp, fn, task.test))
-        # Conditional models: D_tr's demos are an input; the loss is D_test's.
-        inputs = (task.test.inputs, train_states)
+        # Conditional models: the training environment's image and demos are an input;
+        # the loss is D_test's (the other environment's).
+        inputs = cond_inputs(task.test.inputs, task.train.inputs, states, weights)
         return maml.irl_loss(params, mdp, fn, task.test.replace(inputs=inputs))
 
     return loss
@@ -200,8 +231,9 @@ def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
     loss = task_loss(method, cfg)
 
     def fn(params, key, stratum: DeviceSplit, slot):
-        task, train_states = sample_slot(jax.random.fold_in(key, slot), stratum, cfg)
-        return loss(params, task, train_states)
+        task, states, weights = sample_slot(jax.random.fold_in(key, slot), stratum, cfg,
+                                            method)
+        return loss(params, task, states, weights)
 
     return fn
 
@@ -282,10 +314,15 @@ def adapt_and_score(
         (`adapt_target`): "demos" (the demos' own starts) or "init" (the
         environment's whole start distribution).
 
+    A step whose gradient or parameters are not finite is not taken: that task keeps
+    its last finite parameters (its last finite reward is scored) and is marked
+    "diverged" from then on.
+
     Returns:
       dict metric -> [N, K] array, K = steps + 1 (before and after each step) or, with
       `score_steps` (increasing step counts), len(score_steps); conditional methods
-      give [N, 1]. With `test_only`, only the test environment's metrics (half the
+      give [N, 1]. "diverged" [N, K] bool: whether the task has hit a non-finite
+      step. With `test_only`, only the test environment's metrics (half the
       scoring). With `keep_rewards` (non-conditional methods), also "reward_test"
       [N, K, S], the test environment's learned reward at the same step counts.
     """
@@ -307,19 +344,22 @@ def adapt_and_score(
         params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
     targets = compiled.targets(data, demos)
     opt_state = jax.vmap(compiled.tx.init)(params)
+    diverged = jnp.zeros((n,), bool)
     metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
-    history = {k: [] for k in metrics + (("reward_test",) if keep_rewards else ())}
+    history = {k: [] for k in metrics + ("diverged",)
+               + (("reward_test",) if keep_rewards else ())}
     at = range(steps + 1) if score_steps is None else list(score_steps)
     if not at or list(at) != sorted(set(at)) or not 0 <= at[0] <= at[-1] <= steps:
         raise ValueError(f"score_steps must be increasing step counts in [0, {steps}], "
                          f"got {list(at)}.")
     for t in range(at[-1] + 1):
         if t:
-            params, opt_state = compiled.step(params, opt_state, targets)
+            params, opt_state, diverged = compiled.step(params, opt_state, targets, diverged)
         if t not in at:
             continue
         for k, v in compiled.score(params, data, test_only).items():
             history[k].append(np.asarray(v))
+        history["diverged"].append(np.asarray(diverged))
         if keep_rewards:
             history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
     return {k: np.stack(v, axis=1) for k, v in history.items()}
@@ -363,22 +403,26 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
                                  chunk=cfg.task_chunk)
 
     def one_step(_, x):
-        p, s, t = x
+        p, s, t, bad = x
         g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
-        upd, s = tx.update(g, s, p)
-        return optax.apply_updates(p, upd), s
+        upd, s_new = tx.update(g, s, p)
+        p_new = optax.apply_updates(p, upd)
+        ok = jnp.all(jnp.array([jnp.isfinite(leaf).all() for leaf in
+                                jax.tree_util.tree_leaves((g, p_new))]))
+        keep = functools.partial(jax.tree_util.tree_map, lambda a, b: jnp.where(ok, a, b))
+        return keep(p_new, p), keep(s_new, s), bad | ~ok
 
     step_tasks = per_task(one_step)
 
-    def step(params, opt_state, targets):
-        return step_tasks(None, (params, opt_state, targets))
+    def step(params, opt_state, targets, diverged):
+        return step_tasks(None, (params, opt_state, targets, diverged))
 
     def scorer(test_only, conditional):
         def one(shared, x):
             if conditional:
                 (params, data), (i, demos_i) = shared, x
-                return _score(fn, params, data, i, lambda e: (data.image[i, e], demos_i),
-                              test_only)
+                return _score(fn, params, data, i, lambda e: cond_inputs(
+                    data.image[i, e], data.image[i, 0], demos_i), test_only)
             data, (p, i) = shared, x
             return _score(fn, p, data, i, lambda e: data.image[i, e], test_only)
         return per_task(one)
@@ -469,15 +513,49 @@ def _sgd_step(tx, params, state, mdp, fn, target):
 
 
 def validate(method: str, cfg: Config, params, val: DeviceSplit) -> float:
-    """Meta-val's mean hard EVD in the test environments after the meta-trained
-    adaptation (`inner_steps` SGD steps at inner_lr on `train_demos` demos)."""
+    """Meta-val's mean hard EVD in the test environments: after the meta-trained
+    adaptation (`inner_steps` SGD steps at inner_lr on `train_demos` demos), or, for
+    the conditional models, the mean over the fewest and most demos they train with
+    (spriteworld.cond_demos, at most what meta-val holds)."""
+    if is_conditional(method):
+        counts = sorted({min(n, val.num_demos // 2) for n in cfg.spriteworld.cond_demos})
+        return float(np.mean([adapt_and_score(method, cfg, params, val, num_demos=n, steps=0,
+                                              lr=cfg.inner_lr, test_only=True)
+                              ["evd_test_hard"].mean() for n in counts]))
     scores = adapt_and_score(method, cfg, params, val, num_demos=cfg.train_demos,
-                             steps=cfg.inner_steps, lr=cfg.inner_lr)
+                             steps=cfg.inner_steps, lr=cfg.inner_lr, test_only=True)
     return float(scores["evd_test_hard"][:, -1].mean())
 
 
 def load_val(data_dir: str, cfg: Config) -> DeviceSplit:
     return to_device(dataset_lib.load_split(data_dir, "meta_val"), cfg.val_tasks)
+
+
+# D_tr forms of MandRIL that the experiment trains side by side.
+MANDRIL_FORMS = ("expert", "demos")
+
+
+def run_specs(cfg: Config) -> list[family.RunSpec]:
+    """The runs of the SpriteWorld experiment (`evaluate.reproduce`): MandRIL with each
+    D_tr form ("mandril_expert": the exact expert visitations; "mandril_demos": the
+    paper's sampled demos, train_demos..train_demos_max of them), pre-training, and the
+    conditional baselines with their outer rate tuned over spriteworld.cond_outer_lrs.
+
+    Every run names its D_tr, so the config's default (which MandRIL run the tables
+    call "mandril", `headline_names`) changes no run.
+    """
+    pin = {"spriteworld": {"d_tr": "expert"}}  # the others do not read D_tr's form
+    specs = [family.RunSpec(f"mandril_{form}", "mandril", {"spriteworld": {"d_tr": form}})
+             for form in MANDRIL_FORMS]
+    specs.append(family.RunSpec("pretrain", "pretrain", pin))
+    specs += [family.RunSpec(m, m, pin, outer_lrs=tuple(cfg.spriteworld.cond_outer_lrs))
+              for m in METHODS if is_conditional(m)]
+    return specs
+
+
+def headline_names(cfg: Config) -> dict[str, str]:
+    """Run name -> the name the tables give it: the config's D_tr form is "mandril"."""
+    return {f"mandril_{cfg.spriteworld.d_tr}": "mandril"}
 
 
 # ---- The scoring protocol (`family.Scoring`) --------------------------------------
@@ -488,6 +566,14 @@ TEST_SPLITS = ("test_new_positions", "test_new_sprites")
 def _load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> DeviceSplit:
     del cfg
     return to_device(dataset_lib.load_split(data_dir, split), limit or None)
+
+
+def _score_grid(method: str, cfg: Config) -> list[int] | None:
+    """The step counts validation scores (and picks among): learning from scratch's
+    cfg.scratch_score_steps; every step otherwise."""
+    if method == "scratch" and cfg.scratch_score_steps:
+        return list(cfg.scratch_score_steps)
+    return None
 
 
 def _rates(method: str, cfg: Config) -> list[float]:
@@ -525,6 +611,7 @@ SCORING = family.Scoring(
     metric_kind={m: m.split("_")[2] for m in METRICS}, higher_is_better=False,
     baselines=("scratch",), load=_load_eval, max_demos=lambda data: data.num_demos // 2,
     rates=_rates, adapt=_adapt, references=_references, groups=lambda data: {},
+    score_grid=_score_grid,
     default_demos=(1, 2, 3, 5, 10, 20))
 
 FAMILY = family.Family(
