@@ -36,9 +36,11 @@ test-all: test test-slow
 train: $(STAMP)
 	$(BIN)/python experiments/spriteworld/quickstart.py
 
-# The whole SpriteWorld experiment: every method, every demo count, plots.
+# The whole SpriteWorld experiment: every method at the config's seeds (SEEDS=0 for
+# one), every demo count, pooled tables, plots. Resumes where it stopped.
+SEEDS ?=
 reproduce: $(STAMP)
-	$(BIN)/python experiments/spriteworld/reproduce.py
+	$(BIN)/python experiments/spriteworld/reproduce.py $(if $(SEEDS),--seeds $(SEEDS))
 
 # The Houses experiment (Table 5's layout, 3 seeds, every method; houses_cpu config).
 reproduce-houses: $(STAMP)

@@ -1,18 +1,20 @@
+import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, planning, report, train
+from jmandril import config, evaluate, irl, maml, planning, report, train
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
 
 TINY = dict(batch_size=4, meta_steps=6, eval_every=3, checkpoint_every=2, val_tasks=4,
             inner_lr=0.05, outer_lr=0.01, spriteworld={"widths": [4, 4, 4, 4]})
-SECTION = ("widths", "d_tr", "d_test", "lstm_hidden", "lstm_embedding")
+SECTION = tuple(f.name for f in dataclasses.fields(config.SpriteWorldConfig))
 
 
 def _cfg(**kw):
@@ -56,7 +58,24 @@ def test_shipped_configs_load_and_bad_configs_are_rejected_by_key(tmp_path):
         r"sets \['param_ema'\], removed from jmandril":
             lambda: config.from_dict({"param_ema": 0.9, "widths": [4, 4, 4, 4]}),
         "adapt_lrs must be a list of numbers": lambda: config.from_dict({"adapt_lrs": 0.01}),
+        r"seeds must be distinct ints >= 0, got \[1, 1\]":
+            lambda: config.from_dict({"seeds": [1, 1]}),
+        "seeds must be a list of ints": lambda: config.from_dict({"seeds": 3}),
+        r"scratch_score_steps must be increasing step counts in \[0, scratch_steps = 20\]":
+            lambda: config.from_dict({"scratch_steps": 20, "scratch_score_steps": [0, 30]}),
+        "scratch_score_steps must be increasing":
+            lambda: config.from_dict({"scratch_score_steps": [5, 2]}),
+        r"train_demos_max \(2\) must be 0 or >= train_demos \(3\)":
+            lambda: config.from_dict({"train_demos": 3, "spriteworld": {"train_demos_max": 2}}),
+        r"cond_demos must be \[min, max\] with 1 <= min <= max, got \[5, 2\]":
+            lambda: config.from_dict({"spriteworld": {"cond_demos": [5, 2]}}),
+        "cond_demos must be a list of 2 ints":
+            lambda: config.from_dict({"spriteworld": {"cond_demos": [1, 2, 3]}}),
+        "cond_outer_lrs must be distinct finite step sizes":
+            lambda: config.from_dict({"spriteworld": {"cond_outer_lrs": [1e-3, 1e-3]}}),
     }
+    assert config.load("cpu").train_seeds == (0, 1, 2)
+    assert config.from_dict({"seed": 7}).train_seeds == (7,)
     for message, make in cases.items():
         with pytest.raises(config.ConfigError, match=message):
             make()
@@ -218,7 +237,7 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
     params = methods.init_params("mandril", cfg, jax.random.key(0))
     out = methods.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3, lr=0.05,
                                    keep_rewards=True)
-    assert set(out) == set(methods.METRICS) | {"reward_test"}
+    assert set(out) == set(methods.METRICS) | {"reward_test", "diverged"}
     assert out["evd_test_hard"].shape == (4, 4)
     assert out["reward_test"].shape == (4, 4, data.cost.shape[-1])
     # the kept rewards are the ones scored: their hard EVD is the recorded one
@@ -358,7 +377,8 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     saved = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert saved["data_seed"] == 11 and saved["demos"] == [2]
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
-    assert rows[0] == "method,split,demos,metric,mean,ci95" and len(rows) > 2 * 2 * 4
+    assert rows[0] == "method,split,demos,metric,mean,ci95,ci_low,ci_high,per_seed"
+    assert len(rows) > 2 * 2 * 4
     assert sum("evd_test_soft" in r for r in rows) == sum("evd_test_hard" in r for r in rows) == 4
     assert sum(r.startswith("reference:") for r in rows) == 2 * 12
     text = report.table(results)
@@ -625,3 +645,194 @@ def test_the_d_tr_rule_reads_meta_val_at_each_seeds_pick():
     assert report.d_tr_rule(results).endswith("the default is 'expert'")
     del results["methods"]["mandril_demos"]
     assert "needs a MandRIL run of each form" in report.d_tr_rule(results)
+
+
+def test_an_infinite_step_is_not_taken_and_the_task_is_counted_as_diverged(data_dir):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"), limit=3)
+    cfg = _cfg()
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    out = methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=2,
+                                  lr=float("inf"), test_only=True)
+    assert out["diverged"].tolist() == [[False, True, True]] * 3
+    for step in (1, 2):  # the last finite parameters: the prior, still scored
+        np.testing.assert_array_equal(out["evd_test_hard"][:, step], out["evd_test_hard"][:, 0])
+    fine = methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=2,
+                                   lr=cfg.inner_lr, test_only=True)
+    assert not fine["diverged"].any()
+    assert not np.allclose(fine["evd_test_hard"][:, 2], fine["evd_test_hard"][:, 0])
+
+
+def _toy_family(curves: dict, grid):
+    """A Family whose adaptation returns fixed curves: {lr: (val [N, K], test [N, K],
+    diverged [N, K])}; val and test splits are just task counts."""
+    from jmandril import family
+
+    def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
+              split_index=0, test_only=False):
+        val, test, diverged = (np.asarray(c, np.float64) for c in curves[lr])
+        full = val if split_index < 0 else test
+        at = list(range(full.shape[1])) if score_steps is None else list(score_steps)
+        cols = [grid.index(t) for t in at] if split_index < 0 and score_steps is not None \
+            else at
+        return {"evd_test_hard": full[:, cols], "diverged": diverged[:, cols].astype(bool)}
+
+    scoring = family.Scoring(
+        val_split="val", test_splits=("test",), metrics=("evd_test_hard",),
+        picks={"hard": "evd_test_hard"}, metric_kind={"evd_test_hard": "hard"},
+        higher_is_better=False, baselines=("toy",), load=lambda *a: 2,
+        max_demos=lambda d: 5, rates=lambda m, c: list(curves),
+        adapt=adapt, references=lambda *a: {}, groups=lambda d: {},
+        score_grid=lambda m, c: grid)
+    return family.Family(name="toy", methods=(), val_key="v", default_data="",
+                         read_manifest=lambda d: {"seed": 0}, load_train_strata=None,
+                         load_val=None, init_params=None, slot_loss=None, validate=None,
+                         scoring=scoring)
+
+
+def test_validation_picks_a_step_count_of_the_grid_and_skips_step_sizes_that_diverged(
+        tmp_path):
+    # Validation is scored at step counts (0, 5, 50) of a 50-step budget: the pick is a
+    # step count, not an index. Step size 1.0 has the best validation mean at 5 steps
+    # but diverged there on one task: it is not eligible, so 0.1 at 50 steps is picked.
+    grid = [0, 5, 50]
+    ok = np.zeros((2, 51))
+    test = np.tile(np.linspace(9, 1, 51), (2, 1))  # test curves: every step
+    val01 = np.tile([9.0, 6.0, 4.0], (2, 1))  # validation curves: the grid's counts
+    val10 = np.tile([9.0, 2.0, 8.0], (2, 1))
+    bad = ok.copy()
+    bad[0, 1:] = 1  # one task diverged from the first step on
+    fam = _toy_family({0.1: (val01, test, ok), 1.0: (val10, test, bad)}, grid)
+    entry = evaluate.Entry("toy", "toy", config.Config())
+    out = evaluate.evaluate_entries(fam, [entry], data_dir="", demos=[1], progress=False,
+                                    cache=str(tmp_path))
+    # A rerun reuses each finished method's cell (here nothing could adapt again)...
+    broken = dataclasses.replace(fam, scoring=dataclasses.replace(fam.scoring, adapt=None))
+    again = evaluate.evaluate_entries(broken, [entry], data_dir="", demos=[1],
+                                      progress=False, cache=str(tmp_path))
+    assert again["methods"] == json.loads(json.dumps(out["methods"]))
+    # ...unless it was made for other demos (or another run, config or seed).
+    with pytest.raises(TypeError):
+        evaluate.evaluate_entries(broken, [entry], data_dir="", demos=[2], progress=False,
+                                  cache=str(tmp_path))
+    per = out["methods"]["toy"]
+    assert per["chosen_lr"]["1"] == 0.1 and per["chosen_steps"]["1"] == 50
+    assert per["meta_val"]["1"]["1"]["diverged"] == 1
+    assert per["splits"]["test"]["1"]["evd_test_hard"][0] == pytest.approx(test[0, 50])
+    assert per["splits"]["test"]["1"]["diverged"] == 0
+    # Where every step size diverged somewhere, all stay eligible (frozen scores are finite).
+    assert evaluate._eligible({0.1: {"diverged": bad}, 1.0: {"diverged": bad}}) == [0.1, 1.0]
+    assert evaluate._eligible({0.1: {"diverged": ok}, 1.0: {"diverged": bad}}) == [0.1]
+
+
+def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
+        tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        calls.append((method, cfg.seed, cfg.outer_lr, cfg.spriteworld.d_tr, out))
+        return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    base = config.load("cpu")
+    specs = methods.run_specs(base)
+    assert [s.name for s in specs] == ["mandril_expert", "mandril_demos", "pretrain",
+                                       "democond", "lstm"]
+    runs = evaluate.train_runs(base, specs, [1, 2], data_dir="d", out=str(tmp_path))
+    # Tuned at the config's first seed (0) even when the seeds asked for are 1 and 2.
+    tuned = [c for c in calls if c[1] == 0]
+    assert sorted((c[0], c[2]) for c in tuned) == [("democond", 5e-4), ("democond", 1.5e-3),
+                                                   ("lstm", 5e-4), ("lstm", 1.5e-3)]
+    tuning = json.loads((tmp_path / "tuning.json").read_text())
+    assert tuning["democond"]["picked"] == 1.5e-3 and tuning["lstm"]["seed"] == 0
+    assert [Path(r).name for r in runs[2]] == ["mandril_expert", "mandril_demos", "pretrain",
+                                               "democond-lr0.0015", "lstm-lr0.0015"]
+    by_run = {Path(c[4]).relative_to(tmp_path).as_posix(): c for c in calls}
+    assert by_run["seed1/mandril_demos"][3] == "demos"
+    assert by_run["seed1/mandril_expert"][3] == by_run["seed1/pretrain"][3] == "expert"
+    assert by_run["seed2/lstm-lr0.0015"][1:3] == (2, 1.5e-3)
+    # Which form the tables call "mandril" is the config's D_tr; no run depends on it.
+    assert methods.headline_names(base) == {"mandril_expert": "mandril"}
+    flipped = base.replace(spriteworld=dataclasses.replace(base.spriteworld, d_tr="demos"))
+    assert [(s.name, s.overrides) for s in methods.run_specs(flipped)] == \
+        [(s.name, s.overrides) for s in specs]
+
+
+def test_slots_draw_their_demo_counts_from_each_methods_range(data_dir):
+    split = methods.to_device(sw.load_split(data_dir, "meta_train"))
+    mdp = sw.spriteworld_mdp()
+    sample = jax.jit(methods.sample_slot, static_argnums=(2, 3))
+    cfg = _cfg(d_tr="demos", train_demos=1, train_demos_max=5, cond_demos=(1, 20))
+    seen = {"mandril": set(), "democond": set()}
+    for seed in range(40):
+        for method, high in (("mandril", 5), ("democond", 20)):
+            task, states, weights = sample(jax.random.key(seed), split, cfg, method)
+            n = int((weights > 0).sum())
+            assert 1 <= n <= min(high, split.num_demos // 2)
+            np.testing.assert_allclose(weights[:n], 1.0 / n, rtol=1e-6)
+            seen[method].add(n)
+            if method == "mandril":  # D_tr is exactly the first n drawn demos
+                kept = maml.demo_target(mdp, None, states[:n])
+                np.testing.assert_allclose(task.train.counts, kept.counts, atol=1e-6)
+                np.testing.assert_allclose(task.train.start, kept.start, atol=1e-7)
+    half = split.num_demos // 2  # the test data's demos cap both ranges
+    assert seen["mandril"] == set(range(1, min(5, half) + 1))  # the ranges are used
+    assert len(seen["democond"]) >= min(8, half)
+
+
+def test_the_bars_are_read_off_the_results():
+    per_seed = [_fake_results(s, shift=2.0) for s in (0, 1)]
+    pooled = evaluate.pool_seeds(per_seed, rename={"mandril_expert": "mandril"})
+    lines = report.bars(pooled)
+    assert lines[0].startswith(("[met] test_new_positions, 1 demo: MandRIL",
+                                "[missed] test_new_positions, 1 demo: MandRIL"))
+    # Make MandRIL far better than everything at every count: the first bars are met.
+    for cells in pooled["methods"]["mandril"]["splits"].values():
+        for cell in cells.values():
+            for m in methods.METRICS:
+                cell[f"tasks_{m}"] = (np.asarray(cell[f"tasks_{m}"]) * 0).tolist()
+                cell[m] = [0.0, 0.0]
+    lines = report.bars(pooled)
+    assert all(line.startswith("[met]") for line in lines[:4]), lines[:4]
+    assert any("every test-environment cell is finite" in line for line in lines)
+    pooled["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]["evd_test_hard"][0] = \
+        float("nan")
+    assert any(line.startswith("[missed] every test-environment cell is finite")
+               for line in report.bars(pooled))
+
+
+@pytest.mark.slow
+def test_the_spriteworld_reproduce_command_trains_every_seed_pools_and_resumes(
+        data_dir, tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "spriteworld" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("sw_reproduce", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "repro"
+    sets = ["meta_steps=2", "batch_size=4", "val_tasks=2", "eval_every=2", "checkpoint_every=2",
+            "adapt_steps=1", "scratch_steps=2", "scratch_score_steps=[0,1,2]", "task_chunk=2",
+            "adapt_lrs=[0.001]", "scratch_lrs=[0.01]", "spriteworld.widths=[4,4,4,4]",
+            "spriteworld.cond_demos=[1,2]", "spriteworld.lstm_hidden=4",
+            "spriteworld.lstm_embedding=4", "spriteworld.cond_embedding=4"]
+    argv = ["--data", str(data_dir), "--out", str(out), "--seeds", "0,1", "--demos", "1,2"]
+    argv += [x for item in sets for x in ("--set", item)]
+    assert mod.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "reproduce took" in printed and "the default is" in printed
+    pooled = json.loads((out / "eval-all" / "results.json").read_text())
+    assert pooled["seeds"] == [0, 1]
+    assert set(pooled["methods"]) == {"mandril", "mandril_demos", "pretrain", "democond",
+                                      "lstm", "scratch"}
+    cell = pooled["methods"]["scratch"]["splits"]["test_new_positions"]["2"]
+    assert len(cell["per_seed_evd_test_hard"]) == 2 and len(cell["tasks_evd_test_hard"]) == 2
+    assert json.loads((out / "tuning.json").read_text())["lstm"]["seed"] == 0
+    assert (out / "seed1" / "democond-lr0.0015").is_dir() != \
+        (out / "seed1" / "democond-lr0.0005").is_dir()  # only the picked rate at seed 1
+    for name in ("evd_test_env.png", "rewards.png"):
+        assert (out / "eval-all" / name).stat().st_size > 0
+    # A rerun reuses every run and every seed's evaluation, and gives the same pool.
+    assert mod.main(argv) == 0
+    assert "training" not in capsys.readouterr().out.replace("training took", "")
+    assert json.loads((out / "eval-all" / "results.json").read_text())["methods"] == \
+        pooled["methods"]

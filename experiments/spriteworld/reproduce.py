@@ -19,7 +19,7 @@ from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import headline_names, run_specs
 
 
-def main() -> None:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/spriteworld")
     parser.add_argument("--out", default="runs/spriteworld-cpu")
@@ -31,7 +31,7 @@ def main() -> None:
                         help="train every run, evaluate nothing")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config key (use a fresh --out)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     t0 = time.perf_counter()
     if not Path(args.data).exists():
         dataset.generate(args.data, seed=0)
@@ -44,7 +44,7 @@ def main() -> None:
                                   train_only=args.train_only)
     if args.train_only:
         print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
-        return
+        return 0
     out = Path(args.out) / "eval-all"
     results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg), out=str(out))
     for env in ("test", "train"):
@@ -55,13 +55,15 @@ def main() -> None:
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))
+    print("\n".join(report.bars(results)))
     print(report.d_tr_rule(results))
     print(report.picks(results))
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
     print(f"the results page: jmandril table {out} --page docs/results/spriteworld.md")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

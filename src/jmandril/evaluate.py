@@ -152,6 +152,7 @@ def load_entries(run_dirs: list[str], *, baselines: bool = True,
 def evaluate_entries(
     fam: family_lib.Family, entries: list[Entry], *, data_dir: str, demos: list[int],
     seed: int | None = None, eval_limit: int = 0, progress: bool = True,
+    cache: str | None = None,
 ) -> dict:
     """Adapts every entry on each test split's tasks for each number of demos, at the
     step size and step count picked on the validation split, per kind of metric.
@@ -159,6 +160,9 @@ def evaluate_entries(
     Args:
       seed: the baselines' seed (their Glorot inits); None: each entry's cfg.seed.
       eval_limit: score the first `eval_limit` tasks of each test split (0: all).
+      cache: a directory where each entry's finished results are kept and reused (by
+        run, config, seed and demos), so an interrupted evaluation resumes. A change to
+        jmandril's scoring is not detected: remove the directory after one.
 
     Returns:
       The results (JSON data): per method and split and demo count, each metric's
@@ -196,6 +200,15 @@ def evaluate_entries(
         rates = sc.rates(e.method, e.cfg)
         per = {"run": e.run, "method": e.method, "config": e.cfg.to_json(), "splits": {},
                "rates_tried": rates, "meta_val": {}}
+        part = None if cache is None else Path(cache) / f"{e.name.replace('/', '_')}.json"
+        if part is not None and part.is_file():
+            # An interrupted evaluation resumes method by method: a finished one's
+            # cell is reused when it was made from the same run, config, seed and demos.
+            kept = json.loads(part.read_text())
+            if kept.get("key") == _cache_key(per, s, demos, eval_limit):
+                results["methods"][e.name] = kept["per"]
+                bar.update(len(demos))
+                continue
         for kind in kinds:
             per["chosen_steps" + _suffix(kind)], per["chosen_lr" + _suffix(kind)] = {}, {}
         for n in demos:
@@ -238,9 +251,17 @@ def evaluate_entries(
                                     for sp in tests))
             bar.update()
         results["methods"][e.name] = per
+        if part is not None:
+            write_json(part, {"key": _cache_key(per, s, demos, eval_limit), "per": per})
     bar.close()
     results["seconds"] = time.perf_counter() - t0
     return results
+
+
+def _cache_key(per: dict, seed: int, demos: list[int], eval_limit: int) -> dict:
+    return json.loads(json.dumps({"run": per["run"], "method": per["method"],
+                                  "config": per["config"], "seed": seed, "demos": list(demos),
+                                  "eval_limit": eval_limit}))
 
 
 def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_index: int,
@@ -447,7 +468,8 @@ def evaluate_runs(
         demos = list(fam.scoring.default_demos) or [fam.scoring.max_demos(
             fam.scoring.load(data_dir, fam.scoring.val_split, entries[0].cfg, 0))]
     results = evaluate_entries(fam, entries, data_dir=data_dir, demos=demos, seed=seed,
-                               eval_limit=eval_limit, progress=progress)
+                               eval_limit=eval_limit, progress=progress,
+                               cache=str(out / "parts"))
     results["runs"] = [str(r) for r in run_dirs]
     write_json(out / "results.json", results)
     write_text(out / "results.csv", to_csv(results))
@@ -551,13 +573,15 @@ def reproduce(
         methods = list(methods or fam.methods)
         specs = [RunSpec(m, m) for m in methods]
     seeds = list(base.train_seeds if seeds is None else seeds)
-    runs = train_runs(base, specs, seeds, data_dir=data_dir, out=out, config_name=config,
-                      progress=progress)
     if train_only:
+        train_runs(base, specs, seeds, data_dir=data_dir, out=out, config_name=config,
+                   progress=progress)
         return []
     names = [spec.name for spec in specs]
     per_seed = []
-    for seed in seeds:
+    for seed in seeds:  # each seed evaluated once trained, so that parts finish early
+        runs = train_runs(base, specs, [seed], data_dir=data_dir, out=out,
+                          config_name=config, progress=progress)
         root = Path(out) / f"seed{seed}"
         saved = root / "eval" / "results.json"
         if saved.is_file():

@@ -318,6 +318,87 @@ def _tail(results: dict, cell: dict, split: str, metric: str) -> float:
     return float((tasks > np.asarray(zero, np.float64)).mean())
 
 
+def _cell(results: dict, name: str, split: str, n, metric: str = "evd_test_hard") -> list:
+    return results["methods"][name]["splits"][split][str(n)][metric]
+
+
+def bars(results: dict) -> list[str]:
+    """The SpriteWorld issue's bars and the paper's findings, each read off the results
+    (test-environment hard EVD, seed means) and marked met or missed with its figures."""
+    demos = [str(n) for n in results["demos"]]
+    names = list(results["methods"])
+    if "mandril" not in names:
+        return ["(no run named mandril in these results)"]
+    base = [n for n in HEADLINE_METHODS if n in names and n != "mandril"]
+    cond = [n for n in ("democond", "lstm") if n in names]
+    out = []
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "missed"
+
+    first, five, last = demos[0], next((n for n in demos if int(n) >= 5), demos[-1]), demos[-1]
+    for split in TEST_SPLITS:
+        m = _cell(results, "mandril", split, first)[0]
+        parts, ok = [], True
+        for b in base:
+            diff = per_task(results, b, split, first) - per_task(results, "mandril", split, first)
+            mean, low, high = evaluate.interval(diff)
+            below = _cell(results, b, split, first)[0] > m and low > 0
+            ok &= below
+            parts.append(f"{b} {_cell(results, b, split, first)[0]:.2f} (diff {mean:+.2f}, "
+                         f"CI {low:+.2f} to {high:+.2f})")
+        out.append(f"[{mark(ok)}] {split}, {_demos(first)}: MandRIL {m:.2f} below every "
+                   f"baseline with the paired CI above 0: " + "; ".join(parts))
+    for split in TEST_SPLITS:
+        m = _cell(results, "mandril", split, five)[0]
+        oracle = results["references"][split]["goal_unknown_oracle_test"][0]
+        out.append(f"[{mark(m < oracle)}] {split}, {_demos(five)}: MandRIL {m:.2f} below the "
+                   f"goal-unknown oracle's {oracle:.2f}")
+    for split in TEST_SPLITS:
+        zero = results["references"][split]["zero_test"][0]
+        for c in cond:
+            one, many = (_cell(results, c, split, n)[0] for n in (first, last))
+            out.append(f"[{mark(many < one and many < zero)}] {split}: {c} uses its demos: "
+                       f"{_demos(last)} {many:.2f} below {_demos(first)} {one:.2f} and the "
+                       f"zero reward's {zero:.2f}")
+    cells = [_cell(results, name, split, n)[0] for name in names for split in TEST_SPLITS
+             for n in demos]
+    finite = bool(np.isfinite(cells).all())
+    diverged = sum(per["splits"][split][n].get("diverged", 0) for per in results["methods"].values()
+                   for split in TEST_SPLITS for n in demos)
+    out.append(f"[{mark(finite)}] every test-environment cell is finite "
+               f"({diverged} seed-task adaptations hit a non-finite step and kept their last "
+               "finite reward)")
+    if "scratch" in names:
+        per = results["methods"]["scratch"]
+        cap = per["config"].get("scratch_steps")
+        picked = [s for n in demos for s in np.ravel(per["chosen_steps"][n])]
+        out.append(f"[{mark(cap is not None and max(picked) < cap)}] scratch's picked step "
+                   f"counts ({min(picked)}-{max(picked)}) are below its cap of {cap}")
+    # The paper's findings, as the same figures read them.
+    best = {n: min(names, key=lambda k, n=n: np.mean(
+        [_cell(results, k, sp, n)[0] for sp in TEST_SPLITS])) for n in demos}
+    few = [n for n in demos if int(n) <= 3]
+    out.append(f"[{mark(all(best[n] == 'mandril' for n in few))}] paper: MandRIL is best "
+               "at few demos: lowest mean (both splits averaged) at " + ", ".join(
+                   f"{_demos(n)}: {best[n]}" for n in few))
+    for c in cond:
+        curve = [np.mean([_cell(results, c, sp, n)[0] for sp in TEST_SPLITS]) for n in demos]
+        gaps = [np.mean([_cell(results, c, sp, n)[0] - _cell(results, "mandril", sp, n)[0]
+                         for sp in TEST_SPLITS]) for n in demos]
+        out.append(f"[{mark(curve[-1] < curve[0] and gaps[-1] < gaps[0])}] paper: {c} "
+                   "improves with demos and closes on MandRIL (the paper: overfits until "
+                   "about 10 demos): EVD " + ", ".join(
+                       f"{n}: {v:.2f}" for n, v in zip(demos, curve, strict=True)))
+    if "scratch" in names:
+        gaps = [np.mean([_cell(results, "scratch", sp, n)[0] - _cell(results, "mandril", sp, n)[0]
+                         for sp in TEST_SPLITS]) for n in demos]
+        out.append(f"[{mark(gaps[-1] < gaps[0])}] paper: scratch catches up only at 20 or "
+                   "more demos: scratch minus MandRIL " + ", ".join(
+                       f"{n}: {g:+.2f}" for n, g in zip(demos, gaps, strict=True)))
+    return out
+
+
 def meta_val_score(per: dict, demos: list) -> float:
     """A method's mean over `demos` of its seed-mean meta-val hard EVD at its picked step
     size and count (docs/protocol.md, rule 5)."""
@@ -586,6 +667,8 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         table(results, "evd_train_hard", markdown=True),
         "## Test environment, soft policy",
         table(results, "evd_test_soft", markdown=True),
+        "## The bars, read off these results",
+        "\n".join(f"- {line}" for line in bars(results)),
         "## What validation picked",
         "```\n" + d_tr_rule(results) + "\n\n" + picks(results) + "\n" + PICKS_LEGEND
         + "\n```",
