@@ -196,3 +196,6 @@ def test_show_draws_a_map_and_a_panorama(houses_data, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="env 99"):
         show.show_environment(houses_data, out, split="unseen", env=99)
+    for state in (-1, 99_999_999):  # -1 is not "the last state"
+        with pytest.raises(ValueError, match=rf"--state must lie in \[0, \d+\) .* got {state}"):
+            show.show_environment(houses_data, out, split="unseen", env=1, state=state)

@@ -184,6 +184,25 @@ def test_bad_runs_get_clear_errors_and_leave_no_run_directory(data_dir, tmp_path
                           progress=False)
     # It was finished: the stored summary comes back and nothing is trained again.
     assert summary == json.loads((tmp_path / "z" / "summary.json").read_text())
+    # Seeds and the tuned rates only say which runs `reproduce` makes: no difference.
+    train.train("pretrain", _cfg(meta_steps=1, seeds=[0, 5], cond_outer_lrs=[1e-3]),
+                data_dir=str(data_dir), out=str(tmp_path / "z"), resume=True, progress=False)
+    # A damaged checkpoint names the run, the checkpoint and its step, and what to do.
+    damaged = tmp_path / "damaged"
+    shutil.copytree(tmp_path / "z", damaged)
+    for f in (damaged / "checkpoints" / "best").rglob("*"):
+        if f.is_file() and f.stat().st_size > 16 and f.suffix != ".json":
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"the best checkpoint \(step 1\) cannot be read .*"
+                                         r"evaluate the latest one if it is intact"):
+        train.load_params(str(damaged), "best")
+    assert train.load_params(str(damaged), "latest")[0] == "pretrain"  # the other is intact
+    (damaged / "run.json").write_text('{"method": "pretrain", "config"')
+    with pytest.raises(ValueError, match="run.json is damaged"):
+        train.load_params(str(damaged))
+    (damaged / "run.json").write_text('{"method": 3, "config": {}}')
+    with pytest.raises(ValueError, match="needs a 'method' string"):
+        train.load_params(str(damaged))
     with pytest.raises(ValueError, match="batch_size"):
         train.train("mandril", _cfg(batch_size=64), data_dir=str(data_dir),
                     out=str(tmp_path / "w"))
@@ -624,6 +643,21 @@ def test_pooled_seeds_give_bootstrap_intervals_and_the_page_and_json_agree(tmp_p
     assert csv_rows[0].endswith("ci_low,ci_high,per_seed") and len(csv_rows[1].split(";")) == 3
     with pytest.raises(ValueError, match="differ in demos"):
         evaluate.pool_seeds([per_seed[0], {**per_seed[1], "demos": [1]}])
+    # A results file with fields of the wrong type is refused by field, in one line.
+    assert report.load_results(tmp_path / "all")["seeds"] == [0, 1, 2]
+    for field, mutate in {
+            "'demos' must be a list of ints": lambda r: r.update(demos="1,2"),
+            "methods.scratch must be an object": lambda r: r["methods"].update(scratch=[1]),
+            r"methods.scratch.splits.test_new_sprites.2.evd_test_hard must be \[mean, ci\]":
+                lambda r: r["methods"]["scratch"]["splits"]["test_new_sprites"]["2"].update(
+                    evd_test_hard="x"),
+            "references.test_new_sprites must be an object":
+                lambda r: r["references"].update(test_new_sprites=[])}.items():
+        bad = json.loads(json.dumps(pooled))
+        mutate(bad)
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=field):
+            report.load_results(tmp_path / "bad.json")
 
 
 def test_the_d_tr_rule_reads_meta_val_at_each_seeds_pick():
@@ -836,3 +870,27 @@ def test_the_spriteworld_reproduce_command_trains_every_seed_pools_and_resumes(
     assert "training" not in capsys.readouterr().out.replace("training took", "")
     assert json.loads((out / "eval-all" / "results.json").read_text())["methods"] == \
         pooled["methods"]
+
+
+def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
+    from jmandril import cli
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    before = sorted(tmp_path.rglob("*"))
+    cases = {
+        ("train", "--method", "mandril", "--data", "nowhere", "--out", str(a_file)):
+            f"--out {a_file} is a file; give a directory.",
+        ("show", "sprites", "--out", str(tmp_path)):
+            f"--out {tmp_path} is a directory; give a file's path",
+        ("show", "sprites", "--out", str(a_file / "x.png")):
+            f"lies under {a_file}, which is a file.",
+        ("evaluate", "run", "--data", "nowhere", "--out", str(a_file / "deep" / "eval")):
+            f"lies under {a_file}, which is a file.",
+        ("table", str(tmp_path), "--page", str(tmp_path)): "--page",
+    }
+    for argv, message in cases.items():
+        assert cli.main(list(argv)) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and err.count("\n") == 1, err
+    assert sorted(tmp_path.rglob("*")) == before  # nothing written

@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
     first = Path(args.out) / f"seed{seeds[0]}" / f"mandril_{cfg.spriteworld.d_tr}"
-    report.plot_rewards(str(first), args.data, str(out / "rewards.png"))
+    report.plot_rewards(str(first), args.data, str(out / "rewards.png"), demos=min(5, max(demos)))
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))

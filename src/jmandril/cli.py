@@ -499,6 +499,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from jmandril.io import check_output
+
+        # Output paths are checked before any work: nothing runs toward an unwritable one.
+        if getattr(args, "out", None):
+            check_output(args.out, "file" if args.command == "show" else "dir")
+        if getattr(args, "page", None):
+            check_output(args.page, "file", "--page")
         args.func(args)
     except (ValueError, TypeError, OSError, RuntimeError) as err:
         # Bad input, unwritable paths and stopped runs end with one clear line, not a

@@ -35,6 +35,28 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             os.remove(tmp)
 
 
+def check_output(path: str | os.PathLike, kind: str, what: str = "--out") -> None:
+    """Checks, before any work, that `path` can be written as a "file" or a "dir":
+    not the other kind where it exists, under no file, and in a writable directory.
+    Raises ValueError (or PermissionError) with one line that names the path."""
+    if kind not in ("file", "dir"):
+        raise ValueError(f"kind must be 'file' or 'dir', got {kind!r}.")
+    path = Path(path)
+    if path.exists():
+        if kind == "file" and path.is_dir():
+            raise ValueError(f"{what} {path} is a directory; give a file's path, such as "
+                             f"{path / 'out.png'}.")
+        if kind == "dir" and not path.is_dir():
+            raise ValueError(f"{what} {path} is a file; give a directory.")
+    parent = path if kind == "dir" and path.is_dir() else path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{what} {path} lies under {parent}, which is a file.")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"{what} {path}: cannot write in {parent} (permission denied).")
+
+
 def write_json(path: str | os.PathLike, obj) -> None:
     """Writes `obj` as JSON atomically."""
     with atomic_path(path) as tmp:

@@ -43,9 +43,43 @@ def read_results(path: str | Path, env: str | None = None) -> dict:
         missing = [f"references for {s}" for s in splits if s not in results["references"]]
     if missing:
         raise ValueError(f"{path} is not a jmandril results file (no {', '.join(missing)}).")
+    bad = _results_type_errors(results, splits)
+    if bad:
+        raise ValueError(f"{path} is not a jmandril results file: {bad}.")
     if env is not None and found != env:
         raise ValueError(f"{path} holds {found} results; this needs {env} results.")
     return results
+
+
+def _results_type_errors(results: dict, splits) -> str | None:
+    """The first field of a results file whose type is wrong, said in words."""
+    demos = results["demos"]
+    if not isinstance(demos, list) or not all(isinstance(n, int) and not isinstance(n, bool)
+                                              for n in demos):
+        return f"'demos' must be a list of ints, got {demos!r}"
+    if not isinstance(results["methods"], dict):
+        return f"'methods' must be an object, got {type(results['methods']).__name__}"
+    for name, per in results["methods"].items():
+        if not isinstance(per, dict) or not isinstance(per.get("splits"), dict):
+            return f"methods.{name} must be an object with a 'splits' object"
+        for split, cells in per["splits"].items():
+            if not isinstance(cells, dict) or not all(isinstance(c, dict) for c in cells.values()):
+                return f"methods.{name}.splits.{split} must map demo counts to objects"
+            for n, cell in cells.items():
+                for k, v in cell.items():
+                    if k.startswith(("tasks_", "curve_", "per_seed_", "ci_", "tail_")) or \
+                            k.startswith("diverged"):
+                        continue
+                    if not (isinstance(v, list) and len(v) == 2 and all(
+                            isinstance(x, (int, float)) or x is None for x in v)):
+                        return (f"methods.{name}.splits.{split}.{n}.{k} must be [mean, ci], "
+                                f"got {v!r}")
+    for split in splits:
+        refs = results["references"].get(split) if isinstance(results["references"], dict) \
+            else None
+        if not isinstance(refs, dict):
+            return f"references.{split} must be an object"
+    return None
 
 
 def load_results(path: str | Path) -> dict:

@@ -344,8 +344,18 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     run_file = run_dir / "run.json"
     if not run_file.is_file():
         raise ValueError(f"{run_dir} is not a jmandril run directory (no run.json).")
-    meta = json.loads(run_file.read_text())
+    try:
+        meta = json.loads(run_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{run_file} is damaged ({err}); it cannot be evaluated or "
+                         "resumed: retrain into a fresh directory.") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict) \
+            or not isinstance(meta.get("method"), str):
+        raise ValueError(f"{run_file} is not a jmandril run file (it needs a 'method' string "
+                         "and a 'config' object).")
     cfg = config_lib.from_dict(meta["config"], source=str(run_file))
+    if meta["method"] not in family_lib.get(cfg.env).methods:
+        raise ValueError(f"{run_file}: unknown method {meta['method']!r} for env {cfg.env!r}.")
     manager = ocp.CheckpointManager((run_dir / "checkpoints" / which).resolve())
     step = manager.latest_step()
     if step is None:
@@ -355,7 +365,16 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
     tx = make_optimizer(cfg)
     target = {"params": template, "opt_state": tx.init(template),
               "best_evd": jnp.asarray(0.0, jnp.float32)}
-    return meta["method"], cfg, manager.restore(step, args=ocp.args.StandardRestore(target))
+    try:
+        state = manager.restore(step, args=ocp.args.StandardRestore(target))
+    except Exception as err:  # orbax and tensorstore raise many kinds on damaged files
+        first = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
+        other = "latest" if which == "best" else "best"
+        raise ValueError(
+            f"{run_dir}: the {which} checkpoint (step {step}) cannot be read ({first}); "
+            f"evaluate the {other} one if it is intact, resume the run from latest "
+            f"(`jmandril train ... --resume`), or retrain.") from None
+    return meta["method"], cfg, state
 
 
 def load_params(run_dir: str, which: str = "best"):

@@ -41,6 +41,10 @@ def show_environment(data: str | os.PathLike, out: str | os.PathLike, *, split: 
     spec = task_lib.TaskSpec(int(envs.kind[env]), int(envs.room[env]), int(envs.obj[env]))
     height, width = house.shape
     poses = 4 * height * width
+    states = poses * task_lib.NUM_HELD  # (held, cell, heading)
+    if state is not None and not 0 <= state < states:
+        raise ValueError(f"--state must lie in [0, {states}) for {split} env {env} (house "
+                         f"{hi}: {height}x{width} cells x 4 headings x what is held), got {state}.")
     pal = palette()
     cell_cls = np.where(house.cls == C.VOID,
                         C.ROOM_BASE + house.room_types[np.maximum(house.room, 0)], house.cls)
