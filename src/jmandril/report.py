@@ -46,6 +46,10 @@ def read_results(path: str | Path, env: str | None = None) -> dict:
     bad = _results_type_errors(results, splits)
     if bad:
         raise ValueError(f"{path} is not a jmandril results file: {bad}.")
+    # Files are written with sorted keys; tables list the methods in a fixed order.
+    rank = {name: i for i, name in enumerate(ORDER)}
+    results["methods"] = dict(sorted(results["methods"].items(),
+                                     key=lambda kv: rank.get(kv[0].split(":")[0], len(rank))))
     if env is not None and found != env:
         raise ValueError(f"{path} holds {found} results; this needs {env} results.")
     return results
@@ -107,7 +111,12 @@ Row = tuple[str, list[list[Cell]], bool]
 
 # How `table(markdown=True)` names each method (the results key otherwise).
 LABELS = {"mandril": "MandRIL", "pretrain": "pre-train + fine-tune", "scratch": "scratch",
-          "democond": "demo-conditional", "lstm": "LSTM-conditional"}
+          "democond": "demo-conditional", "lstm": "LSTM-conditional",
+          "mandril_demos": "MandRIL, D_tr = sampled demos",
+          "mandril_expert": "MandRIL, D_tr = expert visitations"}
+# The order tables list methods in (others follow, in their stored order).
+ORDER = ("mandril", "mandril_expert", "mandril_demos", "pretrain", "democond", "lstm",
+         "scratch")
 REF_LABELS = {"zero": "zero reward", "goal_unknown_oracle": "goal-unknown oracle",
               "true": "true reward"}
 # What the tables' words mean, printed under them.
@@ -420,15 +429,17 @@ def bars(results: dict) -> list[str]:
         curve = [np.mean([_cell(results, c, sp, n)[0] for sp in TEST_SPLITS]) for n in demos]
         gaps = [np.mean([_cell(results, c, sp, n)[0] - _cell(results, "mandril", sp, n)[0]
                          for sp in TEST_SPLITS]) for n in demos]
-        out.append(f"[{mark(curve[-1] < curve[0] and gaps[-1] < gaps[0])}] paper: {c} "
-                   "improves with demos and closes on MandRIL (the paper: overfits until "
-                   "about 10 demos): EVD " + ", ".join(
+        out.append(f"[{mark(curve[-1] < curve[0] and gaps[0] > 0 and gaps[-1] < gaps[0])}] "
+                   f"paper: {c} trails MandRIL at {_demos(first)} and improves with demos "
+                   "(the paper: overfits until about 10 demos): EVD " + ", ".join(
                        f"{n}: {v:.2f}" for n, v in zip(demos, curve, strict=True)))
     if "scratch" in names:
         gaps = [np.mean([_cell(results, "scratch", sp, n)[0] - _cell(results, "mandril", sp, n)[0]
                          for sp in TEST_SPLITS]) for n in demos]
-        out.append(f"[{mark(gaps[-1] < gaps[0])}] paper: scratch catches up only at 20 or "
-                   "more demos: scratch minus MandRIL " + ", ".join(
+        fewer = [g for n, g in zip(demos, gaps, strict=True) if int(n) < 20]
+        ok = bool(fewer) and min(fewer) > 0 and gaps[-1] < gaps[0]
+        out.append(f"[{mark(ok)}] paper: scratch trails MandRIL below 20 demos and catches "
+                   "up with more: scratch minus MandRIL " + ", ".join(
                        f"{n}: {g:+.2f}" for n, g in zip(demos, gaps, strict=True)))
     return out
 
