@@ -894,3 +894,48 @@ def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and err.count("\n") == 1, err
     assert sorted(tmp_path.rglob("*")) == before  # nothing written
+
+
+def _bad_values(tp) -> list:
+    """Values of the wrong type for a config field of type `tp` (every one must be
+    refused), from a small hand-rolled generator: the corpus of type errors."""
+    import typing
+
+    if typing.get_origin(tp) is tuple:
+        return [3, "x", ["x"], [True], {"a": 1}]
+    return {int: ["x", 1.5, True, [1], None], float: ["x", True, [0.1], None],
+            bool: ["no", 1, 0.0, None], str: [3, True, ["x"], None]}[tp]
+
+
+def test_every_config_key_refuses_values_of_the_wrong_type_in_one_line(tmp_path, capsys):
+    import typing
+
+    from jmandril import cli
+
+    cases = []
+    for cls, prefix in ((config.Config, ""), (config.SpriteWorldConfig, "spriteworld."),
+                        (config.HousesConfig, "houses.")):
+        for name, tp in typing.get_type_hints(cls).items():
+            if dataclasses.is_dataclass(tp):
+                continue
+            cases += [(prefix + name, bad) for bad in _bad_values(tp)]
+    # And values of the right type out of range, per key that has a range.
+    cases += [("batch_size", 0), ("meta_steps", -1), ("outer_lr", 0.0), ("inner_lr", 1e999),
+              ("l2", -0.1), ("clip_norm", float("nan")), ("task_chunk", 3), ("env", "gym"),
+              ("task_map", "pmap"), ("seeds", [0, 0]), ("seeds", [-1]),
+              ("scratch_score_steps", [0, 999]), ("adapt_lrs", [0.1, -0.1]),
+              ("spriteworld.widths", [4, 4, 0, 4]), ("spriteworld.d_tr", "all"),
+              ("spriteworld.cond_demos", [0, 3]), ("spriteworld.train_demos_max", -1),
+              ("houses.momentum", 1.0), ("houses.bc_lr", 0.0), ("seed", -1)]
+    assert len(cases) > 150
+    out = tmp_path / "run"
+    for key, bad in cases:
+        value = json.dumps(bad) if bad is not None else "null"
+        name = "houses_cpu" if key.startswith("houses.") else "cpu"
+        code = cli.main(["train", "--method", "mandril", "--config", name, "--data",
+                         str(tmp_path), "--out", str(out), "--set", f"{key}={value}"])
+        err = capsys.readouterr().err
+        assert code == 2, (key, bad)
+        assert err.count("\n") == 1 and "Traceback" not in err, (key, bad, err)
+        assert key.split(".")[-1] in err, (key, bad, err)  # the message names the key
+        assert not out.exists(), (key, bad)

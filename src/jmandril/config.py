@@ -225,6 +225,8 @@ def _check_values(c: Config) -> list[str]:
     if steps and (steps != sorted(set(steps)) or steps[0] < 0 or steps[-1] > c.scratch_steps):
         out.append(f"scratch_score_steps must be increasing step counts in [0, scratch_steps "
                    f"= {c.scratch_steps}], got {steps}")
+    if c.seed < 0:
+        out.append(f"seed must be an int >= 0, got {c.seed}")
     if len(set(c.seeds)) != len(c.seeds) or any(s < 0 for s in c.seeds):
         out.append(f"seeds must be distinct ints >= 0, got {list(c.seeds)}")
     if c.env not in ENVS:
@@ -352,6 +354,9 @@ def parse_overrides(items: list[str] | None) -> dict:
             parsed = json.loads(value)
         except json.JSONDecodeError:
             parsed = value
+        if parsed is None:  # load() reads None as "not given": it would be ignored
+            raise ConfigError(f"--set {key}=null gives {key} no value; give one (the config "
+                              "file's value is used when --set is left out).")
         section, dot, name = key.partition(".")
         if dot:
             out.setdefault(section, {})
