@@ -939,3 +939,34 @@ def test_every_config_key_refuses_values_of_the_wrong_type_in_one_line(tmp_path,
         assert err.count("\n") == 1 and "Traceback" not in err, (key, bad, err)
         assert key.split(".")[-1] in err, (key, bad, err)  # the message names the key
         assert not out.exists(), (key, bad)
+
+
+def test_bad_command_line_values_get_one_line_and_exit_status_2(data_dir, tmp_path):
+    import subprocess
+    import sys
+
+    # In a subprocess: argparse's own refusals exit the interpreter.
+    d = str(data_dir)
+    png = str(tmp_path / "x.png")
+    cases = {
+        ("show", "spriteworld", d, "--out", png, "--tasks", "0"): "--tasks: must be an int >= 1",
+        ("show", "spriteworld", d, "--out", png, "--tasks", "999"): "--tasks must lie in [1, 4]",
+        ("show", "spriteworld", d, "--out", png, "--tasks", "x"): "got 'x'",
+        ("data", "spriteworld", "--out", str(tmp_path / "d"), "--seed", "-1"):
+            "--seed: must be an int >= 0",
+        ("data", "spriteworld", "--out", str(tmp_path / "d"), "--demos", "0"):
+            "--demos: must be an int >= 1",
+        ("bench", "meta-step", "--tasks", "0"): "--tasks: must be an int >= 1",
+        ("train", "--method", "mandril"): "required: --out",
+        ("train", "--method", "bc", "--out", str(tmp_path / "r")): "invalid choice",
+        ("evaluate", "r", "--data", d, "--demos", "1,x", "--out", str(tmp_path / "e")):
+            "--demos takes comma-separated counts",
+        ("nonsense",): "invalid choice",
+    }
+    for argv, message in cases.items():
+        proc = subprocess.run([sys.executable, "-m", "jmandril.cli", *argv],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, (argv, proc.stderr)
+        assert message in proc.stderr and proc.stderr.count("\n") == 1, (argv, proc.stderr)
+        assert "Traceback" not in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written

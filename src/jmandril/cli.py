@@ -303,6 +303,24 @@ class _Parser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", _HELP)
         super().__init__(*args, **kwargs)
 
+    def error(self, message: str):
+        # One line, like every other error (the usage is one `--help` away).
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _at_least(low: int):
+    """An argparse type: an int >= low, refused in one line that says so."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {value}")
+        return value
+    parse.__name__ = "count"  # argparse names the type in its messages
+    return parse
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="jmandril", description=__doc__)
@@ -313,9 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
     planner = bench_cases.add_parser(
         "planner", help="soft value iteration + visitations, 400 states, 8 actions, T=15")
     planner.add_argument(
-        "--tasks", type=int, default=1000, help="number of tasks sharing the dynamics"
+        "--tasks", type=_at_least(1), default=1000, help="number of tasks sharing the dynamics"
     )
-    planner.add_argument("--repeats", type=int, default=20, help="timed repeats (median)")
+    planner.add_argument("--repeats", type=_at_least(1), default=20, help="timed repeats (median)")
     planner.add_argument(
         "--imitation-occupancy",
         default=None,
@@ -329,16 +347,16 @@ def build_parser() -> argparse.ArgumentParser:
     data_envs = data.add_subparsers(dest="env", required=True)
     sw = data_envs.add_parser("spriteworld", help="SpriteWorld meta-train/val/test tasks")
     sw.add_argument("--out", required=True, help="directory to create (must not exist)")
-    sw.add_argument("--seed", type=int, default=0, help="the data set's seed")
-    sw.add_argument("--train-tasks", type=int, default=1000, help="meta-train tasks")
-    sw.add_argument("--val-tasks", type=int, default=32, help="meta-val tasks")
-    sw.add_argument("--test-tasks", type=int, default=32, help="per test split")
-    sw.add_argument("--demos", type=int, default=40, help="demos per environment")
+    sw.add_argument("--seed", type=_at_least(0), default=0, help="the data set's seed")
+    sw.add_argument("--train-tasks", type=_at_least(1), default=1000, help="meta-train tasks")
+    sw.add_argument("--val-tasks", type=_at_least(1), default=32, help="meta-val tasks")
+    sw.add_argument("--test-tasks", type=_at_least(1), default=32, help="per test split")
+    sw.add_argument("--demos", type=_at_least(1), default=40, help="demos per environment")
     sw.set_defaults(func=_data_spriteworld)
 
     hs = data_envs.add_parser("houses", help="Houses (the SUNCG stand-in) environments")
     hs.add_argument("--out", required=True, help="directory to create (must not exist)")
-    hs.add_argument("--seed", type=int, default=0, help="the data set's seed")
+    hs.add_argument("--seed", type=_at_least(0), default=0, help="the data set's seed")
     hs.add_argument("--small", action="store_true",
                     help="the test preset (48/12/12), the same as --preset small")
     hs.add_argument("--preset", default="paper", choices=("paper", "cpu", "small", "tiny"),
@@ -353,23 +371,23 @@ def build_parser() -> argparse.ArgumentParser:
     show_h.add_argument("--out", required=True, help="PNG to write")
     show_h.add_argument("--split", default="train", choices=["train", "test", "unseen"],
                         help="the split the environment is in")
-    show_h.add_argument("--env", type=int, default=0, help="the environment's index")
-    show_h.add_argument("--state", type=int, default=None,
+    show_h.add_argument("--env", type=_at_least(0), default=0, help="the environment's index")
+    show_h.add_argument("--state", type=_at_least(0), default=None,
                         help="state whose panorama to draw (default: the first demo's start)")
     show_h.set_defaults(func=_show_houses)
     show_sw = show_what.add_parser("spriteworld", help="example tasks of a data set")
     show_sw.add_argument("data", help="data set directory")
     show_sw.add_argument("--out", required=True, help="PNG to write")
     show_sw.add_argument("--split", default="meta_val", help="the split to draw from")
-    show_sw.add_argument("--tasks", type=int, default=4, help="how many tasks to draw")
+    show_sw.add_argument("--tasks", type=_at_least(1), default=4, help="how many tasks to draw")
     show_sw.set_defaults(func=_show_spriteworld)
     show_rw = show_what.add_parser("rewards", help="true cost vs learned rewards of a run")
     show_rw.add_argument("run", help="run directory")
     show_rw.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     show_rw.add_argument("--out", required=True, help="PNG to write")
     show_rw.add_argument("--split", default="test_new_positions", help="the split to draw from")
-    show_rw.add_argument("--tasks", type=int, default=3, help="how many tasks to draw")
-    show_rw.add_argument("--demos", type=int, default=5, help="demos to adapt on")
+    show_rw.add_argument("--tasks", type=_at_least(1), default=3, help="how many tasks to draw")
+    show_rw.add_argument("--demos", type=_at_least(1), default=5, help="demos to adapt on")
     show_rw.set_defaults(func=_show_rewards)
     show_sprites = show_what.add_parser("sprites", help="the sprite sheet")
     show_sprites.add_argument("--out", required=True, help="PNG to write")
@@ -377,24 +395,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     houses = bench_cases.add_parser(
         "houses", help="the Table 3 net over one house's states, and one Houses meta-step")
-    houses.add_argument("--size", type=int, default=12, help="house size (12: the paper preset)")
-    houses.add_argument("--tasks", type=int, default=4, help="environments in the meta-batch")
-    houses.add_argument("--inner-steps", type=int, default=3, help="inner SGD steps")
-    houses.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
+    houses.add_argument("--size", type=_at_least(1), default=12,
+                        help="house size (12: the paper preset)")
+    houses.add_argument("--tasks", type=_at_least(1), default=4,
+                        help="environments in the meta-batch")
+    houses.add_argument("--inner-steps", type=_at_least(1), default=3, help="inner SGD steps")
+    houses.add_argument("--repeats", type=_at_least(1), default=3, help="timed repeats (median)")
     houses.add_argument("--no-dense", action="store_true",
                         help="skip the dense one-hot convolution reference")
     houses.add_argument("--json", action="store_true", help="print one JSON line")
     houses.set_defaults(func=_bench_houses)
 
     meta = bench_cases.add_parser("meta-step", help="one second-order MandRIL meta-gradient")
-    meta.add_argument("--tasks", type=int, default=16, help="tasks in the meta-batch")
-    meta.add_argument("--inner-steps", type=int, nargs="+", default=[1],
+    meta.add_argument("--tasks", type=_at_least(1), default=16, help="tasks in the meta-batch")
+    meta.add_argument("--inner-steps", type=_at_least(1), nargs="+", default=[1],
                       help="inner SGD steps (one benchmark per value)")
-    meta.add_argument("--demos", type=int, default=1, help="demos per task")
-    meta.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
+    meta.add_argument("--demos", type=_at_least(1), default=1, help="demos per task")
+    meta.add_argument("--repeats", type=_at_least(1), default=5, help="timed repeats (median)")
     meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"],
                       help="how tasks are batched (`parallel.map_tasks`)")
-    meta.add_argument("--chunk", type=int, default=4,
+    meta.add_argument("--chunk", type=_at_least(0), default=4,
                       help="tasks per compiled call (0: the whole batch in one call)")
     meta.add_argument("--devices", default=None, metavar="N,N,...",
                       help="time the data-parallel step on each device count, e.g. 1,2,4,8 "
@@ -409,8 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="a shipped SpriteWorld config or a JSON file's path")
     batching.add_argument("--methods", default=None,
                           help="comma-separated (default: mandril,pretrain,democond,lstm)")
-    batching.add_argument("--tasks", type=int, default=32, help="meta-test tasks adapted at once")
-    batching.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
+    batching.add_argument("--tasks", type=_at_least(1), default=32,
+                          help="meta-test tasks adapted at once")
+    batching.add_argument("--repeats", type=_at_least(1), default=3, help="timed repeats (median)")
     batching.add_argument("--json", action="store_true", help="print one JSON line")
     batching.set_defaults(func=_bench_batching)
 
@@ -426,14 +447,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="data set (default data/spriteworld, or data/houses-cpu for a "
                          "config with env houses)")
     tr.add_argument("--resume", action="store_true", help="continue a killed run")
-    tr.add_argument("--meta-steps", type=int, default=None, help="override the config")
+    tr.add_argument("--meta-steps", type=_at_least(1), default=None, help="override the config")
     tr.add_argument("--devices", default="1",
                     help="devices sharing each meta-batch: a count or 'auto' (all)")
     tr.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                     help="multi-process run: the address of process 0")
-    tr.add_argument("--num-processes", type=int, default=1,
+    tr.add_argument("--num-processes", type=_at_least(1), default=1,
                     help="multi-process run: how many processes take part")
-    tr.add_argument("--process-id", type=int, default=None,
+    tr.add_argument("--process-id", type=_at_least(0), default=None,
                     help="multi-process run: this process's index in [0, num-processes)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config key (VALUE is JSON; a section's key is "
@@ -462,9 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--scratch-lrs", default=None, metavar="LR,LR,...",
                     help="SpriteWorld: Adam step sizes scratch tries on meta-val (default: "
                          "the config's scratch_lrs, else scratch_lr)")
-    ev.add_argument("--eval-envs", type=int, default=0,
+    ev.add_argument("--eval-envs", type=_at_least(0), default=0,
                     help="score the first N tasks of each test split (0: all)")
-    ev.add_argument("--seed", type=int, default=None,
+    ev.add_argument("--seed", type=_at_least(0), default=None,
                     help="seed of the untrained baselines' inits (default: the first run's "
                          "config seed)")
     ev.set_defaults(func=_evaluate)
@@ -491,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo_cases = demo.add_subparsers(dest="case", required=True)
     demo_planner = demo_cases.add_parser("planner", help="plan on a toy grid, draw a PNG")
     demo_planner.add_argument("--out", default="runs/planner-demo", help="output directory")
-    demo_planner.add_argument("--seed", type=int, default=0, help="sampling seed")
+    demo_planner.add_argument("--seed", type=_at_least(0), default=0, help="sampling seed")
     demo_planner.set_defaults(func=_demo_planner)
     return parser
 

@@ -48,7 +48,8 @@ def show_dataset(
     """Draws, for a few tasks, the image, the true cost, expert visitations and demos."""
     plt = _pyplot()
     data = dataset_lib.load_split(root, split)
-    tasks = min(tasks, data.num_tasks)
+    if not 1 <= tasks <= data.num_tasks:
+        raise ValueError(f"--tasks must lie in [1, {data.num_tasks}] for {split}, got {tasks}.")
     fig, axes = plt.subplots(tasks, 4, figsize=(11, 2.8 * tasks), squeeze=False)
     for row in range(tasks):
         img = data.image[row, 0]
