@@ -418,7 +418,7 @@ def to_csv(results: dict) -> str:
         for split, cells in per["splits"].items():
             for n, metrics in cells.items():
                 for metric, v in metrics.items():
-                    if not (isinstance(v, list) and len(v) == 2) or metric.startswith(
+                    if not (isinstance(v, (list, tuple)) and len(v) == 2) or metric.startswith(
                             ("tasks_", "prior_", "curve_", "ci_", "per_seed_")):
                         continue
                     low, high = metrics.get(f"ci_{metric}", (v[0] - v[1], v[0] + v[1]))

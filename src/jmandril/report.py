@@ -74,7 +74,7 @@ def _results_type_errors(results: dict, splits) -> str | None:
                     if k.startswith(("tasks_", "curve_", "per_seed_", "ci_", "tail_")) or \
                             k.startswith("diverged"):
                         continue
-                    if not (isinstance(v, list) and len(v) == 2 and all(
+                    if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(
                             isinstance(x, (int, float)) or x is None for x in v)):
                         return (f"methods.{name}.splits.{split}.{n}.{k} must be [mean, ci], "
                                 f"got {v!r}")
