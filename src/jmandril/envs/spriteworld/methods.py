@@ -111,9 +111,7 @@ def cond_inputs(image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
     """A conditional method's inputs: the scored environment's image [80, 80, 3], the
     demos' environment image [80, 80, 3] (uint8), its demos [N, T+1] and their weights
     [N] (None: uniform)."""
-    if weights is None:
-        weights = jnp.full((demo_states.shape[0],), 1.0 / demo_states.shape[0], jnp.float32)
-    return (image, demo_image, demo_states, weights)
+    return (image, demo_image, demo_states, nets.demo_weights(demo_states, weights))
 
 
 def reward_fn(method: str, cfg: Config):
