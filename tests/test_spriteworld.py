@@ -248,7 +248,8 @@ def test_loading_rejects_corrupt_old_and_foreign_data(data_dir, tmp_path,
     arrays = dict(np.load(bad_values / "meta_val.npz"))
     arrays["demo_actions"] = arrays["demo_actions"] + 8
     dataset._write_npz(bad_values / "meta_val.npz", arrays)
-    with pytest.raises(sw.DataError, match="demo_actions out of"):
+    with pytest.raises(sw.DataError,
+                       match=r"demo_actions holds values in \[8, 15\], outside \[0, 7\]"):
         sw.load_split(bad_values, "meta_val", verify_hash=False)
 
 

@@ -464,6 +464,9 @@ def evaluate_runs(
         fam.read_manifest(data_dir)
     except DataError as err:
         raise DataError(f"these are {env} runs; {err}") from err
+    # Every split it reads is checked in full before any work, so a damaged one stops
+    # the evaluation before anything is computed or cached.
+    fam.check_data(data_dir, (fam.scoring.val_split, *fam.scoring.test_splits))
     if demos is None:
         demos = list(fam.scoring.default_demos) or [fam.scoring.max_demos(
             fam.scoring.load(data_dir, fam.scoring.val_split, entries[0].cfg, 0))]

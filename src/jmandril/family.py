@@ -88,6 +88,9 @@ class Family:
         one meta-batch slot's loss, its task drawn inside `jit` from its stratum.
       validate: (method, cfg, params, val) -> the validation score (lower is better).
       scoring: how meta-test adapts and scores (`Scoring`).
+      check_data: (data_dir, splits) -> None; reads and checks those splits in full
+        (checksum, shapes, dtypes, ranges), so that evaluation refuses a damaged data
+        set before any work; raises `io.DataError`.
     """
 
     name: str
@@ -101,6 +104,7 @@ class Family:
     slot_loss: Callable[[str, Config], SlotLoss]
     validate: Callable[[str, Config, chex.ArrayTree, Split], float]
     scoring: Scoring
+    check_data: Callable[[str, tuple[str, ...]], None] = lambda data_dir, splits: None
 
 
 def get(env: str) -> Family:

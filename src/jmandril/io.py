@@ -4,6 +4,7 @@ deterministic, row-readable npz archives for data sets."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import io
 import json
@@ -132,6 +133,8 @@ def read_npz_rows(path: Path, rows: np.ndarray | None) -> dict[str, np.ndarray]:
             shape, fortran, dtype = read_header(f)
             if fortran or dtype.hasobject:
                 raise ValueError(f"member {info.filename} is not a C-ordered plain array")
+            if not shape or (np.size(rows) and shape[0] <= np.max(rows)):
+                raise ValueError(f"member {info.filename} has shape {shape}, too few rows")
             mapped = np.memmap(path, dtype, "r", offset=f.tell(), shape=shape)
             out[info.filename.removesuffix(".npy")] = np.asarray(mapped[rows])
             del mapped
@@ -146,7 +149,7 @@ class DataError(ValueError):
 
 def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
                   command: str, fields: dict | None = None,
-                  split_fields: dict | None = None) -> dict:
+                  split_fields: dict | None = None, splits: tuple[str, ...] = ()) -> dict:
     """Reads and checks a data set's manifest.json; raises DataError naming the problem.
 
     Args:
@@ -155,6 +158,7 @@ def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
       command: the CLI that regenerates it ("jmandril data spriteworld").
       fields: top-level key -> the type it must have (ints are not bools).
       split_fields: key -> type, for every entry of the manifest's "splits" object.
+      splits: the entries "splits" must hold (a data set is whole or refused).
     """
     root = Path(root)
     hint = f"regenerate it with `{command} --out {root}`"
@@ -163,18 +167,22 @@ def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
         raise DataError(f"{root} is not a {name} data set (no manifest.json); {hint}.")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DataError(f"{path} is corrupt ({err}); {hint}.") from err
     if not isinstance(manifest, dict) or manifest.get("format") != fmt:
         raise DataError(f"{path} is not a {fmt} manifest; {hint}.")
-    if manifest.get("version") != version:
-        raise DataError(f"{root} has format version {manifest.get('version')!r}, this jmandril "
+    found = manifest.get("version")
+    if type(found) is not int or found != version:  # True == 1, but is no version
+        raise DataError(f"{root} has format version {found!r}, this jmandril "
                         f"reads version {version!r}; {hint}.")
     _check_fields(manifest, fields or {}, path, hint)
     if split_fields:
         _check_fields(manifest, {"splits": dict}, path, hint)
         if not manifest["splits"]:
             raise DataError(f"{path}: splits is empty; {hint}.")
+        missing = [s for s in splits if s not in manifest["splits"]]
+        if missing:
+            raise DataError(f"{path}: splits.{missing[0]} is missing; {hint}.")
         for split, entry in manifest["splits"].items():
             if not isinstance(entry, dict):
                 raise DataError(f"{path}: splits.{split} must be an object, got "
@@ -184,13 +192,54 @@ def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
 
 
 def _check_fields(obj: dict, fields: dict, path: Path, hint: str, prefix: str = "") -> None:
-    for key, tp in fields.items():
+    """fields: key -> a type, or (type, low) / (type, low, high) for a number in a range
+    (inclusive); ints are not bools, and a float field takes any finite number."""
+    for key, spec in fields.items():
+        tp, *bounds = spec if isinstance(spec, tuple) else (spec,)
         if key not in obj:
             raise DataError(f"{path}: {prefix}{key} is missing; {hint}.")
         value = obj[key]
         ok = (isinstance(value, tp) and not (tp is int and isinstance(value, bool))
               if tp is not float else
-              isinstance(value, (int, float)) and not isinstance(value, bool))
+              isinstance(value, (int, float)) and not isinstance(value, bool)
+              and np.isfinite(value))
         if not ok:
             raise DataError(f"{path}: {prefix}{key} must be {getattr(tp, '__name__', tp)}, got "
                             f"{value!r}; {hint}.")
+        low, high = (list(bounds) + [None, None])[:2]
+        if (low is not None and value < low) or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in [{low}, {high}]"
+            raise DataError(f"{path}: {prefix}{key} must be {span}, got {value!r}; {hint}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Member:
+    """What one npz member must be: its shape, dtype and (optionally) value range,
+    inclusive; float members must also be finite."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    low: float | None = None
+    high: float | None = None
+
+
+def check_members(path: Path, arrays: dict[str, np.ndarray], layout: dict[str, Member],
+                  hint: str) -> None:
+    """Checks that `arrays` (read from `path`) hold every member of `layout` with its
+    shape, dtype and range; raises DataError naming the file and the member."""
+    missing = sorted(set(layout) - set(arrays))
+    if missing:
+        raise DataError(f"{path} lacks arrays {missing}; {hint}.")
+    for name, want in layout.items():
+        a = arrays[name]
+        if a.shape != tuple(want.shape) or a.dtype != np.dtype(want.dtype):
+            raise DataError(f"{path}: {name} has shape {a.shape} {a.dtype}, expected "
+                            f"{tuple(want.shape)} {np.dtype(want.dtype)}; {hint}.")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise DataError(f"{path}: {name} holds values that are not finite; {hint}.")
+        if a.size == 0 or (want.low is None and want.high is None):
+            continue
+        lo, hi = a.min(), a.max()
+        if (want.low is not None and lo < want.low) or (want.high is not None and hi > want.high):
+            raise DataError(f"{path}: {name} holds values in [{lo}, {hi}], outside "
+                            f"[{want.low}, {want.high}]; {hint}.")

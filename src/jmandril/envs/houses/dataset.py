@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import jax
@@ -195,11 +196,25 @@ def _stack(rows: list[dict]) -> dict[str, np.ndarray]:
 
 def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
-    return io_lib.read_manifest(
+    manifest = io_lib.read_manifest(
         root, fmt=FORMAT, version=VERSION, name="Houses", command="jmandril data houses",
-        fields={"seed": int, "files": dict, "num_houses": int, "house_size": int,
-                "horizon": int, "val_envs": int, "num_val_houses": int},
-        split_fields={"num_envs": int})
+        fields={"seed": (int, 0), "preset": str, "files": dict, "num_houses": (int, 1),
+                "house_size": (int, 3), "horizon": (int, 1), "val_envs": (int, 0),
+                "num_val_houses": (int, 0), "num_unseen_houses": (int, 0),
+                "discount": (float, 0.0, 1.0), "num_demos": (int, NUM_DEMOS, NUM_DEMOS),
+                "num_classes": (int, C.NUM_CLASSES, C.NUM_CLASSES)},
+        split_fields={"num_envs": (int, 1), "pick": (int, 0),
+                      "expert_success": (float, 0.0, 1.0)}, splits=SPLITS)
+    path = Path(root) / "manifest.json"
+    for name in ("houses.npz", *(f"{s}.npz" for s in SPLITS)):
+        if name not in manifest["files"]:
+            raise DataError(f"{path}: files.{name} is missing; regenerate it with "
+                            f"`jmandril data houses --out {root}`.")
+    for name, digest in manifest["files"].items():
+        if not isinstance(digest, str):
+            raise DataError(f"{path}: files.{name} must be str (a sha256), got {digest!r}; "
+                            f"regenerate it with `jmandril data houses --out {root}`.")
+    return manifest
 
 
 def _load(root: Path, name: str, manifest: dict, verify_hash: bool) -> dict[str, np.ndarray]:
@@ -211,30 +226,33 @@ def _load(root: Path, name: str, manifest: dict, verify_hash: bool) -> dict[str,
         raise DataError(f"{path} does not match its checksum (truncated or corrupt); {hint}.")
     try:
         return read_npz_rows(path, None)
-    except (OSError, ValueError, EOFError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise DataError(f"{path} cannot be read ({err}); {hint}.") from err
 
 
+_Member = io_lib.Member
+
+
 def load_houses(root: str | os.PathLike, *, verify_hash: bool = True) -> dict[str, np.ndarray]:
-    """Loads houses.npz, checking its checksum, arrays and shapes."""
+    """Loads houses.npz, checking its checksum, arrays, shapes, dtypes and ranges."""
     root = Path(root)
     manifest = read_manifest(root)
     arrays = _load(root, "houses.npz", manifest, verify_hash)
     n, size = manifest["num_houses"], manifest["house_size"]
-    want = {"cls": (n, size, size), "room": (n, size, size), "unseen": (n,), "val": (n,),
-            "panorama": (n, 4 * size * size, 4, render.ROWS, render.COLS)}
-    for name, shape in want.items():
-        if name not in arrays or arrays[name].shape != shape:
-            got = arrays[name].shape if name in arrays else "missing"
-            raise DataError(f"{root}/houses.npz: {name} is {got}, expected {shape}; "
-                            f"regenerate it with `jmandril data houses --out {root}`.")
-    if arrays["panorama"].max(initial=0) >= C.NUM_CLASSES:
-        raise DataError(f"{root}/houses.npz: panorama labels out of [0, {C.NUM_CLASSES}).")
+    rooms = arrays["room_types"].shape[-1] if "room_types" in arrays else 0
+    last = C.NUM_CLASSES - 1
+    io_lib.check_members(root / "houses.npz", arrays, {
+        "cls": _Member((n, size, size), np.uint8, 0, last),
+        "room": _Member((n, size, size), np.int8, -1, rooms - 1),
+        "room_types": _Member((n, rooms), np.int8, -1, len(C.ROOM_TYPES) - 1),
+        "unseen": _Member((n,), bool), "val": _Member((n,), bool),
+        "panorama": _Member((n, 4 * size * size, 4, render.ROWS, render.COLS), np.uint8, 0, last),
+    }, f"regenerate it with `jmandril data houses --out {root}`")
     return arrays
 
 
 def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True) -> Split:
-    """Loads one split's environments, checking checksum, shapes and ranges."""
+    """Loads one split's environments, checking checksum, shapes, dtypes and ranges."""
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}.")
     root = Path(root)
@@ -242,25 +260,22 @@ def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True)
     arrays = _load(root, f"{split}.npz", manifest, verify_hash)
     hint = f"regenerate it with `jmandril data houses --out {root}`"
     n = manifest["splits"][split]["num_envs"]
-    states = task_lib.NUM_HELD * 4 * manifest["house_size"] ** 2
+    size = manifest["house_size"]
+    states = task_lib.NUM_HELD * 4 * size ** 2
     T = manifest["horizon"]
-    want = dict(house=(n,), kind=(n,), room=(n,), obj=(n,), start_pose=(n,), init=(n, states),
-                success=(n, states), expert_success=(n,),
-                demo_states=(n, NUM_DEMOS, T + 1), demo_actions=(n, NUM_DEMOS, T))
-    for name, shape in want.items():
-        a = arrays.get(name)
-        if a is None or a.shape != shape or a.dtype != np.dtype(_DTYPES[name]):
-            got = "missing" if a is None else f"{a.shape} {a.dtype}"
-            raise DataError(f"{root}/{split}.npz: {name} is {got}, expected {shape} "
-                            f"{np.dtype(_DTYPES[name])}; {hint}.")
-    data = Split(**{k: arrays[k] for k in want})
-    problems = []
+    io_lib.check_members(root / f"{split}.npz", arrays, {
+        "house": _Member((n,), _DTYPES["house"], 0, manifest["num_houses"] - 1),
+        "kind": _Member((n,), _DTYPES["kind"], 0, len(task_lib.KIND_NAMES) - 1),
+        "room": _Member((n,), _DTYPES["room"], -1, size * size),
+        "obj": _Member((n,), _DTYPES["obj"], -1, C.NUM_CLASSES - 1),
+        "start_pose": _Member((n,), _DTYPES["start_pose"], 0, states - 1),
+        "init": _Member((n, states), _DTYPES["init"], 0.0, 1.0),
+        "success": _Member((n, states), _DTYPES["success"]),
+        "expert_success": _Member((n,), _DTYPES["expert_success"], 0.0, 1.0),
+        "demo_states": _Member((n, NUM_DEMOS, T + 1), _DTYPES["demo_states"], 0, states - 1),
+        "demo_actions": _Member((n, NUM_DEMOS, T), _DTYPES["demo_actions"], 0, 4),
+    }, hint)
+    data = Split(**{k: arrays[k] for k in _DTYPES})
     if not np.allclose(data.init.sum(-1), 1.0, atol=1e-4):
-        problems.append("init rows are not probability vectors")
-    if data.demo_states.min() < 0 or data.demo_states.max() >= states:
-        problems.append(f"demo_states out of [0, {states})")
-    if data.house.min() < 0 or data.house.max() >= manifest["num_houses"]:
-        problems.append("house indices out of range")
-    if problems:
-        raise DataError(f"{root}/{split}.npz: {'; '.join(problems)}; {hint}.")
+        raise DataError(f"{root}/{split}.npz: init rows are not probability vectors; {hint}.")
     return data

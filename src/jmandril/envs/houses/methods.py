@@ -468,8 +468,14 @@ SCORING = family.Scoring(
     max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
     references=references, groups=groups, full_curves=True)
 
+def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
+    dataset_lib.load_houses(data_dir)
+    for split in dict.fromkeys("train" if s == "val" else s for s in splits):
+        dataset_lib.load_split(data_dir, split)  # validation is the train split's tail
+
+
 FAMILY = family.Family(
     name="houses", methods=TRAIN_METHODS, val_key=VAL_KEY, default_data="data/houses-cpu",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
     load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
-    scoring=SCORING)
+    scoring=SCORING, check_data=check_data)

@@ -48,6 +48,7 @@ from jmandril import io as io_lib
 from jmandril import planning
 from jmandril.envs.spriteworld import sprites as sprites_lib
 from jmandril.envs.spriteworld import task as task_lib
+from jmandril.envs.spriteworld import terrain as terrain_lib
 from jmandril.io import atomic_dir
 from jmandril.io import read_npz_rows as _read_npz_rows
 from jmandril.io import sha256 as _sha256
@@ -88,18 +89,24 @@ class Split:
 _T, _S, _A = task_lib.HORIZON, task_lib.GRID * task_lib.GRID, 8
 
 
-def _expected_layout(n: int, k: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+_NUM_UNITS = len(sprites_lib.BUILDINGS + sprites_lib.EXTRA_BUILDINGS
+                 + sprites_lib.CHARACTERS + sprites_lib.EXTRA_CHARACTERS)
+_Member = io_lib.Member
+
+
+def _expected_layout(n: int, k: int) -> dict[str, io_lib.Member]:
+    """Each array's shape, dtype and value range (inclusive), for n tasks of k demos."""
     return {
-        "units": ((n, 3), np.dtype(np.int16)),
-        "image": ((n, 2, 80, 80, 3), np.dtype(np.uint8)),
-        "cost": ((n, 2, _S), np.dtype(np.float32)),
-        "init": ((n, 2, _S), np.dtype(np.float32)),
-        "tiles": ((n, 2, 20, 20), np.dtype(np.int8)),
-        "unit_cells": ((n, 2, 3, _S), np.dtype(bool)),
-        "expert_values": ((n, 2, _T + 1, _S), np.dtype(np.float32)),
-        "expert_visitations": ((n, 2, _T + 1, _S), np.dtype(np.float32)),
-        "demo_states": ((n, 2, k, _T + 1), np.dtype(np.int16)),
-        "demo_actions": ((n, 2, k, _T), np.dtype(np.int8)),
+        "units": _Member((n, 3), np.int16, 0, _NUM_UNITS - 1),
+        "image": _Member((n, 2, 80, 80, 3), np.uint8),
+        "cost": _Member((n, 2, _S), np.float32, task_lib.GOAL_COST, task_lib.OBSTACLE_COST),
+        "init": _Member((n, 2, _S), np.float32, 0.0, 1.0),
+        "tiles": _Member((n, 2, 20, 20), np.int8, 0, terrain_lib.NUM_TILES - 1),
+        "unit_cells": _Member((n, 2, 3, _S), bool),
+        "expert_values": _Member((n, 2, _T + 1, _S), np.float32),
+        "expert_visitations": _Member((n, 2, _T + 1, _S), np.float32, 0.0, 1.0),
+        "demo_states": _Member((n, 2, k, _T + 1), np.int16, 0, _S - 1),
+        "demo_actions": _Member((n, 2, k, _T), np.int8, 0, _A - 1),
     }
 
 
@@ -218,8 +225,10 @@ def read_manifest(root: str | os.PathLike) -> dict:
     """Reads and checks a data set's manifest; raises DataError naming the problem."""
     return io_lib.read_manifest(
         root, fmt=FORMAT, version=VERSION, name="SpriteWorld",
-        command="jmandril data spriteworld", fields={"seed": int, "num_demos": int},
-        split_fields={"num_tasks": int, "sha256": str})
+        command="jmandril data spriteworld",
+        fields={"seed": (int, 0), "num_demos": (int, 1), "sprite_library": str,
+                "horizon": (int, _T, _T), "grid": (int, task_lib.GRID, task_lib.GRID)},
+        split_fields={"num_tasks": (int, 1), "sha256": str}, splits=SPLITS)
 
 
 def load_split(
@@ -252,34 +261,20 @@ def load_split(
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise DataError(f"{path} cannot be read ({err}); {hint}.") from err
     n = num_tasks if rows is None else rows.size
-    layout = _expected_layout(n, manifest["num_demos"])
-    missing = sorted(set(layout) - set(arrays))
-    if missing:
-        raise DataError(f"{path} lacks arrays {missing}; {hint}.")
-    for name, (shape, dtype) in layout.items():
-        a = arrays[name]
-        if a.shape != shape or a.dtype != dtype:
-            raise DataError(
-                f"{path}: {name} has shape {a.shape} {a.dtype}, expected {shape} {dtype}; {hint}."
-            )
-    data = Split(**{k: arrays[k] for k in layout})
+    io_lib.check_members(path, arrays, _expected_layout(n, manifest["num_demos"]), hint)
+    data = Split(**{k: arrays[k] for k in _expected_layout(1, 1)})
     _check_ranges(data, path, hint)
     return data
 
 
 def _check_ranges(data: Split, path: Path, hint: str) -> None:
+    """What the per-member ranges cannot say: cost's levels and init's sums."""
     allowed_costs = np.array([task_lib.GOAL_COST, 1.0, 2.0, task_lib.OBSTACLE_COST])
     problems = []
     if not np.isin(data.cost, allowed_costs).all():
         problems.append("cost holds values other than 0, 1, 2, 8")
-    if not np.allclose(data.init.sum(-1), 1.0, atol=1e-4) or (data.init < 0).any():
+    if not np.allclose(data.init.sum(-1), 1.0, atol=1e-4):
         problems.append("init rows are not probability vectors")
-    if data.demo_states.min() < 0 or data.demo_states.max() >= _S:
-        problems.append("demo_states out of [0, 400)")
-    if data.demo_actions.min() < 0 or data.demo_actions.max() >= _A:
-        problems.append("demo_actions out of [0, 8)")
-    if not np.isfinite(data.expert_values).all():
-        problems.append("expert_values not finite")
     if problems:
         raise DataError(f"{path}: {'; '.join(problems)}; {hint}.")
 

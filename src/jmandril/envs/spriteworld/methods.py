@@ -612,8 +612,13 @@ SCORING = family.Scoring(
     score_grid=_score_grid,
     default_demos=(1, 2, 3, 5, 10, 20))
 
+def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
+    for split in splits:
+        dataset_lib.load_split(data_dir, split)
+
+
 FAMILY = family.Family(
     name="spriteworld", methods=METHODS, val_key=VAL_KEY, default_data="data/spriteworld",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
     load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
-    scoring=SCORING)
+    scoring=SCORING, check_data=check_data)
