@@ -261,3 +261,53 @@ def test_every_example_of_the_corpus(data_dir, houses_tiny, tmp_path, capsys):
     # Every mutation the generators make, through every entry point that reads it.
     assert _sw(data_dir, tmp_path / "sw", capsys, count=10**6, seed=1) > 600
     assert _houses(houses_tiny, tmp_path / "houses", capsys, count=10**6, seed=1) > 900
+
+
+@pytest.mark.slow  # one evaluation process per kind of checkpoint file
+def test_every_truncated_checkpoint_file_is_refused_in_one_line_or_not_needed(data_dir, tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    config_file = _tiny_sw_config(tmp_path / "tiny.json")
+    assert cli.main(["train", "--method", "mandril", "--config", str(config_file), "--data",
+                     str(data_dir), "--out", str(run)]) == 0
+
+    def evaluate(run_dir):  # -> the process; the numbers in OUT/results.json
+        return subprocess.run(
+            [sys.executable, "-m", "jmandril.cli", "evaluate", str(run_dir), "--no-scratch",
+             "--data", str(data_dir), "--demos", "1", "--out", str(tmp_path / "eval")],
+            capture_output=True, text=True, timeout=300)
+
+    assert evaluate(run).returncode == 0
+    def numbers():  # every method's figures, less the run's path
+        methods = json.loads((tmp_path / "eval" / "results.json").read_text())["methods"]
+        return {m: {k: v for k, v in r.items() if k != "run"} for m, r in methods.items()}
+
+    intact = numbers()
+    shutil.rmtree(tmp_path / "eval")
+    # One file of each kind: the data files of one directory differ only by their hash.
+    kinds = {}
+    for p in sorted((run / "checkpoints" / "best").rglob("*")):
+        if p.is_file() and p.stat().st_size > 16:
+            kinds.setdefault((p.parent, re.sub(r"^[0-9a-f]{32}$", "<hash>", p.name)),
+                             p.relative_to(run))
+    refused = 0
+    for name in kinds.values():
+        damaged = tmp_path / "damaged"
+        shutil.rmtree(damaged, ignore_errors=True)
+        shutil.copytree(run, damaged)
+        (damaged / name).write_bytes((damaged / name).read_bytes()[:10])
+        proc = evaluate(damaged)
+        lines = [x for x in proc.stderr.splitlines() if "evaluating" not in x]
+        assert "Traceback" not in proc.stderr, (name, proc.stderr)  # not even at exit
+        if proc.returncode == 0:  # a file the restore does not read: the same numbers
+            assert numbers() == intact, name
+            shutil.rmtree(tmp_path / "eval")
+            continue
+        assert proc.returncode == 2 and len(lines) == 1, (name, proc.stderr)
+        assert f"{damaged}: the best checkpoint (step 2) cannot be read" in lines[0], lines
+        assert not (tmp_path / "eval").exists()
+        refused += 1
+    assert refused >= 3, (refused, list(kinds.values()))  # the arrays and their metadata

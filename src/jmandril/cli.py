@@ -517,8 +517,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_closed_loops(hook):
+    """An unraisable-exception hook that drops orbax's leftover callbacks: after a failed
+    restore, tensorstore still calls into the closed event loop of the restore and each
+    call would print a traceback. Anything else goes to `hook`."""
+    def unraisable(info):
+        if not (isinstance(info.exc_value, RuntimeError)
+                and str(info.exc_value) == "Event loop is closed"):
+            hook(info)
+    return unraisable
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if os.environ.get("JMANDRIL_DEBUG") != "1":
+        sys.unraisablehook = _quiet_closed_loops(sys.__unraisablehook__)
     try:
         from jmandril.io import check_output
 

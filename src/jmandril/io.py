@@ -56,6 +56,12 @@ def check_output(path: str | os.PathLike, kind: str, what: str = "--out") -> Non
         raise ValueError(f"{what} {path} lies under {parent}, which is a file.")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise PermissionError(f"{what} {path}: cannot write in {parent} (permission denied).")
+    try:  # os.access says yes to root, and knows nothing of read-only mounts: try it
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as err:
+        raise PermissionError(f"{what} {path}: cannot write in {parent} "
+                              f"({err.strerror or err}).") from None
 
 
 def write_json(path: str | os.PathLike, obj) -> None:

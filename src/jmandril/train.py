@@ -374,6 +374,8 @@ def load_state(run_dir: str, which: str = "best") -> tuple[str, Config, dict]:
             f"{run_dir}: the {which} checkpoint (step {step}) cannot be read ({first}); "
             f"evaluate the {other} one if it is intact, resume the run from latest "
             f"(`jmandril train ... --resume`), or retrain.") from None
+    finally:
+        manager.close()  # a failed restore leaves orbax's threads, which print at exit
     return meta["method"], cfg, state
 
 
