@@ -18,60 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import json_mutations
 from jmandril import cli, io
 from jmandril.envs.houses import dataset as houses_dataset
-
-# Types a JSON value is swapped to; a float field takes ints, so ints never replace floats.
-_SWAPS = {"str": [3, None, ["x"], {"a": 1}, True], "int": ["3", 1.5, None, [1], True],
-          "float": ["0.5", None, [0.5], True], "bool": ["yes", None, 1.5],
-          "dict": [[], "x", 3, None], "list": [{}, "x", 3]}
-
-
-def _kind(value) -> str:
-    return {bool: "bool", int: "int", float: "float", str: "str", dict: "dict",
-            list: "list"}[type(value)]
-
-
-def _leaves(obj, prefix=()):
-    """Every (path, value) of a JSON object, containers included."""
-    for key, value in obj.items():
-        yield (*prefix, key), value
-        if isinstance(value, dict):
-            yield from _leaves(value, (*prefix, key))
-
-
-def _at(obj, path):
-    for key in path[:-1]:
-        obj = obj[key]
-    return obj
-
-
-def manifest_mutations(manifest: dict, shape_fields: set[str], read: tuple[str, ...]
-                       ) -> list[tuple[str, callable]]:
-    """Every mutation of a manifest that must be refused: each key dropped, each value
-    swapped to every other type, each number out of range (-1, or NaN for a float), and
-    each count that fixes the shape of an array the entry point reads (files `read`)
-    moved by one."""
-    out = []
-    splits = {f.removesuffix(".npz") for f in read}
-    for path, value in _leaves(manifest):
-        name = ".".join(path)
-        out.append((f"drop {name}", lambda m, p=path: _at(m, p).pop(p[-1])))
-        for bad in _SWAPS[_kind(value)]:
-            out.append((f"{name} = {bad!r}", lambda m, p=path, b=bad: _at(m, p).update(
-                {p[-1]: b})))
-        if _kind(value) == "int":
-            out.append((f"{name} = -1", lambda m, p=path: _at(m, p).update({p[-1]: -1})))
-        if _kind(value) == "float":
-            out.append((f"{name} = nan", lambda m, p=path: _at(m, p).update(
-                {p[-1]: float("nan")})))
-            out.append((f"{name} = -0.5", lambda m, p=path: _at(m, p).update({p[-1]: -0.5})))
-        if path[-1] in shape_fields and (path[0] != "splits" or path[1] in splits):
-            out.append((f"{name} + 1", lambda m, p=path: _at(m, p).update(
-                {p[-1]: _at(m, p)[p[-1]] + 1})))
-        if path[-1] == "format":
-            out.append(("foreign format", lambda m: m.update(format="something-else")))
-    return out
 
 
 def member_mutations(arrays: dict[str, np.ndarray], ranged: dict[str, tuple]
@@ -152,7 +101,7 @@ def _examples(data: Path, entries: dict, shape_fields: set[str], ranged: dict, r
     manifest = json.loads((data / "manifest.json").read_text())
     for entry, (_, files) in entries.items():
         pool = []
-        for label, mutate in manifest_mutations(manifest, shape_fields, files):
+        for label, mutate in json_mutations(manifest, shape_fields, files):
             def apply(root, mutate=mutate):
                 broken = json.loads(json.dumps(manifest))
                 mutate(broken)
@@ -311,3 +260,12 @@ def test_every_truncated_checkpoint_file_is_refused_in_one_line_or_not_needed(da
         assert not (tmp_path / "eval").exists()
         refused += 1
     assert refused >= 3, (refused, list(kinds.values()))  # the arrays and their metadata
+
+
+def test_jmandril_debug_shows_the_traceback_for_a_bug_report(tmp_path, monkeypatch, capsys):
+    argv = ["show", "spriteworld", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")]
+    assert cli.main(argv) == 2
+    assert "is not a SpriteWorld data set" in capsys.readouterr().err
+    monkeypatch.setenv("JMANDRIL_DEBUG", "1")
+    with pytest.raises(io.DataError, match="is not a SpriteWorld data set"):
+        cli.main(argv)

@@ -347,6 +347,29 @@ def test_adapt_start_init_takes_the_expected_visitations_over_the_whole_start_di
 
 
 @pytest.mark.slow
+def _table_refuses_damaged_results(results: dict, path: Path, capsys, count: int = 60):
+    """The results-file corpus: `count` seeded mutations of `results` (keys dropped,
+    types swapped, numbers out of range) through `jmandril table`, each of which prints
+    a table (a field the table does not read) or is refused in one line naming the
+    file; those of the fields every table reads are always refused."""
+    from conftest import json_mutations
+    from jmandril import cli
+
+    cases = json_mutations(results)
+    rng = np.random.default_rng(0)
+    read = [c for c in cases if c[0].split(" ")[-1] in ("methods", "references", "demos")
+            or c[0].split(" ")[0] in ("methods", "references", "demos")]
+    for label, mutate in read + [cases[i] for i in rng.permutation(len(cases))[:count]]:
+        broken = json.loads(json.dumps(results))
+        mutate(broken)
+        path.write_text(json.dumps(broken))
+        code = cli.main(["table", str(path)])
+        out = capsys.readouterr()
+        assert code in (0, 2), label
+        if code == 2 or (label, mutate) in read:
+            assert code == 2 and out.err.count("\n") == 1 and str(path) in out.err, (label, out)
+
+
 def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsys):
     from jmandril import report
 
@@ -395,6 +418,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert mean >= -1e-3 and ci >= 0
     saved = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert saved["data_seed"] == 11 and saved["demos"] == [2]
+    _table_refuses_damaged_results(saved, tmp_path / "damaged.json", capsys)
     rows = (tmp_path / "eval" / "results.csv").read_text().splitlines()
     assert rows[0] == "method,split,demos,metric,mean,ci95,ci_low,ci_high,per_seed"
     assert len(rows) > 2 * 2 * 4

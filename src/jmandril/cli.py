@@ -270,16 +270,21 @@ def _table(args: argparse.Namespace) -> None:
         print("wrote " + ", ".join(map(str, written)))
         return
     results = report.load_results(args.results)
-    for metric in args.metric.split(","):
-        print(report.table(results, metric, markdown=args.markdown))
-        if args.paired:
-            print(("\n" if args.markdown else "")
-                  + report.paired_table(results, metric, against=args.paired,
-                                        markdown=args.markdown))
-        if args.markdown:
-            print()
-    if args.picks:
-        print(report.picks(results))
+    text = []
+    try:  # every table is made before any is printed: an error leaves no partial output
+        for metric in args.metric.split(","):
+            text.append(report.table(results, metric, markdown=args.markdown))
+            if args.paired:
+                text.append(("\n" if args.markdown else "")
+                            + report.paired_table(results, metric, against=args.paired,
+                                                  markdown=args.markdown))
+            if args.markdown:
+                text.append("")
+        if args.picks:
+            text.append(report.picks(results))
+    except ValueError as err:  # said of these results: name the file
+        raise ValueError(f"{args.results}: {err}") from None
+    print("\n".join(text))
 
 
 class _HELP(argparse.HelpFormatter):

@@ -38,11 +38,18 @@ def read_results(path: str | Path, env: str | None = None) -> dict:
     missing = [k for k in ("methods", "references", "demos") if k not in results] \
         if isinstance(results, dict) else ["methods", "references", "demos"]
     found = results.get("env", "spriteworld") if not missing else None
+    if found is not None and found not in ("spriteworld", "houses"):
+        raise ValueError(f"{path}: 'env' must be \"spriteworld\" or \"houses\", got {found!r}.")
+    if not missing and not isinstance(results["references"], dict):
+        raise ValueError(f"{path}: 'references' must be an object, got "
+                         f"{type(results['references']).__name__}.")
     splits = HOUSES_SPLITS if found == "houses" else TEST_SPLITS
     if not missing:
         missing = [f"references for {s}" for s in splits if s not in results["references"]]
     if missing:
         raise ValueError(f"{path} is not a jmandril results file (no {', '.join(missing)}).")
+    if env is not None and found != env:
+        raise ValueError(f"{path} holds {found} results; this needs {env} results.")
     bad = _results_type_errors(results, splits)
     if bad:
         raise ValueError(f"{path} is not a jmandril results file: {bad}.")
@@ -50,39 +57,110 @@ def read_results(path: str | Path, env: str | None = None) -> dict:
     rank = {name: i for i, name in enumerate(ORDER)}
     results["methods"] = dict(sorted(results["methods"].items(),
                                      key=lambda kv: rank.get(kv[0].split(":")[0], len(rank))))
-    if env is not None and found != env:
-        raise ValueError(f"{path} holds {found} results; this needs {env} results.")
     return results
 
 
+def _is_num(v) -> bool:
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+
+
+def _nums(v) -> bool:
+    """A number, or a (nested) list of numbers; None stands for a missing figure."""
+    return _is_num(v) or (isinstance(v, list) and all(_nums(x) for x in v))
+
+
+def _pair(v) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(_is_num(x) for x in v)
+
+
+def _cell_errors(cell, where: str, metrics: tuple[str, ...]) -> str | None:
+    if not isinstance(cell, dict):
+        return f"{where} must be an object"
+    missing = [m for m in metrics if m not in cell]
+    if missing:
+        return f"{where}.{missing[0]} is missing"
+    for k, v in cell.items():
+        if k.startswith(("tasks_", "curve_", "per_seed_", "ci_", "tail_", "diverged")):
+            ok, want = _nums(v), "numbers"
+        else:
+            ok, want = _pair(v), "[mean, ci]"
+        if not ok:
+            return f"{where}.{k} must be {want}, got {v!r}"[:300]
+    return None
+
+
+def _picks_errors(per: dict, name: str, demos: list, pooled: bool) -> str | None:
+    """The picks' fields: chosen_*, demo count -> a number (pooled over seeds: a list
+    of them, one per seed), and meta_val, demo count -> an object (pooled: a list)."""
+    one = (lambda v: isinstance(v, list) and all(map(_is_num, v))) if pooled else _is_num
+    for key in ("chosen_lr", "chosen_lr_soft", "chosen_steps", "chosen_steps_soft"):
+        if key not in per:
+            continue
+        picks = per[key]
+        if not isinstance(picks, dict) or any(str(n) not in picks for n in demos):
+            return f"methods.{name}.{key} must map every demo count to a pick"
+        if not all(one(v) for v in picks.values()):
+            return (f"methods.{name}.{key} must hold " + ("a list of numbers per demo count"
+                                                          if pooled else "numbers"))
+    for suffix in ("", "_soft"):
+        if ("chosen_lr" + suffix in per) != ("chosen_steps" + suffix in per):
+            return f"methods.{name} must hold chosen_lr{suffix} and chosen_steps{suffix} together"
+    for key, tp in (("config", dict), ("method", str), ("rates_tried", list),
+                    ("meta_val", list if pooled else dict)):
+        if key in per and not isinstance(per[key], tp):
+            return f"methods.{name}.{key} has the wrong type ({type(per[key]).__name__})"
+    vals = per.get("meta_val", [] if pooled else {})
+    for by_count in (vals if pooled else [vals]):
+        if not isinstance(by_count, dict) or not all(
+                isinstance(v, dict) and all(isinstance(r, dict) for r in v.values())
+                for v in by_count.values()):
+            return f"methods.{name}.meta_val must map demo counts to step sizes to objects"
+    return None
+
+
+# What every SpriteWorld reference row needs, per split.
+_REFERENCES = tuple(f"{ref}_{env}{kind}" for ref in ("zero", "goal_unknown_oracle", "true")
+                    for env in ("train", "test") for kind in ("", "_soft"))
+
+
 def _results_type_errors(results: dict, splits) -> str | None:
-    """The first field of a results file whose type is wrong, said in words."""
+    """The first field of a results file that is missing or of the wrong type, in words
+    (a schema of what the tables read)."""
+    houses = results.get("env") == "houses"
     demos = results["demos"]
-    if not isinstance(demos, list) or not all(isinstance(n, int) and not isinstance(n, bool)
-                                              for n in demos):
-        return f"'demos' must be a list of ints, got {demos!r}"
+    if not isinstance(demos, list) or not demos or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in demos):
+        return f"'demos' must be a non-empty list of counts >= 1, got {demos!r}"
     if not isinstance(results["methods"], dict):
         return f"'methods' must be an object, got {type(results['methods']).__name__}"
+    metrics = ("success",) if houses else methods.METRICS
     for name, per in results["methods"].items():
         if not isinstance(per, dict) or not isinstance(per.get("splits"), dict):
             return f"methods.{name} must be an object with a 'splits' object"
-        for split, cells in per["splits"].items():
-            if not isinstance(cells, dict) or not all(isinstance(c, dict) for c in cells.values()):
+        for split in splits:
+            cells = per["splits"].get(split)
+            if not isinstance(cells, dict):
                 return f"methods.{name}.splits.{split} must map demo counts to objects"
+            for n in ([] if houses else demos):
+                if str(n) not in cells:
+                    return f"methods.{name}.splits.{split}.{n} is missing"
             for n, cell in cells.items():
-                for k, v in cell.items():
-                    if k.startswith(("tasks_", "curve_", "per_seed_", "ci_", "tail_")) or \
-                            k.startswith("diverged"):
-                        continue
-                    if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(
-                            isinstance(x, (int, float)) or x is None for x in v)):
-                        return (f"methods.{name}.splits.{split}.{n}.{k} must be [mean, ci], "
-                                f"got {v!r}")
+                bad = _cell_errors(cell, f"methods.{name}.splits.{split}.{n}", metrics)
+                if bad:
+                    return bad
+        bad = _picks_errors(per, name, [] if houses else demos, "seeds" in results)
+        if bad:
+            return bad
     for split in splits:
-        refs = results["references"].get(split) if isinstance(results["references"], dict) \
-            else None
+        refs = results["references"].get(split)
         if not isinstance(refs, dict):
             return f"references.{split} must be an object"
+        for k in ([] if houses else _REFERENCES):
+            if k not in refs:
+                return f"references.{split}.{k} is missing"
+        for k, v in refs.items():
+            if not (_pair(v) or (houses and _nums(v))):
+                return f"references.{split}.{k} must be [mean, ci], got {v!r}"[:300]
     return None
 
 
@@ -166,7 +244,7 @@ def _table_rows(results: dict, metric: str) -> tuple[list[Row], list[str]]:
     rows = [(name, [[_summary(per["splits"][split][n], metric) for n in demos]
                     for split in TEST_SPLITS], True)
             for name, per in results["methods"].items()]
-    if _prior(results, TEST_SPLITS[0], env, kind) is not None:
+    if all(_prior(results, split, env, kind) is not None for split in TEST_SPLITS):
         rows.append(("ref: MandRIL prior", [[(_prior(results, split, env, kind), None, 0, 0)]
                                             * len(demos) for split in TEST_SPLITS], False))
     missing = []
@@ -414,7 +492,7 @@ def bars(results: dict) -> list[str]:
                "finite reward)")
     if "scratch" in names:
         per = results["methods"]["scratch"]
-        cap = per["config"].get("scratch_steps")
+        cap = per.get("config", {}).get("scratch_steps")
         picked = [s for n in demos for s in np.ravel(per["chosen_steps"][n])]
         out.append(f"[{mark(cap is not None and max(picked) < cap)}] scratch's picked step "
                    f"counts ({min(picked)}-{max(picked)}) are below its cap of {cap}")
@@ -480,7 +558,8 @@ def picks(results: dict) -> str:
     for name, per in results["methods"].items():
         # Results written before the step size was picked used the config's.
         fixed = None if methods.is_conditional(per.get("method", name)) else \
-            per["config"].get("scratch_lr" if per.get("method") == "scratch" else "inner_lr")
+            per.get("config", {}).get("scratch_lr" if per.get("method") == "scratch"
+                                      else "inner_lr")
         seeds = results.get("seeds") or [None]
         for j, seed in enumerate(seeds):
             cells = []
