@@ -670,7 +670,7 @@ def test_pooled_seeds_give_bootstrap_intervals_and_the_page_and_json_agree(tmp_p
     # A results file with fields of the wrong type is refused by field, in one line.
     assert report.load_results(tmp_path / "all")["seeds"] == [0, 1, 2]
     for field, mutate in {
-            "'demos' must be a list of ints": lambda r: r.update(demos="1,2"),
+            "'demos' must be a non-empty list of counts >= 1": lambda r: r.update(demos="1,2"),
             "methods.scratch must be an object": lambda r: r["methods"].update(scratch=[1]),
             r"methods.scratch.splits.test_new_sprites.2.evd_test_hard must be \[mean, ci\]":
                 lambda r: r["methods"]["scratch"]["splits"]["test_new_sprites"]["2"].update(
