@@ -170,3 +170,20 @@ def test_adaptation_is_the_same_however_its_tasks_are_batched(data_dir):
     assert runs["unroll", "mandril"]["reward_test"].shape[:2] == (4, 3)
     assert not np.allclose(runs["unroll", "mandril"]["reward_test"][:, 0],
                            runs["unroll", "mandril"]["reward_test"][:, 2])  # it adapted
+
+
+def test_auto_layout_unrolls_chunks_on_the_cpu_and_vmaps_elsewhere(monkeypatch):
+    assert jax.default_backend() == "cpu"
+    # Unrolled chunks of the given size, else 4, cut to the largest divisor of n.
+    assert parallel.resolve_layout("auto", 0, 16) == ("unroll", 4)
+    assert parallel.resolve_layout("auto", 0, 6) == ("unroll", 3)
+    assert parallel.resolve_layout("auto", 8, 16) == ("unroll", 8)
+    assert parallel.resolve_layout("auto", 0, 1) == ("unroll", 1)
+    assert parallel.resolve_layout("vmap", 0, 16) == ("vmap", 0)  # explicit maps stay
+    assert parallel.resolve_layout("unroll", 3, 6) == ("unroll", 3)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert parallel.resolve_layout("auto", 0, 16) == ("vmap", 0)
+    assert parallel.resolve_layout("auto", 4, 16) == ("vmap", 4)
+    # The shipped paper configs pick by themselves; the cpu ones keep their runs' layout.
+    assert config.load("paper").task_map == config.load("houses_paper").task_map == "auto"
+    assert config.Config().task_map == "auto"

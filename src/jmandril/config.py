@@ -27,7 +27,7 @@ REPRODUCE_ONLY = ("seeds",)
 SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs",)}
 D_TR = ("demos", "expert", "expert_starts")
 D_TEST = ("same_env", "other_env")
-TASK_MAPS = ("unroll", "vmap", "map")
+TASK_MAPS = ("auto", "unroll", "vmap", "map")  # parallel.TASK_MAPS; config sits below it
 # Knobs that were tried, not adopted and removed (docs/ablations.md): a stored run that
 # used one cannot be rebuilt by this version.
 REMOVED = {"param_ema": 0.0, "layer_scales": False, "layer_scale_lr": 0.0,
@@ -90,7 +90,8 @@ class Config:
     """Hyper-parameters of a training run and its evaluation (Table 2 names in brackets).
 
     task_map: how tasks are batched, in a meta-batch and at meta-test adaptation
-      (`parallel.map_tasks`): "unroll", "vmap" or "map".
+      (`parallel.map_tasks`): "unroll", "vmap" or "map"; "auto" (the default) picks
+      by backend: unrolled chunks on XLA:CPU, vmap on a GPU (`parallel.resolve_layout`).
     task_chunk: tasks per compiled call, in training (slots per device) and at
       meta-test adaptation; 0: the whole batch (or split) at once.
     adapt_lrs, scratch_lrs: meta-test adaptation step sizes tried on validation, each
@@ -121,7 +122,7 @@ class Config:
     eval_every: int = 100
     val_tasks: int = 32
     checkpoint_every: int = 100
-    task_map: str = "unroll"
+    task_map: str = "auto"
     task_chunk: int = 0
     seed: int = 0
     seeds: tuple[int, ...] = ()

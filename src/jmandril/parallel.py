@@ -127,12 +127,29 @@ def shard_slots(local: chex.ArrayTree, mesh: Mesh, batch_size: int) -> chex.Arra
     return jax.tree_util.tree_map(put, local)
 
 
-TASK_MAPS = ("unroll", "vmap", "map")
+TASK_MAPS = ("auto", "unroll", "vmap", "map")
+AUTO_CPU_CHUNK = 4  # tasks per compiled call that "auto" unrolls on XLA:CPU (chunk 0)
 
 
 def _check_task_map(task_map: str) -> None:
     if task_map not in TASK_MAPS:
-        raise ValueError(f"task_map must be 'unroll', 'vmap' or 'map', got {task_map!r}.")
+        raise ValueError(f"task_map must be 'auto', 'unroll', 'vmap' or 'map', got "
+                         f"{task_map!r}.")
+
+
+def resolve_layout(task_map: str, chunk: int, n: int) -> tuple[str, int]:
+    """The batching that `task_map` "auto" means for `n` tasks on this backend:
+    unrolled chunks on XLA:CPU (which runs the grouped convolutions of a vmap over
+    per-task parameters slowly) of `chunk` tasks, else AUTO_CPU_CHUNK, cut to the
+    largest divisor of n; `vmap` with `chunk` as given elsewhere (GPU, TPU). Other
+    task maps come back unchanged."""
+    _check_task_map(task_map)
+    if task_map != "auto":
+        return task_map, chunk
+    if jax.default_backend() != "cpu":
+        return "vmap", chunk
+    want = max(1, min(chunk or AUTO_CPU_CHUNK, n))
+    return "unroll", max(d for d in range(1, want + 1) if n % d == 0)
 
 
 def map_tasks(fn: Callable, xs: chex.ArrayTree, task_map: str) -> chex.ArrayTree:
@@ -144,6 +161,8 @@ def map_tasks(fn: Callable, xs: chex.ArrayTree, task_map: str) -> chex.ArrayTree
     copies to compile); "map" (`lax.map`) compiles one, run in a loop.
     """
     _check_task_map(task_map)
+    if task_map == "auto":
+        task_map = "unroll" if jax.default_backend() == "cpu" else "vmap"
     if task_map == "vmap":
         return jax.vmap(fn)(xs)
     if task_map == "map":
@@ -165,18 +184,19 @@ def chunked_task_map(fn: Callable, *, task_map: str, chunk: int = 0):
     if chunk < 0:
         raise ValueError(f"chunk must be >= 0, got {chunk}.")
 
-    @functools.partial(jax.jit, static_argnums=3)
-    def call(shared, xs, start, size):
+    @functools.partial(jax.jit, static_argnums=(3, 4))
+    def call(shared, xs, start, size, how):
         part = jax.tree_util.tree_map(
             lambda x: jax.lax.dynamic_slice_in_dim(x, start, size), xs)
-        return map_tasks(lambda x: fn(shared, x), part, task_map)
+        return map_tasks(lambda x: fn(shared, x), part, how)
 
     def g(shared, xs):
         n = jax.tree_util.tree_leaves(xs)[0].shape[0]
         if n == 0:
             raise ValueError("no tasks to map over (the leading axis is empty).")
-        step = min(chunk or n, n)
-        outs = [call(shared, xs, np.int32(start), min(step, n - start))
+        how, size = resolve_layout(task_map, chunk, n)
+        step = min(size or n, n)
+        outs = [call(shared, xs, np.int32(start), min(step, n - start), how)
                 for start in range(0, n, step)]
         return outs[0] if len(outs) == 1 else jax.tree_util.tree_map(
             lambda *ys: jnp.concatenate(ys), *outs)
@@ -200,11 +220,13 @@ def make_value_and_grad(
       batch_size: B, the leading axis of every leaf of `data`.
       chunk: slots per device per compiled call (0: all of them in one call).
       task_map: "unroll" (a Python loop: ordinary convolutions, see
-        `maml.batch_meta_loss`), "vmap" or "map", over a device's slots.
+        `maml.batch_meta_loss`), "vmap" or "map", over a device's slots; "auto" picks
+        by backend (`resolve_layout`).
     """
     per_device = batch_size // mesh.size
     if per_device * mesh.size != batch_size:
         raise ValueError(f"batch_size {batch_size} does not divide across {mesh.size} devices.")
+    task_map, chunk = resolve_layout(task_map, chunk, per_device)
     step = min(chunk or per_device, per_device)
     if per_device % step:
         raise ValueError(f"task_chunk {step} must divide the {per_device} slots per device.")
@@ -253,6 +275,7 @@ __all__ = [
     "map_tasks",
     "chunked_task_map",
     "TASK_MAPS",
+    "resolve_layout",
     "replicate",
     "to_host",
     "strata_rows",
