@@ -120,13 +120,15 @@ def test_every_method_trains_checkpoints_and_logs(method, data_dir, tmp_path):
 
 @pytest.mark.slow
 def test_the_paper_config_trains_unchanged_on_a_cpu(tmp_path):
-    # The GPU config's code path (Table 2 widths, task_map vmap, no task chunks, batch
-    # 16) must build and step here too; only the step counts are shortened.
+    # The GPU config's code path (Table 2 widths, batch 16, no task chunks, and task_map
+    # "auto", which is vmap on a GPU: forced here) must build and step here too; only
+    # the step counts are shortened.
     sizes = {"meta_train": 16, "meta_val": 4, "test_new_positions": 4, "test_new_sprites": 4}
     sw.generate(tmp_path / "data", seed=11, sizes=sizes, num_demos=4, progress=False)
     cfg = config.load("paper", meta_steps=1, eval_every=1, checkpoint_every=1)
-    assert (cfg.spriteworld.widths, cfg.batch_size, cfg.task_map) == ((256, 128, 64, 64), 16,
-                                                                     "vmap")
+    assert (cfg.spriteworld.widths, cfg.batch_size, cfg.task_map, cfg.task_chunk) == (
+        (256, 128, 64, 64), 16, "auto", 0)
+    cfg = cfg.replace(task_map="vmap")
     summary = train.train("mandril", cfg, data_dir=str(tmp_path / "data"),
                           out=str(tmp_path / "run"), progress=False)
     assert summary["finished_step"] == 1 and np.isfinite(summary["best_val_evd_test_hard"])
