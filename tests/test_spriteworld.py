@@ -293,3 +293,45 @@ def test_show_units_draws_a_png_and_rejects_an_empty_selection(tmp_path):
     with pytest.raises(ValueError, match="at least one unit"):
         show.show_units(tmp_path / "none.png", {"a": []})
     assert not (tmp_path / "none.png").exists()
+
+
+def _reference_terrain(rng, height=20, width=20, sharpness=0.9):
+    """The plain form of generate_terrain's traversal (numpy arrays, rng.choice)."""
+    import collections
+
+    T = terrain
+    dirt_pref = T._category_field(rng, height, width)
+    tiles = np.full((height, width), -1)
+    start = (int(rng.integers(height)), int(rng.integers(width)))
+    tiles[start] = rng.integers(T.NUM_TILES)
+    queue = collections.deque([start])
+    while queue:
+        y, x = queue.popleft()
+        for k in rng.permutation(4):
+            dy, dx = T._STEP[T.SIDES[k]]
+            ny, nx = y + dy, x + dx
+            if not (0 <= ny < height and 0 <= nx < width) or tiles[ny, nx] >= 0:
+                continue
+            ok = np.ones(T.NUM_TILES, bool)
+            for side in T.SIDES:
+                ey, ex = ny + T._STEP[side][0], nx + T._STEP[side][1]
+                if 0 <= ey < height and 0 <= ex < width and tiles[ey, ex] >= 0:
+                    ok &= T.ALLOWED[T._OPPOSITE[side]][tiles[ey, ex]]
+            want_dirt = dirt_pref[ny, nx] > 0.5
+            weights = np.where((T.TILE_CATEGORY == T.DIRT) == want_dirt, sharpness,
+                               1 - sharpness)
+            weights = weights * np.where(np.arange(T.NUM_TILES) == tiles[y, x], 4.0, 1.0)
+            crossing = (T.TILE_CATEGORY[tiles[y, x]] == T.DIRT) != want_dirt
+            weights[T._VERGE] = sharpness if crossing else 0.05
+            weights = weights * ok
+            tiles[ny, nx] = rng.choice(T.NUM_TILES, p=weights / weights.sum())
+            queue.append((ny, nx))
+    return tiles
+
+
+def test_the_fast_terrain_draw_is_exactly_rng_choice():
+    # Same maps and the same generator state after, so data sets keep their bytes.
+    for seed in range(30):
+        fast, plain = np.random.default_rng(seed), np.random.default_rng(seed)
+        np.testing.assert_array_equal(terrain.generate_terrain(fast), _reference_terrain(plain))
+        assert fast.bit_generator.state == plain.bit_generator.state, seed

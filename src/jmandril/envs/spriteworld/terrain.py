@@ -91,33 +91,43 @@ def generate_terrain(
       sharpness: how strongly the category field is followed, in [0.5, 1).
     """
     dirt_pref = _category_field(rng, height, width)
-    tiles = np.full((height, width), -1)
+    # Per cell, only small lookups and the draw: the weight tables are built once, the
+    # map is a list of lists, and the draw is Generator.choice's own (cumulative sum,
+    # one uniform, searchsorted), so maps and the generator's state after are exactly
+    # those of rng.choice(NUM_TILES, p=...) (tests/test_spriteworld.py checks both).
+    is_dirt = TILE_CATEGORY == DIRT
+    base = {w: np.where(is_dirt == w, sharpness, 1 - sharpness) for w in (False, True)}
+    toward_parent = [np.where(np.arange(NUM_TILES) == t, 4.0, 1.0) for t in range(NUM_TILES)]
+    allowed_by = [(_STEP[side], ALLOWED[_OPPOSITE[side]]) for side in SIDES]
+    grid = [[-1] * width for _ in range(height)]
     start = (int(rng.integers(height)), int(rng.integers(width)))
-    tiles[start] = rng.integers(NUM_TILES)
+    grid[start[0]][start[1]] = int(rng.integers(NUM_TILES))
     queue = collections.deque([start])
     while queue:
         y, x = queue.popleft()
+        parent = grid[y][x]
         for k in rng.permutation(4):
             dy, dx = _STEP[SIDES[k]]
             ny, nx = y + dy, x + dx
-            if not (0 <= ny < height and 0 <= nx < width) or tiles[ny, nx] >= 0:
+            if not (0 <= ny < height and 0 <= nx < width) or grid[ny][nx] >= 0:
                 continue
             ok = np.ones(NUM_TILES, bool)
-            for side in SIDES:  # every placed neighbour of the new cell constrains it
-                ey, ex = ny + _STEP[side][0], nx + _STEP[side][1]
-                if 0 <= ey < height and 0 <= ex < width and tiles[ey, ex] >= 0:
-                    ok &= ALLOWED[_OPPOSITE[side]][tiles[ey, ex]]
-            want_dirt = dirt_pref[ny, nx] > 0.5
-            weights = np.where((TILE_CATEGORY == DIRT) == want_dirt, sharpness, 1 - sharpness)
-            weights = weights * np.where(np.arange(NUM_TILES) == tiles[y, x], 4.0, 1.0)
+            for (sy, sx), allowed in allowed_by:  # every placed neighbour constrains it
+                ey, ex = ny + sy, nx + sx
+                if 0 <= ey < height and 0 <= ex < width and grid[ey][ex] >= 0:
+                    ok &= allowed[grid[ey][ex]]
+            want_dirt = bool(dirt_pref[ny, nx] > 0.5)
+            weights = base[want_dirt] * toward_parent[parent]
             # A verge is the way from one category to the other: likely where the
             # parent's category differs from the wanted one, rare elsewhere.
-            crossing = (TILE_CATEGORY[tiles[y, x]] == DIRT) != want_dirt
+            crossing = bool(is_dirt[parent]) != want_dirt
             weights[_VERGE] = sharpness if crossing else 0.05
             weights = weights * ok
-            tiles[ny, nx] = rng.choice(NUM_TILES, p=weights / weights.sum())
+            cdf = (weights / weights.sum()).cumsum()
+            cdf /= cdf[-1]
+            grid[ny][nx] = int(cdf.searchsorted(rng.random(), side="right"))
             queue.append((ny, nx))
-    return tiles
+    return np.array(grid)
 
 
 def is_seamless(tiles: np.ndarray) -> bool:
