@@ -17,7 +17,7 @@ def test_the_gpu_check_dry_run_prints_and_writes_every_figure(tmp_path):
                            "--out", str(out)], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     for line in ("meta-step, 2 tasks, 1 inner step(s):", "meta-step, 2 tasks, 3 inner step(s):",
-                 "paper config, first 2 training steps", "houses_paper meta-step:",
+                 "paper, first 2 training steps", "houses_paper meta-step:",
                  "houses_paper, first 2 training steps", "peak device memory"):
         assert line in proc.stdout, (line, proc.stdout)
     report = json.loads(out.read_text())

@@ -37,6 +37,7 @@ def _mib(n: int | None) -> str:
 
 
 def _train_losses(config: str, overrides: dict, data: Path, out: Path) -> dict:
+    """Trains MandRIL with `config` (+ overrides) and prints and returns its losses."""
     from jmandril import config as config_lib
     from jmandril import train
 
@@ -45,8 +46,11 @@ def _train_losses(config: str, overrides: dict, data: Path, out: Path) -> dict:
     train.train("mandril", cfg, data_dir=str(data), out=str(out), progress=False)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     losses = [round(r["loss"], 4) for r in rows if "loss" in r]
-    return {"config": config, "steps": len(losses), "seconds": time.perf_counter() - t0,
-            "losses": losses}
+    r = {"config": config, "steps": len(losses), "seconds": time.perf_counter() - t0,
+         "losses": losses, "peak_bytes": _peak_memory()}
+    print(f"{config}, first {len(losses)} training steps ({r['seconds']:.1f} s with the "
+          f"compile): loss {losses}", flush=True)
+    return r
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,10 +105,6 @@ def main(argv: list[str] | None = None) -> int:
             overrides.update(batch_size=4, spriteworld={"widths": [4, 4, 4, 4]})
         report["spriteworld_train"] = _train_losses("paper", overrides, tmp / "sw",
                                                     tmp / "sw-run")
-        report["spriteworld_train"]["peak_bytes"] = _peak_memory()
-        print(f"paper config, first {steps} training steps "
-              f"({report['spriteworld_train']['seconds']:.1f} s with the compile): loss "
-              f"{report['spriteworld_train']['losses']}", flush=True)
 
         # 3. houses_paper: its meta-step, and its first training steps.
         r = bench.bench_houses(size=9 if dry else 12, tasks=2 if dry else 16,
@@ -124,10 +124,6 @@ def main(argv: list[str] | None = None) -> int:
             overrides.update(batch_size=2, task_chunk=2, inner_steps=1)
         report["houses_train"] = _train_losses("houses_paper", overrides, tmp / "houses",
                                                tmp / "houses-run")
-        report["houses_train"]["peak_bytes"] = _peak_memory()
-        print(f"houses_paper, first {steps} training steps "
-              f"({report['houses_train']['seconds']:.1f} s with the compile): loss "
-              f"{report['houses_train']['losses']}", flush=True)
 
     report["peak_bytes"] = _peak_memory()
     report["seconds"] = time.perf_counter() - start
