@@ -50,7 +50,7 @@ _SW_RANGES = {"units": [-1, 999], "cost": [3.0, np.nan, 9.0], "init": [np.nan, 2
               "tiles": [-1, 99], "expert_values": [np.nan, np.inf],
               "expert_visitations": [np.nan, -0.5, 2.0], "demo_states": [-1, 400],
               "demo_actions": [-1, 8]}
-_HOUSES_RANGES = {"house": [-1, 9999], "kind": [-1, 3], "obj": [-2, 99], "start_pose": [-1],
+_HOUSES_RANGES = {"house": [-1, 9999], "kind": [-1, 3], "obj": [-2, 99],
                   "init": [np.nan, 2.0, -0.5], "expert_success": [np.nan, 1.5],
                   "demo_states": [-1, 30000], "demo_actions": [-1, 5],
                   "cls": [61, 200], "room": [-2, 120], "room_types": [-2, 99],

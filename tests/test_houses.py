@@ -29,6 +29,7 @@ def house():
 def test_there_are_61_classes_in_one_table():
     assert C.NUM_CLASSES == 61 and len(set(C.NAMES)) == 61
     assert C.table().count("\n") == 61 + 1
+    assert C.NAMES[C.FLOOR] == "floor" and C.VOID == C.FLOOR  # one floor class, no room types
     assert C.class_of("door") == C.DOOR
     with pytest.raises(ValueError, match="unknown Houses class"):
         C.class_of("spaceship")
@@ -43,14 +44,17 @@ def test_a_wall_straight_ahead_fills_the_middle_columns_of_the_forward_view():
     assert (north_at_1_1[:, 12:20] == C.WALL).all()
 
 
-def test_a_door_shows_as_a_door_and_floors_show_their_room():
-    h = _corridor_house()
+def test_a_door_shows_as_a_door_and_every_room_has_the_same_floor():
+    h = _corridor_house()  # a kitchen above a bedroom
     views = render.render_views(h)
     south_at_2_3 = views[2 * 7 + 3, 2]  # facing S at the door cell (3, 3)
     assert (south_at_2_3[:, 12:20] == C.DOOR).all()
-    west_at_1_5 = views[1 * 7 + 5, 3]  # facing W down the room: floor of room type 0
-    assert (west_at_1_5[-1, 12:20] == C.ROOM_BASE + 0).all()
+    west_at_1_5 = views[1 * 7 + 5, 3]  # facing W down the kitchen
+    assert (west_at_1_5[-1, 12:20] == C.FLOOR).all()
     assert (west_at_1_5[0, 12:20] == C.CEILING).all()  # the far wall leaves ceiling above
+    # House3D's semantic rendering has one floor class: the bedroom's floor looks the
+    # same, so a room's type shows only through its furniture.
+    assert (views[5 * 7 + 5, 3][-1, 12:20] == C.FLOOR).all()
 
 
 def test_turning_right_rotates_the_panorama_by_one_view(house):
@@ -67,9 +71,8 @@ def test_every_free_pose_is_reachable_and_picking_holds_the_category(house):
     table = task.next_state_table(house)
     chex.assert_shape(table, (task.num_states(house), 5))
     free_poses = np.flatnonzero(np.repeat(house.free.ravel(), 4))
-    init = task.start_distribution(house, table, int(free_poses[0]))
-    np.testing.assert_allclose(init.sum(), 1.0)
-    reach = init > 0
+    reach = np.zeros(table.shape[0], bool)
+    reach[free_poses[0]] = True
     for _ in range(4 * table.shape[0]):
         new = reach.copy()
         new[table[reach].ravel()] = True
@@ -93,7 +96,7 @@ def test_the_expert_succeeds_on_at_least_95_percent_of_tasks_and_demos_are_valid
         h = layout.generate_house(rng, 12)
         table = task.next_state_table(h)
         for _ in range(4):
-            env = task.draw_environment(rng, h, table)
+            env = task.draw_environment(rng, h)
             chex.assert_shape([env.init, env.success], [(table.shape[0],)] * 2)
             rates.append(env.expert_success)
     assert np.mean(rates) >= 0.95, rates
@@ -199,3 +202,41 @@ def test_show_draws_a_map_and_a_panorama(houses_data, tmp_path):
     for state in (-1, 99_999_999):  # -1 is not "the last state"
         with pytest.raises(ValueError, match=rf"--state must lie in \[0, \d+\) .* got {state}"):
             show.show_environment(houses_data, out, split="unseen", env=1, state=state)
+
+
+def test_v4_houses_repeat_room_types_have_corridors_and_object_goals_have_distractors():
+    rng = np.random.default_rng(4)
+    houses = [layout.generate_house(rng, 12) for _ in range(20)]
+    hallway = C.ROOM_TYPES.index("hallway")
+    # Corridors: one-cell-wide hallways; repeated types: "the bedroom" is ambiguous.
+    widths = [min(np.ptp(np.nonzero(h.room == r)[0]), np.ptp(np.nonzero(h.room == r)[1])) + 1
+              for h in houses for r in np.flatnonzero(h.room_types == hallway)]
+    assert widths and set(widths) == {1}
+    assert any(np.bincount(h.room_types[h.room_types != hallway]).max() >= 2 for h in houses)
+    assert np.mean([len(h.room_types) for h in houses]) >= 4.5
+    group = lambda c: C.OBJECTS[c - C.OBJECT_BASE].group  # noqa: E731
+    paired = 0
+    for h in houses:
+        present = {int(c) for c in np.unique(h.cls[h.cls >= C.OBJECT_BASE])}
+        spec = task.sample_task(rng, h, pick=bool(task.pickable_in(h)))
+        if spec.kind == task.NAV_ROOM:
+            continue
+        others = present - {spec.obj}
+        has = any(group(o) == group(spec.obj) for o in others)
+        # A distractor of the target's group whenever the house holds one for any object.
+        could = any(any(group(o) == group(c) for o in present - {c}) for c in present
+                    if spec.kind != task.PICK_TO_ROOM or c - C.OBJECT_BASE in C.PICKABLE)
+        assert has or not could
+        paired += has
+    assert paired >= 10
+
+
+def test_starts_spread_over_the_house_off_the_goal(house):
+    spec = task.sample_task(np.random.default_rng(2), house, pick=False)
+    success = task.success_states(house, spec)
+    init = task.uniform_start(house, success)
+    free_empty = np.zeros_like(success)
+    free_empty[:4 * house.free.size] = np.repeat(house.free.ravel(), 4)
+    support = free_empty & ~success
+    np.testing.assert_allclose(init[support], 1.0 / support.sum())
+    assert init[~support].sum() == 0.0

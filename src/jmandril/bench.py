@@ -362,7 +362,7 @@ def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeat
     # A meta-batch of `tasks` environments of this house (expert demos, random starts).
     tasks_ = []
     for i in range(tasks):
-        env = task_lib.draw_environment(rng, house, table)
+        env = task_lib.draw_environment(rng, house)
         mdp = task_lib.house_mdp(house, env.init)
         states, _ = task_lib.sample_demos(jax.random.key(i), mdp, env.log_policy, 5)
         _, counts = methods_houses._expert(mdp.next_state, mdp.init,

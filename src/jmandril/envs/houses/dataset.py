@@ -15,8 +15,7 @@ A data set is a directory:
     house        [N] int16           index into houses.npz
     kind         [N] int8            task.NAV_ROOM / NAV_OBJECT / PICK_TO_ROOM
     room, obj    [N] int16           the task's room index / object class (-1 unused)
-    start_pose   [N] int32
-    init         [N, S] float32      start distribution (a 30-step random walk)
+    init         [N, S] float32      start distribution (uniform off the goal)
     success      [N, S] bool         where the true reward is 1
     expert_success [N] float32
     demo_states  [N, 5, T+1] int16, demo_actions [N, 5, T] int8
@@ -48,7 +47,9 @@ from jmandril.envs.houses import task as task_lib
 from jmandril.io import atomic_dir, read_npz_rows, sha256, write_npz
 
 FORMAT = "jmandril-houses"
-VERSION = 3  # 2: starts put at most task.MAX_START_SUCCESS on the goal; 3: val houses
+# 2: starts put at most 10% on the goal; 3: val houses; 4: one floor class (no room
+# types in the views), corridors, repeated room types, distractors, spread-out starts.
+VERSION = 4
 SPLITS = ("train", "test", "unseen")
 NUM_DEMOS = 5
 PRESETS = {
@@ -56,14 +57,12 @@ PRESETS = {
     # the last 64 training environments in 8 validation houses (not in the paper).
     "paper": dict(sizes={"train": 1004, "test": 236, "unseen": 173}, pick=716,
                   houses=80, val_houses=8, val_envs=64, unseen_houses=16, house_size=12),
-    # The CPU experiment (`experiments/configs/houses_cpu.json`): smaller 9 x 9 houses
-    # (~33 free cells, S = 3564 states) so that 3 seeds of every method fit in 90
-    # minutes on 2 cores; the paper's PICK share. 64 training houses (the paper has 80)
-    # because what a prior learns of houses is what UNSEEN HOUSES tests: with 24, MandRIL's
-    # NAV success fell from 98.6% in training houses to 88.3% in unseen ones. The last 24
-    # training environments lie in 8 validation houses (`val_tasks` 24).
+    # The CPU experiment (`configs/houses_cpu.json`): 12 x 12 houses (~69 free cells,
+    # ~5 rooms, S = 6336 states), the paper's PICK share. 64 training houses (the paper
+    # has 80) because what a prior learns of houses is what UNSEEN HOUSES tests. The last
+    # 24 training environments lie in 8 validation houses (`val_tasks` 24).
     "cpu": dict(sizes={"train": 480, "test": 48, "unseen": 48}, pick=291,
-                houses=64, val_houses=8, val_envs=24, unseen_houses=8, house_size=9),
+                houses=64, val_houses=8, val_envs=24, unseen_houses=8, house_size=12),
     # For the tests of the methods: tiny and fast.
     "tiny": dict(sizes={"train": 12, "test": 4, "unseen": 4}, pick=10,
                  houses=2, val_houses=1, val_envs=2, unseen_houses=1, house_size=9),
@@ -84,7 +83,6 @@ class Split:
     kind: np.ndarray
     room: np.ndarray
     obj: np.ndarray
-    start_pose: np.ndarray
     init: np.ndarray
     success: np.ndarray
     expert_success: np.ndarray
@@ -135,7 +133,6 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
               for _ in range(n_train + n_val + n_unseen)]
     unseen = [i >= n_train + n_val for i in range(len(houses))]
     val = [n_train <= i < n_train + n_val for i in range(len(houses))]
-    tables = [task_lib.next_state_table(h) for h in houses]
     # PICK/NAV over all environments, in a fixed shuffled order.
     total = sum(cfg["sizes"].values())
     is_pick = rng.permutation(np.arange(total) < cfg["pick"])
@@ -161,14 +158,21 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
                     pool = val_pool  # the last val_envs: validation houses
                 pick = bool(is_pick[offset + j])
                 choices = [i for i in pool if not pick or task_lib.pickable_in(houses[i])]
-                hi = int(rng.choice(choices))
-                env = task_lib.draw_environment(rng, houses[hi], tables[hi], pick=pick)
+                for _ in range(100):  # a house without a feasible task: draw another
+                    hi = int(rng.choice(choices))
+                    try:
+                        env = task_lib.draw_environment(rng, houses[hi], pick=pick)
+                        break
+                    except RuntimeError:
+                        continue
+                else:
+                    raise RuntimeError(f"preset {preset!r}: no feasible task in 100 houses.")
                 mdp = task_lib.house_mdp(houses[hi], env.init)
                 states, actions = task_lib.sample_demos(
                     jax.random.fold_in(key, offset + j), mdp, env.log_policy, NUM_DEMOS)
                 rows.append(dict(
                     house=hi, kind=env.spec.kind, room=env.spec.room, obj=env.spec.obj,
-                    start_pose=env.start_pose, init=env.init.astype(np.float32),
+                    init=env.init.astype(np.float32),
                     success=env.success, expert_success=np.float32(env.expert_success),
                     demo_states=np.asarray(states, np.int16),
                     demo_actions=np.asarray(actions, np.int8)))
@@ -186,7 +190,7 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
 
 
 _DTYPES = dict(house=np.int16, kind=np.int8, room=np.int16, obj=np.int16,
-               start_pose=np.int32, init=np.float32, success=bool, expert_success=np.float32,
+               init=np.float32, success=bool, expert_success=np.float32,
                demo_states=np.int16, demo_actions=np.int8)
 
 
@@ -268,7 +272,6 @@ def load_split(root: str | os.PathLike, split: str, *, verify_hash: bool = True)
         "kind": _Member((n,), _DTYPES["kind"], 0, len(task_lib.KIND_NAMES) - 1),
         "room": _Member((n,), _DTYPES["room"], -1, size * size),
         "obj": _Member((n,), _DTYPES["obj"], -1, C.NUM_CLASSES - 1),
-        "start_pose": _Member((n,), _DTYPES["start_pose"], 0, states - 1),
         "init": _Member((n, states), _DTYPES["init"], 0.0, 1.0),
         "success": _Member((n, states), _DTYPES["success"]),
         "expert_success": _Member((n,), _DTYPES["expert_success"], 0.0, 1.0),

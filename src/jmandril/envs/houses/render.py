@@ -4,8 +4,9 @@ For each free cell and absolute heading (N, E, S, W) a 24 x 32 view with a 90 de
 horizontal field of view is cast from the cell centre at camera height 0.5 (walls
 are 1.0 high). Each column marches one ray; the first wall, door or full-height
 object ends it, and the first lower object on the way is drawn in front, up to its
-height. Pixels above the wall are ceiling; below it, the floor shows the type of the
-room it belongs to. Doors are drawn closed (class door) but are passable.
+height. Pixels above the wall are ceiling; below it, floor (one class in every room,
+as in House3D's semantic rendering: a room's type shows only through its furniture).
+Doors are drawn closed (class door) but are passable.
 
 A pose's panorama is its four views in the order forward, right, back, left, so
 turning right rotates the panorama by one view.
@@ -39,9 +40,8 @@ def render_views(house: House) -> np.ndarray:
     """
     height, width = house.shape
     cls = house.cls
-    floor_class = np.where(house.room >= 0,
-                           C.ROOM_BASE + house.room_types[np.maximum(house.room, 0)], C.DOOR)
-    floor_class = floor_class.astype(np.uint8)
+    # One floor class in every room, as House3D's semantic rendering draws it.
+    floor_class = np.where(house.room >= 0, C.FLOOR, C.DOOR).astype(np.uint8)
     out = np.zeros((height * width, 4, ROWS, COLS), np.uint8)
     cells = np.flatnonzero(house.free.ravel())
     cy, cx = np.divmod(cells, width)

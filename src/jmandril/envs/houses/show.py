@@ -15,16 +15,20 @@ from jmandril.plotting import save_png as _save
 
 
 def palette() -> np.ndarray:
-    """[61, 3] float RGB per class: structure in greys, rooms pastel, objects vivid."""
+    """[61, 3] float RGB per class: structure in greys, objects vivid."""
     rng = np.random.default_rng(7)
     colours = rng.uniform(0.15, 0.95, (C.NUM_CLASSES, 3))
-    colours[C.VOID] = (0.0, 0.0, 0.0)
+    colours[C.FLOOR] = (0.93, 0.9, 0.8)
     colours[C.WALL] = (0.35, 0.35, 0.38)
     colours[C.DOOR] = (0.6, 0.35, 0.1)
     colours[C.CEILING] = (0.85, 0.85, 0.88)
-    rooms = slice(C.ROOM_BASE, C.OBJECT_BASE)
-    colours[rooms] = 0.55 + 0.4 * colours[rooms]  # pastel floors
     return colours
+
+
+def _room_colours(types: np.ndarray) -> np.ndarray:
+    """[R, 3] pastel RGB per room for the map (the agent's views show no room types)."""
+    rng = np.random.default_rng(11)
+    return 0.6 + 0.35 * rng.uniform(0, 1, (len(C.ROOM_TYPES), 3))[types]
 
 
 def show_environment(data: str | os.PathLike, out: str | os.PathLike, *, split: str = "train",
@@ -46,11 +50,12 @@ def show_environment(data: str | os.PathLike, out: str | os.PathLike, *, split: 
         raise ValueError(f"--state must lie in [0, {states}) for {split} env {env} (house "
                          f"{hi}: {height}x{width} cells x 4 headings x what is held), got {state}.")
     pal = palette()
-    cell_cls = np.where(house.cls == C.VOID,
-                        C.ROOM_BASE + house.room_types[np.maximum(house.room, 0)], house.cls)
+    cell_rgb = pal[house.cls]
+    floor = (house.cls == C.VOID) & (house.room >= 0)
+    cell_rgb[floor] = _room_colours(house.room_types)[house.room[floor]]
     fig, (ax_map, ax_pano) = plt.subplots(
         2, 1, figsize=(7, 9.5), gridspec_kw={"height_ratios": [3, 1]})
-    ax_map.imshow(pal[cell_cls])
+    ax_map.imshow(cell_rgb)
     goal_cells = envs.success[env].reshape(task_lib.NUM_HELD, height * width, 4).any((0, 2))
     gy, gx = np.divmod(np.flatnonzero(goal_cells), width)
     ax_map.scatter(gx, gy, marker="s", s=140, facecolors="none", edgecolors="gold",

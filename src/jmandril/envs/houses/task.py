@@ -15,6 +15,8 @@ Tasks and their true reward (1 at success states, 0 elsewhere; never terminal):
   PICK c to room r:  the agent holds category c and stands in room r.
 The expert is the MaxEnt-optimal policy under EXPERT_SCALE x the true reward,
 gamma = 0.99, T = 40; at the goal it keeps the reward by turning in place.
+Object tasks aim at an object with a distractor of a similar category in the house
+(`classes.ObjectClass.group`), and rooms repeat types, so the demos must say which.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ from jmandril.envs.houses.render import HEADINGS
 
 HORIZON = 40
 DISCOUNT = 0.99
-START_WALK = 30  # steps of the random walk that randomises the start
 EXPERT_SCALE = 10.0  # makes the MaxEnt expert near-optimal (>= 95% success)
 NUM_HELD = len(C.PICKABLE) + 1
 FORWARD, LEFT, RIGHT, PICK, DROP = range(5)
@@ -115,17 +116,14 @@ def house_mdp(house: House, init: np.ndarray | None = None) -> mdp_lib.TabularMD
                                                dtype=jnp.float32)
 
 
-def start_distribution(house: House, table: np.ndarray, start_pose: int) -> np.ndarray:
-    """[S] the distribution after a START_WALK-step uniform walk of forward / left /
-    right moves from `start_pose` with empty hands."""
-    d = np.zeros(table.shape[0])
-    d[start_pose] = 1.0
-    for _ in range(START_WALK):
-        nxt = np.zeros_like(d)
-        for a in (FORWARD, LEFT, RIGHT):
-            np.add.at(nxt, table[:, a], d / 3)
-        d = nxt
-    return d
+def uniform_start(house: House, success: np.ndarray) -> np.ndarray:
+    """[S] the start distribution: uniform over the free poses, empty-handed, off the
+    goal. Starts spread over the whole house, so that 5 demos show a small part of it."""
+    height, width = house.shape
+    d = np.zeros(success.shape[0])
+    poses = 4 * height * width
+    d[:poses] = np.repeat(house.free.ravel(), 4) & ~success[:poses]
+    return d / d.sum()
 
 
 @jax.jit
@@ -160,10 +158,20 @@ def pickable_in(house: House) -> list[int]:
     return [int(c) for c in objects if (c - C.OBJECT_BASE) in C.PICKABLE]
 
 
+def _with_distractor(house: House, candidates: list[int]) -> list[int]:
+    """The candidate classes with another class of the same group in the house (all of
+    them if none has one)."""
+    present = {int(c) for c in np.unique(house.cls[house.cls >= C.OBJECT_BASE])}
+    group = lambda c: C.OBJECTS[c - C.OBJECT_BASE].group  # noqa: E731
+    paired = [c for c in candidates if any(group(o) == group(c) for o in present - {c})]
+    return paired or candidates
+
+
 def sample_task(rng: np.random.Generator, house: House, pick: bool | None = None) -> TaskSpec:
     """Draws a task whose target exists in the house: PICK if `pick`, NAV (to a room
-    or an object, evenly) if not, any of the three kinds if None."""
-    objects = np.unique(house.cls[house.cls >= C.OBJECT_BASE])
+    or an object, evenly) if not, any of the three kinds if None. Object targets have a
+    distractor of their group where the house has one."""
+    objects = [int(c) for c in np.unique(house.cls[house.cls >= C.OBJECT_BASE])]
     pickable = pickable_in(house)
     if pick is None:
         kind = int(rng.integers(3))
@@ -172,13 +180,13 @@ def sample_task(rng: np.random.Generator, house: House, pick: bool | None = None
     if kind == PICK_TO_ROOM:
         if not pickable:
             raise ValueError("this house has no pickable object for a PICK task.")
-        obj = int(rng.choice(pickable))
+        obj = int(rng.choice(_with_distractor(house, pickable)))
         home = {int(house.room[y, x]) for y, x in zip(*np.nonzero(house.cls == obj),
                                                        strict=True)}
         rooms = [r for r in range(len(house.room_types)) if r not in home] or [0]
         return TaskSpec(PICK_TO_ROOM, room=int(rng.choice(rooms)), obj=obj)
-    if kind == NAV_OBJECT and objects.size:
-        return TaskSpec(NAV_OBJECT, obj=int(rng.choice(objects)))
+    if kind == NAV_OBJECT and objects:
+        return TaskSpec(NAV_OBJECT, obj=int(rng.choice(_with_distractor(house, objects))))
     return TaskSpec(NAV_ROOM, room=int(rng.integers(len(house.room_types))))
 
 
@@ -202,48 +210,37 @@ _sample = jax.jit(planning.sample_trajectories, static_argnums=3)
 
 
 MIN_EXPERT_SUCCESS = 0.9  # draws whose goal is too far for T = 40 are redrawn
-# Draws whose randomised start already puts more than this on the goal are redrawn:
-# staying put would succeed there (a 30-step walk rarely leaves its first room),
-# which says nothing about inferring the goal.
-MAX_START_SUCCESS = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
 class Environment:
-    """One environment: a task in a house from a randomised start.
+    """One environment: a task in a house from spread-out starts.
 
     Attributes:
       spec: the task.
-      start_pose: the pose the START_WALK-step random walk starts from.
-      init: [S] the start distribution.
+      init: [S] the start distribution (`uniform_start`).
       success: [S] bool, where the true reward is 1.
       log_policy: [T, S, A] the expert's policy.
       expert_success: its success rate (`success_rate`).
     """
 
     spec: TaskSpec
-    start_pose: int
     init: np.ndarray
     success: np.ndarray
     log_policy: jax.Array
     expert_success: float
 
 
-def draw_environment(rng: np.random.Generator, house: House, table: np.ndarray,
-                     tries: int = 50, pick: bool | None = None) -> Environment:
-    """Draws a task (`sample_task`) and a start until the start puts at most
-    MAX_START_SUCCESS on the goal and the expert succeeds with >= MIN_EXPERT_SUCCESS."""
-    free_poses = np.flatnonzero(np.repeat(house.free.ravel(), 4))
+def draw_environment(rng: np.random.Generator, house: House, *, tries: int = 50,
+                     pick: bool | None = None) -> Environment:
+    """Draws a task (`sample_task`) until the expert succeeds with >= MIN_EXPERT_SUCCESS
+    from the spread-out starts."""
     for _ in range(tries):
         spec = sample_task(rng, house, pick)
-        start = int(rng.choice(free_poses))
-        init = start_distribution(house, table, start)
-        mdp = house_mdp(house, init)
         success = success_states(house, spec)
-        if np.sum(init * success) > MAX_START_SUCCESS:
-            continue  # mostly at the goal already: nothing to infer
-        log_pi, rate = expert(mdp, success)
+        init = uniform_start(house, success)
+        log_pi, rate = expert(house_mdp(house, init), success)
         if rate >= MIN_EXPERT_SUCCESS:
-            return Environment(spec, start, init, success, log_pi, rate)
+            return Environment(spec, init, success, log_pi, rate)
     raise RuntimeError(f"no task with an expert success >= {MIN_EXPERT_SUCCESS} in {tries} "
                        "draws; the house may be too large for T = 40.")
