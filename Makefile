@@ -42,9 +42,11 @@ SEEDS ?=
 reproduce: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(if $(SEEDS),--seeds $(SEEDS))
 
-# The Houses experiment (Table 5's layout, 3 seeds, every method; houses_cpu config).
+# The Houses experiment (Table 5's layout, the config's 3 seeds, every method, every
+# TEST and UNSEEN HOUSES environment; houses_cpu config). Resumes where it stopped.
 reproduce-houses: $(STAMP)
-	$(BIN)/python experiments/houses/reproduce.py
+	$(BIN)/python experiments/houses/reproduce.py --page docs/results/houses.md \
+		--json docs/results/houses.json
 
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo

@@ -89,7 +89,7 @@ def test_the_houses_meta_gradient_matches_finite_differences(house):
     code64 = code  # int leaves; the parameters below are float64
     table = task_lib.next_state_table(h)
     rng = np.random.default_rng(1)
-    env = task_lib.draw_environment(rng, h, table)
+    env = task_lib.draw_environment(rng, h)
     mdp = M.env_mdp(M.HouseSplit(
         code=code64, next_state=jnp.asarray(table), init=jnp.asarray(env.init, jnp.float64),
         success=None, expert_counts=None, demo_states=None, demo_actions=None, kind=None))
@@ -185,7 +185,11 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
     for m in M.METHODS:
         assert np.all((res[m] >= -1e-6) & (res[m] <= 1 + 1e-6)), m
     chex.assert_shape(res["mandril"], (data.num_envs, cfg.adapt_steps + 1))
-    chex.assert_shape(res["bc"], (data.num_envs, 1))
+    hs = cfg.houses
+    chex.assert_shape(res["bc"], (data.num_envs, hs.bc_steps + 1))
+    chex.assert_shape(res["dagger"], (data.num_envs, hs.bc_steps + 5 * hs.dagger_steps + 1))
+    # DAgger is BC (same init, same demos) until its first round.
+    np.testing.assert_array_equal(res["dagger"][:, :hs.bc_steps + 1], res["bc"])
     refs = M.references(tiny_data, "test", data)
     assert np.all(refs["expert"] >= task_lib.MIN_EXPERT_SUCCESS - 1e-6)
     # The same seed gives the same numbers; score_steps reads the curve's columns.
@@ -193,7 +197,8 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
                     score_steps=[0, 2])["success"]
     np.testing.assert_array_equal(again, res["scratch"][:, [0, 2]])
     np.testing.assert_array_equal(
-        M.adapt("bc", cfg, None, data, num_demos=5, lr=None, seed=1)["success"], res["bc"])
+        M.adapt("bc", cfg, None, data, num_demos=5, lr=hs.bc_lrs[0], seed=1)["success"],
+        res["bc"])
     # The table: one seed's generic results, grouped as Table 5.
     fam = M.FAMILY
     entries = [evaluate.Entry("mandril", "mandril", cfg, prior), evaluate.Entry("bc", "bc", cfg)]
@@ -201,14 +206,18 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
                                         progress=False)
     tab = report.houses_table([results], ["mandril", "bc", "expert"])
     test = np.asarray(results["methods"]["mandril"]["splits"]["test"]["5"]["tasks_success"])
-    step = results["methods"]["mandril"]["chosen_steps"]["5"]
-    np.testing.assert_allclose(test, res["mandril"][:, step])
+    per = results["methods"]["mandril"]
+    step, lr = per["chosen_steps"]["5"], per["chosen_lr"]["5"]
+    curve = M.adapt("mandril", cfg, prior, data, num_demos=5, lr=lr, seed=1)["success"]
+    np.testing.assert_allclose(test, curve[:, step])
     assert tab["mandril"]["test"]["TOTAL"]["mean"] == pytest.approx(100 * test.mean())
     pick = np.asarray(data.kind) == task_lib.PICK_TO_ROOM
     if pick.any():
         assert tab["mandril"]["test"]["PICK"]["mean"] == pytest.approx(100 * test[pick].mean())
-    np.testing.assert_allclose(results["methods"]["bc"]["splits"]["test"]["5"]["tasks_success"],
-                               res["bc"][:, 0])
+    bc = results["methods"]["bc"]
+    curve = M.adapt("bc", cfg, None, data, num_demos=5, lr=bc["chosen_lr"]["5"], seed=1)
+    np.testing.assert_allclose(bc["splits"]["test"]["5"]["tasks_success"],
+                               curve["success"][:, bc["chosen_steps"]["5"]])
     assert tab["expert"]["test"]["TOTAL"]["mean"] == pytest.approx(100 * refs["expert"].mean())
     md = report.houses_markdown(tab)
     assert "TEST PICK" in md and "UNSEEN HOUSES TOTAL" in md
@@ -268,10 +277,13 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
             assert set(results["table"][m][sp]) <= set(report.GROUPS)
     assert (out / "houses_success.png").stat().st_size > 0
     assert (out / "houses_adaptation.png").stat().st_size > 0
-    # IRL step counts are chosen on validation, and the table reads the curves there.
+    # Every method's step count is chosen on validation (BC's and DAgger's too, under
+    # their caps), and the table reads the curves there.
     steps = results["chosen_steps"]["0"]
-    assert set(steps) == set(M.IRL_METHODS)
+    assert set(steps) == set(M.METHODS)
     assert 0 <= steps["mandril"] <= 1 and 0 <= steps["scratch"] <= 1
+    assert 0 <= steps["bc"] <= 1 and 0 <= steps["dagger"] <= 1 + 5
+    assert results["chosen_lr"]["0"]["bc"] in (0.001, 0.003, 0.01)
     seed0 = json.loads((out / "seed0" / "eval" / "results.json").read_text())
     for m, k in steps.items():
         cell = seed0["methods"][m]["splits"]["test"]["5"]
@@ -284,10 +296,14 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     page = tmp_path / "docs" / "houses.md"
     assert mod.main(argv + ["--page", str(page)]) == 0
     assert (out / "results.csv").read_text() == first
+    headline = tmp_path / "docs" / "houses.json"
+    assert mod.main(argv + ["--json", str(headline)]) == 0
+    assert json.loads(headline.read_text()) == results["headline"]
     text = page.read_text()
     assert "Regenerate this page: `" in text and "--page" in text
     assert results["table"]["mandril"]["test"]["TOTAL"]["mean"] is not None
     assert "| MandRIL (ours) |" in text and "TOTAL success against adaptation steps" in text
+    assert "MandRIL minus each method" in text
     assert (page.parent / "houses_success.png").stat().st_size > 0
     assert "training" not in capsys.readouterr().out.split("paper (Table 5)")[-1]
     # `jmandril evaluate` on Houses runs gives the same numbers for that seed.
@@ -319,3 +335,55 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     other = val_mod.curves([run], tiny_data, scratch_steps=1, adapt_lrs=[lr / 3])
     assert other[f"{run} (mandril, rate {lr / 3:g})"][0] == own[f"{run} (mandril, rate {lr:g})"][0]
     assert len(own["per-task IRL"]) == 2
+
+
+def _fake_houses_results(seed: int, rng) -> dict:
+    """One seed's results in evaluate_entries' layout, with random per-environment
+    success, for the table / paired / JSON functions."""
+    n = 6
+    res = {"seed": seed, "methods": {}, "groups": {}, "reference_tasks": {}}
+    for split in report.HOUSES_SPLITS:
+        res["groups"][split] = {"PICK": [0, 1, 2], "NAV": [3, 4, 5]}
+        res["reference_tasks"][split] = {"expert": rng.uniform(0.9, 1, n).tolist(),
+                                         "zero_reward": rng.uniform(0, 0.1, n).tolist()}
+    for m in M.METHODS:
+        res["methods"][m] = {"rates_tried": [1e-3], "chosen_steps": {"5": 2},
+                             "chosen_lr": {"5": 1e-3}, "splits": {
+            split: {"5": {"tasks_success": rng.uniform(0, 1, n).tolist(),
+                          "curve_success": rng.uniform(0, 1, 4).tolist()}}
+            for split in report.HOUSES_SPLITS}}
+    return res
+
+
+def test_houses_ci_paired_differences_and_the_json_come_from_the_same_numbers():
+    rng = np.random.default_rng(0)
+    per_seed = [_fake_houses_results(s, rng) for s in (0, 1, 2)]
+    tab = report.houses_table(per_seed, list(M.METHODS) + ["expert", "zero_reward"])
+    paired = report.houses_paired(per_seed, list(M.METHODS))
+    curves = report.houses_curves(per_seed)
+    out = report.houses_json(per_seed, tab, paired, curves)
+    x = lambda m, s: np.array([r["methods"][m]["splits"][s]["5"]["tasks_success"]  # noqa: E731
+                               for r in per_seed])
+    for split in report.HOUSES_SPLITS:
+        cell = tab["mandril"][split]["PICK"]
+        assert cell["mean"] == pytest.approx(100 * x("mandril", split)[:, :3].mean())
+        assert cell["ci_low"] < cell["mean"] < cell["ci_high"]
+        np.testing.assert_allclose(cell["per_seed"], 100 * x("mandril", split)[:, :3].mean(1))
+        d = paired["bc"][split]
+        assert d["diff_mean"] == pytest.approx(100 * (x("mandril", split) - x("bc", split)).mean())
+        assert d["ci_low"] < d["diff_mean"] < d["ci_high"]
+    assert set(curves) == {"mandril", "pretrain", "scratch"}  # the IRL methods only
+    assert out["seeds"] == [0, 1, 2]
+    assert {c["method"] for c in out["cells"]} == {"mandril", "pretrain", "per_task_irl", "bc",
+                                                   "dagger"}
+    for c in out["cells"]:
+        key = {v: k for k, v in report.HOUSES_JSON_NAMES.items()}[c["method"]]
+        v = tab[key][c["split"]][c["kind"]]
+        assert (c["mean"], c["ci_low"], c["ci_high"]) == (v["mean"], v["ci_low"], v["ci_high"])
+    assert {p["method"] for p in out["paired"]} == {"pretrain", "per_task_irl", "bc", "dagger"}
+    assert out["references"]["zero"]["test"] == tab["zero_reward"]["test"]["TOTAL"]["mean"]
+    assert {(b["method"], b["steps"]) for b in out["by_step"]} >= {("mandril", 0),
+                                                                   ("per_task_irl", 3)}
+    md = report.houses_markdown(tab)
+    v = tab["dagger"]["unseen"]["TOTAL"]
+    assert f"{v['mean']:.1f} [{v['ci_low']:.1f}, {v['ci_high']:.1f}]" in md

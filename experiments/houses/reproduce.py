@@ -1,6 +1,7 @@
 """Reproduces the Houses (SUNCG stand-in) experiment, Table 5's layout, in one command.
 
   .venv/bin/python experiments/houses/reproduce.py   # houses_cpu config, cpu data preset
+  .venv/bin/python experiments/houses/reproduce.py --small   # a smoke run, minutes
   .venv/bin/python experiments/houses/reproduce.py --config houses_paper --preset paper \
       --data data/houses --out runs/houses-paper --eval-envs 0        # on a GPU
 
@@ -31,23 +32,36 @@ PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV 
 }
 
 
+# --small: the small preset's 4 validation environments, and a short training.
+SMALL = {"val_tasks": 4, "meta_steps": 20, "eval_every": 10, "checkpoint_every": 10}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default="houses_cpu")
     p.add_argument("--preset", default="cpu", help="data preset generated if --data is missing")
     p.add_argument("--data", default="data/houses-cpu")
     p.add_argument("--out", default="runs/houses-cpu")
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--eval-envs", type=int, default=32,
-                   help="evaluate the first N environments of each split (0: all); 32 keeps "
-                        "3 seeds of the cpu config under 90 minutes on 2 cores")
+    p.add_argument("--seeds", default=None,
+                   help="comma-separated training seeds (default: the config's `seeds`)")
+    p.add_argument("--eval-envs", type=int, default=0,
+                   help="evaluate the first N environments of each split (0: all, the default)")
+    p.add_argument("--json", default=None, metavar="FILE.json",
+                   help="also write the machine-readable headline there "
+                        "(e.g. docs/results/houses.json)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
     p.add_argument("--page", default=None, metavar="PAGE.md",
                    help="also write a results page there (e.g. docs/results/houses.md), "
                         "with the plots beside it")
+    p.add_argument("--small", action="store_true",
+                   help="a smoke run: the small preset (data/houses-small, runs/houses-small) "
+                        "and 20 meta-steps")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     overrides = config_lib.parse_overrides(args.set)
+    if args.small:
+        args.preset, args.data, args.out = "small", "data/houses-small", "runs/houses-small"
+        overrides = {**SMALL, **overrides}
     cfg = config_lib.load(args.config, **overrides)
     if cfg.env != "houses":
         raise SystemExit(f"config {args.config!r} is not a Houses config (env {cfg.env!r}).")
@@ -55,7 +69,8 @@ def main(argv=None) -> int:
         print(f"generating the {args.preset} Houses data set into {args.data}")
         dataset.generate(args.data, seed=0, preset=args.preset)
     out = Path(args.out)
-    seeds = [int(s) for s in args.seeds.split(",")]
+    seeds = (list(cfg.seeds or (cfg.seed,)) if args.seeds is None
+             else [int(s) for s in args.seeds.split(",")])
     per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=str(out), seeds=seeds,
                                   eval_limit=args.eval_envs, overrides=overrides)
     shown = list(M.METHODS) + ["expert", "zero_reward"]
@@ -64,6 +79,8 @@ def main(argv=None) -> int:
     report.plot_houses({m: tab[m] for m in M.METHODS}, out / "houses_success.png")
     report.plot_houses_curves(per_seed, out / "houses_adaptation.png")
     curves = report.houses_curves(per_seed)
+    paired = report.houses_paired(per_seed, list(M.METHODS))
+    headline = report.houses_json(per_seed, tab, paired, curves)
     chosen = {str(r["seed"]): {m: next(iter(per["chosen_steps"].values()))
                                for m, per in r["methods"].items()
                                if per["rates_tried"]} for r in per_seed}
@@ -73,7 +90,11 @@ def main(argv=None) -> int:
         "data_manifest": dataset.read_manifest(args.data), "seeds": seeds,
         "eval_envs": {s: len(per_seed[0]["reference_tasks"][s]["expert"])
                       for s in report.HOUSES_SPLITS},
-        "table": tab, "chosen_steps": chosen, "success_by_adaptation_step": curves,
+        "table": tab, "paired": paired, "headline": headline, "chosen_steps": chosen,
+        "chosen_lr": {str(r["seed"]): {m: next(iter(per["chosen_lr"].values()))
+                                       for m, per in r["methods"].items() if per["rates_tried"]}
+                      for r in per_seed},
+        "success_by_adaptation_step": curves,
         "paper": {m: dict(zip([f"{s}/{g}" for s in report.HOUSES_SPLITS
                                for g in report.GROUPS], v, strict=True))
                   for m, v in PAPER.items()},
@@ -89,17 +110,24 @@ def main(argv=None) -> int:
             f"{report.HOUSES_SPLITS[s]} " + " ".join(f"{v:.0f}" for v in c.values())
             for s, c in by_split.items()))
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
+    for m, by_split in paired.items():
+        print(f"  MandRIL minus {report.HOUSES_NAMES[m]}: " + "; ".join(
+            f"{report.HOUSES_SPLITS[s]} {v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, "
+            f"{v['ci_high']:+.1f}]" for s, v in by_split.items()))
+    command = " ".join([".venv/bin/python experiments/houses/reproduce.py",
+                        *(sys.argv[1:] if argv is None else argv)])
+    if args.json:
+        write_json(args.json, headline)
+        print(f"wrote {args.json}")
     if args.page:
-        command = " ".join([".venv/bin/python experiments/houses/reproduce.py",
-                            *(sys.argv[1:] if argv is None else argv)])
-        _write_page(Path(args.page), per_seed, md, curves, chosen, out, command)
+        _write_page(Path(args.page), per_seed, md, curves, chosen, paired, out, command)
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0
 
 
-def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, out: Path,
-                command: str) -> None:
+def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paired: dict,
+                out: Path, command: str) -> None:
     """The results page: its command, when and where, the table, the curves, the plots."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = per_seed[0].get("measured", {})
@@ -112,6 +140,13 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, out: 
         rows.append(f"| {report.HOUSES_NAMES[m]}, TEST / UNSEEN | " + " | ".join(cells) + " |")
     paper = "\n".join(f"| *paper, {report.HOUSES_NAMES[m].split(' (')[0]} (Table 5, SUNCG)* | "
                       + " | ".join(f"*{v}*" for v in vals) + " |" for m, vals in PAPER.items())
+    pair_rows = ["| method | " + " | ".join(report.HOUSES_SPLITS.values()) + " |",
+                 "|---" * (1 + len(report.HOUSES_SPLITS)) + "|"]
+    for m, by_split in paired.items():
+        pair_rows.append(f"| {report.HOUSES_NAMES[m]} | " + " | ".join(
+            f"{by_split[s]['diff_mean']:+.1f} [{by_split[s]['ci_low']:+.1f}, "
+            f"{by_split[s]['ci_high']:+.1f}]" if s in by_split else "–"
+            for s in report.HOUSES_SPLITS) + " |")
     for name in ("houses_success.png", "houses_adaptation.png"):
         with atomic_path(page.parent / name) as tmp:
             tmp.write_bytes((out / name).read_bytes())
@@ -121,12 +156,17 @@ Regenerate this page: `{command}`.
 
 Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
-UNSEEN HOUSES environments. Success rate (%) of the optimal policy of the learned reward
-(BC and DAgger: of the learned policy), mean ± std over seeds, Table 5's layout; each IRL
-method after the step count picked on the validation houses (per seed: {chosen}).
+UNSEEN HOUSES environments (all of them). Success rate (%) of the optimal policy of the
+learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
+seeds (a two-level bootstrap), Table 5's layout; each method at the rate and step count
+picked on the validation houses (steps per seed: {chosen}).
 
 {md.rstrip()}
 {paper}
+
+MandRIL minus each method, TOTAL success (points), environment by environment:
+
+{chr(10).join(pair_rows)}
 
 TOTAL success against adaptation steps (mean over seeds and environments):
 

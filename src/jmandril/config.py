@@ -25,6 +25,8 @@ EVAL_ONLY = ("adapt_lrs", "scratch_lrs", "scratch_score_steps", "adapt_steps", "
 # Keys that only `reproduce` reads (which runs to make), per section too.
 REPRODUCE_ONLY = ("seeds",)
 SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs",)}
+# Section keys that only meta-test evaluation reads (the Houses imitation baselines).
+SECTION_EVAL_ONLY = {"houses": ("momentum", "bc_lr", "bc_lrs", "bc_steps", "dagger_steps")}
 D_TR = ("demos", "expert", "expert_starts")
 D_TEST = ("same_env", "other_env")
 TASK_MAPS = ("auto", "unroll", "vmap", "map")  # parallel.TASK_MAPS; config sits below it
@@ -76,11 +78,14 @@ class SpriteWorldConfig:
 
 @dataclasses.dataclass(frozen=True)
 class HousesConfig:
-    """Houses' own keys: per-task IRL's SGD momentum; BC's and DAgger's Adam rate,
-    steps, and steps after each DAgger round."""
+    """Houses' own keys: per-task IRL's SGD momentum; BC's and DAgger's Adam rate (or
+    the rates `bc_lrs` tried on validation, each method picking its own with its step
+    count, at most bc_steps, DAgger's bc_steps + demos x dagger_steps), BC's steps, and
+    the steps after each DAgger round."""
 
     momentum: float = 0.9
     bc_lr: float = 1e-3
+    bc_lrs: tuple[float, ...] = ()
     bc_steps: int = 100
     dagger_steps: int = 20
 
@@ -263,6 +268,8 @@ def _check_values(c: Config) -> list[str]:
         out.append(f"houses.momentum must be in [0, 1), got {hs.momentum}")
     if not 0 < hs.bc_lr < math.inf:
         out.append(f"houses.bc_lr must be a finite number > 0, got {hs.bc_lr}")
+    if bad_step_sizes(hs.bc_lrs):
+        out.append(f"houses.bc_lrs must be distinct finite step sizes > 0, got {list(hs.bc_lrs)}")
     for name in ("bc_steps", "dagger_steps"):
         if getattr(hs, name) < 1:
             out.append(f"houses.{name} must be >= 1, got {getattr(hs, name)}")

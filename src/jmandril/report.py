@@ -844,6 +844,7 @@ def _copy(src: Path, dst: Path) -> None:
 
 HOUSES_SPLITS = {"test": "TEST", "unseen": "UNSEEN HOUSES"}
 GROUPS = ("PICK", "NAV", "TOTAL")
+HOUSES_IRL = ("mandril", "pretrain", "scratch")  # the methods with a success-by-step curve
 HOUSES_NAMES = {"mandril": "MandRIL (ours)", "pretrain": "pre-trained IRL",
                 "scratch": "per-task IRL", "bc": "behavioural cloning", "dagger": "DAgger",
                 "expert": "expert (reference)", "zero_reward": "zero reward (reference)"}
@@ -858,14 +859,30 @@ def _houses_tasks(results: dict, name: str, split: str) -> np.ndarray | None:
     return np.asarray(refs[name], np.float64) if name in refs else None
 
 
+def _houses_matrix(per_seed: list[dict], name: str, split: str, group: str):
+    """[seeds, envs of the group] success of a method or reference (None if absent)."""
+    rows = []
+    for res in per_seed:
+        tasks = _houses_tasks(res, name, split)
+        if tasks is None:
+            return None
+        idx = (np.arange(tasks.size) if group == "TOTAL"
+               else np.asarray(res["groups"][split][group], int))
+        rows.append(tasks[idx])
+    return np.stack(rows) if rows and rows[0].size else None
+
+
 def houses_table(per_seed: list[dict], names: list[str]) -> dict:
-    """Mean (over seeds) success in % per split and group, and its std over seeds.
+    """Mean success in % per split and group over environments x seeds, with a 95% CI
+    from the two-level bootstrap (`evaluate.interval`: resampling seeds and environments)
+    and each seed's mean.
 
     Args:
-      per_seed: each seed's Houses results.
+      per_seed: each seed's Houses results (the same environments at every seed).
 
     Returns:
-      {name: {split: {group: {"mean": %, "std": %, "envs": environments per seed}}}}.
+      {name: {split: {group: {"mean", "ci_low", "ci_high": %, "per_seed": [%],
+      "envs": environments}}}}.
     """
     out = {}
     for name in names:
@@ -873,24 +890,61 @@ def houses_table(per_seed: list[dict], names: list[str]) -> dict:
         for split in HOUSES_SPLITS:
             out[name][split] = {}
             for group in GROUPS:
-                vals, count = [], 0
-                for res in per_seed:
-                    tasks = _houses_tasks(res, name, split)
-                    if tasks is None:
-                        continue
-                    idx = (np.arange(tasks.size) if group == "TOTAL"
-                           else np.asarray(res["groups"][split][group], int))
-                    if idx.size:  # a group may be empty in a small evaluation
-                        vals.append(100.0 * float(tasks[idx].mean()))
-                        count = int(idx.size)
-                if vals:
-                    out[name][split][group] = {"mean": float(np.mean(vals)),
-                                               "std": float(np.std(vals)), "envs": count}
+                x = _houses_matrix(per_seed, name, split, group)
+                if x is None:  # a group may be empty in a small evaluation
+                    continue
+                mean, low, high = evaluate.interval(100.0 * x)
+                out[name][split][group] = {
+                    "mean": mean, "ci_low": low, "ci_high": high,
+                    "per_seed": (100.0 * x.mean(1)).tolist(), "envs": int(x.shape[1])}
     return out
 
 
+def houses_paired(per_seed: list[dict], methods_: list[str], base: str = "mandril") -> dict:
+    """{method: {split: {"diff_mean", "ci_low", "ci_high"}}}: `base` minus the method's
+    TOTAL success (%), environment by environment, pooled like `houses_table`."""
+    out = {}
+    for name in methods_:
+        if name == base:
+            continue
+        for split in HOUSES_SPLITS:
+            a = _houses_matrix(per_seed, base, split, "TOTAL")
+            b = _houses_matrix(per_seed, name, split, "TOTAL")
+            if a is None or b is None:
+                continue
+            mean, low, high = evaluate.interval(100.0 * (a - b))
+            out.setdefault(name, {})[split] = {"diff_mean": mean, "ci_low": low,
+                                               "ci_high": high}
+    return out
+
+
+HOUSES_JSON_NAMES = {"mandril": "mandril", "pretrain": "pretrain", "scratch": "per_task_irl",
+                     "bc": "bc", "dagger": "dagger"}
+
+
+def houses_json(per_seed: list[dict], tab: dict, paired: dict, curves: dict) -> dict:
+    """The machine-readable Houses headline (docs/results/houses.json): seeds, cells,
+    by_step, paired and references, every number from `houses_table` / `houses_paired`
+    / `houses_curves` (the page's tables are made from the same dicts)."""
+    cells = [{"method": HOUSES_JSON_NAMES[m], "split": split, "kind": group,
+              "mean": v["mean"], "ci_low": v["ci_low"], "ci_high": v["ci_high"],
+              "per_seed": v["per_seed"]}
+             for m in HOUSES_JSON_NAMES if m in tab
+             for split, by_group in tab[m].items() for group, v in by_group.items()]
+    by_step = [{"method": HOUSES_JSON_NAMES[m], "split": split, "steps": int(k), "mean": v}
+               for m, by_split in curves.items() for split, c in by_split.items()
+               for k, v in c.items()]
+    pairs = [{"method": HOUSES_JSON_NAMES[m], "split": split, **v}
+             for m, by_split in paired.items() for split, v in by_split.items()]
+    refs = {name: {split: tab[key][split]["TOTAL"]["mean"] for split in HOUSES_SPLITS
+                   if "TOTAL" in tab.get(key, {}).get(split, {})}
+            for name, key in (("expert", "expert"), ("zero", "zero_reward"))}
+    return {"seeds": [int(r["seed"]) for r in per_seed], "cells": cells, "by_step": by_step,
+            "paired": pairs, "references": refs}
+
+
 def houses_markdown(tab: dict, names: dict[str, str] | None = None) -> str:
-    """Table 5's layout as a Markdown table (mean over seeds, +- std)."""
+    """Table 5's layout as a Markdown table: mean [95% CI] over environments x seeds."""
     names = HOUSES_NAMES if names is None else names
     head = "| method | " + " | ".join(f"{HOUSES_SPLITS[s]} {g}" for s in HOUSES_SPLITS
                                      for g in GROUPS) + " |"
@@ -900,7 +954,8 @@ def houses_markdown(tab: dict, names: dict[str, str] | None = None) -> str:
         for s in HOUSES_SPLITS:
             for g in GROUPS:
                 v = by_split.get(s, {}).get(g)
-                cells.append(f"{v['mean']:.1f} ± {v['std']:.1f}" if v else "–")
+                cells.append(f"{v['mean']:.1f} [{v['ci_low']:.1f}, {v['ci_high']:.1f}]"
+                             if v else "–")
         lines.append(f"| {names.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -908,19 +963,22 @@ def houses_markdown(tab: dict, names: dict[str, str] | None = None) -> str:
 def houses_csv(tab: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["method", "split", "group", "mean_success_pct", "std_over_seeds_pct", "envs"])
+    w.writerow(["method", "split", "group", "mean_success_pct", "ci_low_pct", "ci_high_pct",
+                "per_seed_pct", "envs"])
     for method, by_split in tab.items():
         for s, by_group in by_split.items():
             for g, v in by_group.items():
-                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['std']:.3f}", v["envs"]])
+                w.writerow([method, s, g, f"{v['mean']:.3f}", f"{v['ci_low']:.3f}",
+                            f"{v['ci_high']:.3f}", " ".join(f"{x:.3f}" for x in v["per_seed"]),
+                            v["envs"]])
     return buf.getvalue()
 
 
 def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
     """{method: {split: {step: mean TOTAL success %}}} over seeds and environments, for
-    every method that adapts (the curves at its picked step size)."""
+    the IRL methods (the curves at their picked step sizes)."""
     out = {}
-    for name in per_seed[0]["methods"]:
+    for name in (m for m in per_seed[0]["methods"] if m in HOUSES_IRL):
         for split in HOUSES_SPLITS:
             curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
                 "curve_success") for r in per_seed]
@@ -932,7 +990,7 @@ def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
 
 
 def plot_houses(tab: dict, path, names: dict[str, str] | None = None) -> None:
-    """Bar chart of `houses_table` (mean over seeds, std as error bars), a panel a split."""
+    """Bar chart of `houses_table` (mean, 95% CI as error bars), a panel a split."""
     plt = plotting.pyplot()
     names = HOUSES_NAMES if names is None else names
     fig, axes = plt.subplots(1, len(HOUSES_SPLITS), figsize=(5.5 * len(HOUSES_SPLITS), 3.6),
@@ -941,9 +999,12 @@ def plot_houses(tab: dict, path, names: dict[str, str] | None = None) -> None:
     width = 0.8 / len(shown)
     for ax, split in zip(axes, HOUSES_SPLITS, strict=True):
         for j, m in enumerate(shown):
-            vals = [tab[m][split].get(g, {"mean": np.nan, "std": 0.0}) for g in GROUPS]
+            nan = {"mean": np.nan, "ci_low": np.nan, "ci_high": np.nan}
+            vals = [tab[m][split].get(g, nan) for g in GROUPS]
             x = np.arange(len(GROUPS)) + (j - (len(shown) - 1) / 2) * width
-            ax.bar(x, [v["mean"] for v in vals], width, yerr=[v["std"] for v in vals],
+            err = [[v["mean"] - v["ci_low"] for v in vals],
+                   [v["ci_high"] - v["mean"] for v in vals]]
+            ax.bar(x, [v["mean"] for v in vals], width, yerr=err,
                    label=names.get(m, m), capsize=2, color=plotting.colour(m))
         ax.set_xticks(np.arange(len(GROUPS)), GROUPS)
         ax.set_title(HOUSES_SPLITS[split])
@@ -962,7 +1023,7 @@ def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None 
     fig, axes = plt.subplots(1, len(HOUSES_SPLITS), figsize=(5.0 * len(HOUSES_SPLITS), 3.4),
                              sharey=True)
     for ax, split in zip(axes, HOUSES_SPLITS, strict=True):
-        for name in per_seed[0]["methods"]:
+        for name in (m for m in per_seed[0]["methods"] if m in HOUSES_IRL):
             curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
                 "curve_success") for r in per_seed]
             if not curves or any(c is None or len(c) < 2 for c in curves):

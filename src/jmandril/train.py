@@ -106,8 +106,8 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
 
     Config keys added to jmandril after the run was started count as their defaults,
     so an older run directory still resumes when nothing it used has changed; the
-    free-text `description` and the evaluation-only keys (config.EVAL_ONLY) do not
-    count (they change no training).
+    free-text `description` and the evaluation-only keys (config.EVAL_ONLY,
+    SECTION_EVAL_ONLY) do not count (they change no training).
     """
     out = []
     for key in sorted(set(stored) | set(meta)):
@@ -122,7 +122,8 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
         return out + [f"config: {raw!r} is not a valid config"]
     now = meta["config"]
     free = ("description",) + config_lib.EVAL_ONLY + config_lib.REPRODUCE_ONLY
-    for section, keys in config_lib.SECTION_REPRODUCE_ONLY.items():
+    for section, keys in (*config_lib.SECTION_REPRODUCE_ONLY.items(),
+                          *config_lib.SECTION_EVAL_ONLY.items()):
         for cfg in (old, now):
             if isinstance(cfg.get(section), dict):
                 cfg[section] = {k: v for k, v in cfg[section].items() if k not in keys}

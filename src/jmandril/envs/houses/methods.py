@@ -347,12 +347,19 @@ def _rollout_labels(key, params, row):
     return states[0, :-1], labels
 
 
+@jax.jit
+def _policy_success_of(params, row):
+    return policy_success(row, policy_net().apply(params, row.code))
+
+
 def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: float,
-          dagger_rounds: int = 0, dagger_steps: int = 0) -> float:
-    """BC (dagger_rounds = 0) or DAgger on one environment; its greedy policy's success.
+          dagger_rounds: int = 0, dagger_steps: int = 0) -> np.ndarray:
+    """BC (dagger_rounds = 0) or DAgger on one environment: the greedy policy's success
+    after 0 .. steps + dagger_rounds * dagger_steps Adam steps, [total + 1].
 
     The data set is fixed-size (demos, then one rollout per round, masked until
-    filled) so that every update runs one compiled step.
+    filled) so that every update runs one compiled step. DAgger's rounds follow the
+    BC steps, each rolling out the policy of that moment.
     """
     T = task_lib.HORIZON
     states = np.zeros((num_demos + dagger_rounds) * T, np.int32)
@@ -365,11 +372,13 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     params = init_params("bc", None, key_init)
     tx = _adam(lr)
     opt_state = tx.init(params)
+    curve = [_policy_success_of(params, row)]
 
     def fit(params, opt_state, n):
         s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
         for _ in range(n):
             params, opt_state = _bc_step(params, opt_state, s, a, w, row.code, tx=tx)
+            curve.append(_policy_success_of(params, row))
         return params, opt_state
 
     params, opt_state = fit(params, opt_state, steps)
@@ -378,7 +387,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
         lo = (num_demos + r) * T
         states[lo:lo + T], actions[lo:lo + T], weight[lo:lo + T] = visited, labels, 1.0
         params, opt_state = fit(params, opt_state, dagger_steps)
-    return float(policy_success(row, policy_net().apply(params, row.code)))
+    return np.asarray(jax.device_get(curve), np.float64)
 
 
 # ---- The scoring protocol (`family.Scoring`) --------------------------------------
@@ -401,7 +410,7 @@ def load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> HouseSp
 
 def _rates(method: str, cfg: Config) -> list[float]:
     if method in ("bc", "dagger"):
-        return []
+        return list(cfg.houses.bc_lrs or (cfg.houses.bc_lr,))
     if method == "scratch":
         return list(cfg.scratch_lrs or (cfg.scratch_lr,))
     return list(cfg.adapt_lrs or (cfg.inner_lr,))
@@ -412,9 +421,10 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
     """Each environment's success after adapting on its demos, {"success": [N, K]}.
 
     mandril / pretrain adapt `params` by `adapt_steps` of SGD at `lr`; scratch adapts a
-    Glorot init by `scratch_steps` of SGD with momentum; bc / dagger fit a policy (one
-    column). Environment i's key is fold_in(fold_in(fold_in(key(seed), 2), split), i),
-    with split = split_index (validation: after the test splits).
+    Glorot init by `scratch_steps` of SGD with momentum; bc / dagger fit a policy by
+    Adam at `lr` (`clone`). Column k: after k steps. Environment i's key is
+    fold_in(fold_in(fold_in(key(seed), 2), split), i), with split = split_index
+    (validation: after the test splits).
     """
     del test_only  # one metric, of the environment the demos come from
     data.check()
@@ -431,14 +441,14 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
                               Rule(cfg.scratch_steps, lr, hs.momentum), num_demos)
         elif method in ("bc", "dagger"):
             rounds = num_demos if method == "dagger" else 0
-            curve = np.array([clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
-                                    steps=hs.bc_steps, lr=hs.bc_lr, dagger_rounds=rounds,
-                                    dagger_steps=hs.dagger_steps)])
+            curve = clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
+                          steps=hs.bc_steps, lr=lr, dagger_rounds=rounds,
+                          dagger_steps=hs.dagger_steps)
         else:
             raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
         curves.append(curve)
     curves = np.stack(curves)
-    if score_steps is not None and curves.shape[1] > 1:
+    if score_steps is not None:
         curves = curves[:, list(score_steps)]
     return {"success": curves}
 
