@@ -1,0 +1,206 @@
+"""A prior over intent for your own task family, in the shape of optax and imitation:
+plain functions, parameters in and out.
+
+  tasks = [prior.Task(mdp, inputs, demos), ...]     # a task family
+  p = prior.fit_prior(tasks, reward_net, prior.PriorConfig(), key)   # MandRIL
+  params, reward = prior.adapt(p, new_task, demos, steps=5)          # few-shot IRL
+  params, reward = prior.maxent_irl(reward_net, new_task, demos, key)  # from scratch
+
+A task is an MDP, what the reward net reads per state (`inputs` [S, ...]) and its
+demonstrations (states [K, T+1], e.g. from `envs.gym.demo_states`). MandRIL meta-trains
+the net's initialisation so that `inner_steps` of SGD on `train_demos` demos minimise
+the MaxEnt loss of the task's other demos (second-order MAML through the planner).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import linen as nn
+from flax import struct
+from tqdm.auto import tqdm
+
+from jmandril import maml
+from jmandril.mdp import TabularMDP
+
+
+@struct.dataclass
+class Task:
+    """One task of a family.
+
+    Attributes:
+      mdp: its MDP (S states, horizon T).
+      inputs: [S, ...] what the reward net reads for each state.
+      demos: [K, T+1] int demonstration states.
+    """
+
+    mdp: TabularMDP
+    inputs: jax.Array
+    demos: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorConfig:
+    """MandRIL's settings for `fit_prior`: the inner rule (SGD at inner_lr for
+    inner_steps on the first train_demos demos of a task), the outer Adam rate, the
+    meta-batch and the number of meta-steps."""
+
+    meta_steps: int = 300
+    batch_size: int = 8
+    inner_steps: int = 1
+    inner_lr: float = 0.1
+    outer_lr: float = 1e-3
+    train_demos: int = 1
+
+    def __post_init__(self):
+        for name in ("meta_steps", "batch_size", "inner_steps", "train_demos"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"PriorConfig.{name} must be an int >= 1, got "
+                                 f"{getattr(self, name)!r}.")
+        for name in ("inner_lr", "outer_lr"):
+            if not 0 < getattr(self, name) < float("inf"):
+                raise ValueError(f"PriorConfig.{name} must be a finite number > 0, got "
+                                 f"{getattr(self, name)!r}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """A fitted prior: the net, its meta-learned parameters, the config, the losses."""
+
+    reward_net: nn.Module
+    params: Any
+    config: PriorConfig
+    losses: np.ndarray  # [meta_steps] meta-loss per step
+
+
+_FNS: dict[int, tuple] = {}  # id(net) -> (net, reward_fn, jitted loss gradient)
+
+
+def _fns(net: nn.Module):
+    """The net's reward function and jitted IRL gradient, made once per net (so that
+    adapting many tasks compiles once)."""
+    if id(net) not in _FNS:
+        def reward_fn(params, inputs):
+            r = net.apply(params, inputs)
+            return r.reshape(r.shape[0]) if r.ndim == 2 and r.shape[1] == 1 else r
+
+        grad = jax.jit(lambda p, mdp, target: jax.grad(maml.irl_loss)(p, mdp, reward_fn,
+                                                                       target))
+        _FNS[id(net)] = (net, reward_fn, grad)
+    return _FNS[id(net)][1:]
+
+
+def _reward_fn(net: nn.Module):
+    return _fns(net)[0]
+
+
+def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
+    if len(tasks) < 2:
+        raise ValueError(f"a task family needs at least 2 tasks, got {len(tasks)}.")
+    first = tasks[0]
+    for i, t in enumerate(tasks):
+        if not isinstance(t, Task):
+            raise TypeError(f"task {i} is a {type(t).__name__}, not a prior.Task.")
+        S = t.mdp.num_states
+        if (S, t.mdp.horizon) != (first.mdp.num_states, first.mdp.horizon):
+            raise ValueError(f"task {i} has {S} states and T = {t.mdp.horizon}; task 0 has "
+                             f"{first.mdp.num_states} and T = {first.mdp.horizon}: a family "
+                             "shares its state space and horizon.")
+        if np.shape(t.inputs) != np.shape(first.inputs) or np.shape(t.inputs)[0] != S:
+            raise ValueError(f"task {i}'s inputs are {np.shape(t.inputs)}; they must be "
+                             f"[S = {S}, ...] like task 0's {np.shape(first.inputs)}.")
+        if np.ndim(t.demos) != 2 or np.shape(t.demos)[1] != t.mdp.horizon + 1 or \
+                np.shape(t.demos)[0] < need_demos:
+            raise ValueError(f"task {i}'s demos are {np.shape(t.demos)}; they must be [K, "
+                             f"T+1 = {t.mdp.horizon + 1}] with K >= {need_demos}.")
+    K = min(np.shape(t.demos)[0] for t in tasks)
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                  *[t.replace(demos=jnp.asarray(t.demos[:K])) for t in tasks])
+
+
+def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
+              key: jax.Array, *, progress: bool = True) -> Prior:
+    """Meta-trains `reward_net`'s initialisation over the task family (MandRIL).
+
+    Each meta-step draws `batch_size` tasks; each adapts on its first `train_demos`
+    demos and is scored on the rest (so every task needs train_demos + 1 demos).
+    """
+    family = _stack(tasks, config.train_demos + 1)
+    N = family.demos.shape[0]
+    key_init, key_steps = jax.random.split(key)
+    params = reward_net.init(key_init, tasks[0].inputs)
+    reward_fn = _reward_fn(reward_net)
+    r = reward_fn(params, tasks[0].inputs)
+    if r.shape != (tasks[0].mdp.num_states,):
+        raise ValueError(f"reward_net maps inputs {np.shape(tasks[0].inputs)} to {r.shape}; "
+                         f"it must give one reward per state, [{tasks[0].mdp.num_states}].")
+    tx = optax.adam(config.outer_lr)
+    opt_state = tx.init(params)
+    k = config.train_demos
+
+    def task_loss(params, t: Task):
+        meta = maml.MetaTask(train=maml.demo_target(t.mdp, t.inputs, t.demos[:k]),
+                             test=maml.demo_target(t.mdp, t.inputs, t.demos[k:]))
+        return maml.meta_loss(params, t.mdp, reward_fn, meta, inner_steps=config.inner_steps,
+                              inner_lr=config.inner_lr)
+
+    @jax.jit
+    def step(params, opt_state, key):
+        idx = jax.random.choice(key, N, (min(config.batch_size, N),), replace=False)
+        batch = jax.tree_util.tree_map(lambda x: x[idx], family)
+        loss, grads = jax.value_and_grad(
+            lambda p: jnp.mean(jax.vmap(lambda t: task_loss(p, t))(batch)))(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    losses = []
+    for i in tqdm(range(config.meta_steps), desc="fitting the prior", disable=not progress):
+        params, opt_state, loss = step(params, opt_state, jax.random.fold_in(key_steps, i))
+        losses.append(float(loss))
+        if not np.isfinite(losses[-1]):
+            raise FloatingPointError(f"the meta-loss is {losses[-1]} at step {i}; lower "
+                                     "inner_lr or outer_lr.")
+    return Prior(reward_net=reward_net, params=params, config=config,
+                 losses=np.asarray(losses))
+
+
+def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx):
+    demos = task.demos if demos is None else jnp.asarray(demos)
+    if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
+        raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "
+                         f"{demos.shape}.")
+    reward_fn, grad = _fns(net)
+    target = maml.demo_target(task.mdp, task.inputs, demos)
+    state = tx.init(params)
+    for _ in range(steps):
+        updates, state = tx.update(grad(params, task.mdp, target), state, params)
+        params = optax.apply_updates(params, updates)
+    return params, reward_fn(params, task.inputs)
+
+
+def adapt(prior: Prior, task: Task, demos=None, *, steps: int | None = None,
+          lr: float | None = None):
+    """Few-shot IRL from the prior: `steps` (default: the inner steps) of SGD at `lr`
+    (default: the inner rate) on `demos` [K, T+1] (default: the task's). Returns the
+    adapted parameters and the reward [S]."""
+    cfg = prior.config
+    return _fit(prior.params, prior.reward_net, task, demos,
+                cfg.inner_steps if steps is None else steps,
+                maml.inner_sgd(cfg.inner_lr if lr is None else lr))
+
+
+def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
+               steps: int = 100, lr: float = 1e-2):
+    """MaxEnt IRL from scratch (the net's own init), by Adam: the baseline a prior must
+    beat. Returns the parameters and the reward [S]."""
+    params = reward_net.init(key, task.inputs)
+    return _fit(params, reward_net, task, demos, steps, optax.adam(lr))
+
+
+__all__ = ["Task", "PriorConfig", "Prior", "fit_prior", "adapt", "maxent_irl"]

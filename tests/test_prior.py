@@ -1,0 +1,86 @@
+"""The Python API for a prior over intent (fit_prior / adapt / maxent_irl) on a small
+synthetic family whose goal lives only in the reward."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import linen as nn
+
+from jmandril import mdp as mdp_lib
+from jmandril import planning
+from jmandril import prior as P
+
+SIZE, T, KINDS = 5, 8, 3
+
+
+def _task(rng, goal: int, key, demos: int = 3) -> P.Task:
+    """A 5 x 5 grid with objects of KINDS kinds on random cells; the reward is 1 on the
+    cells of kind `goal`. inputs [S, KINDS]: which kind of object a cell holds."""
+    S = SIZE * SIZE
+    kinds = rng.integers(0, KINDS + 1, S)  # KINDS: an empty cell
+    inputs = np.eye(KINDS + 1, dtype=np.float32)[kinds][:, :KINDS]
+    reward = (kinds == goal).astype(np.float32)
+    mdp = mdp_lib.grid_mdp(SIZE, SIZE, moves=4, horizon=T, stay=True,
+                           init=np.full(S, 1.0 / S), dtype=jnp.float32)
+    _, log_pi = planning.soft_value_iteration(mdp, 5.0 * reward)
+    states, _ = planning.sample_trajectories(key, mdp, log_pi, demos)
+    return P.Task(mdp=mdp, inputs=jnp.asarray(inputs), demos=states), reward
+
+
+class Linear(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(1)(x)[:, 0]
+
+
+@pytest.fixture(scope="module")
+def family():
+    rng = np.random.default_rng(0)
+    # Training tasks ask for kind 0 or 1; the prior should learn "objects are goals,
+    # empty cells are not" and leave which kind to the demo.
+    train = [_task(rng, i % 2, jax.random.key(i))[0] for i in range(16)]
+    test = [_task(rng, i % 2, jax.random.key(100 + i)) for i in range(8)]
+    return train, test
+
+
+def test_fit_prior_lowers_the_meta_loss_and_adapting_ranks_the_goal_first(family):
+    train, test = family
+    cfg = P.PriorConfig(meta_steps=60, batch_size=4, inner_steps=2, inner_lr=0.5,
+                        outer_lr=0.05, train_demos=1)
+    p = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False)
+    chex.assert_shape(p.losses, (60,))
+    assert p.losses[-10:].mean() < p.losses[:10].mean()
+    again = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False)
+    chex.assert_trees_all_equal(p.params, again.params)  # same key, same numbers
+    adapted, scratch = [], []
+    for task, reward in test:
+        one = task.demos[:1]
+        _, r = P.adapt(p, task, one, steps=2)
+        chex.assert_shape(r, (SIZE * SIZE,))
+        _, r0 = P.maxent_irl(Linear(), task, one, key=jax.random.key(1), steps=2, lr=0.05)
+        goal = reward > 0
+        # The goal's cells above the others: mean reward gap, normalised by spread.
+        gap = lambda x: (x[goal].mean() - x[~goal].mean()) / (x.std() + 1e-6)  # noqa: E731
+        adapted.append(float(gap(np.asarray(r))))
+        scratch.append(float(gap(np.asarray(r0))))
+    assert np.mean(adapted) > 0.5
+    assert np.mean(adapted) > np.mean(scratch)
+
+
+def test_task_families_are_checked_with_clear_errors(family):
+    train, _ = family
+    cfg = P.PriorConfig(meta_steps=1)
+    with pytest.raises(ValueError, match="at least 2 tasks"):
+        P.fit_prior(train[:1], Linear(), cfg, jax.random.key(0))
+    other = train[1].replace(inputs=train[1].inputs[:, :2])
+    with pytest.raises(ValueError, match=r"task 1's inputs are \(25, 2\)"):
+        P.fit_prior([train[0], other], Linear(), cfg, jax.random.key(0))
+    few = train[1].replace(demos=train[1].demos[:1])
+    with pytest.raises(ValueError, match=r"task 1's demos are \(1, 9\).*K >= 2"):
+        P.fit_prior([train[0], few], Linear(), cfg, jax.random.key(0))
+    with pytest.raises(ValueError, match="PriorConfig.inner_lr must be"):
+        P.PriorConfig(inner_lr=0.0)
+    with pytest.raises(ValueError, match=r"demos must be \[K, T\+1 = 9\]"):
+        P.maxent_irl(Linear(), train[0], train[0].demos[:, :4], key=jax.random.key(0))
