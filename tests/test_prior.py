@@ -45,6 +45,11 @@ def family():
     return train, test
 
 
+def _gap(r, goal) -> float:
+    """The goal's cells above the others: the mean reward gap over the spread."""
+    return float((r[goal].mean() - r[~goal].mean()) / (r.std() + 1e-6))
+
+
 def test_fit_prior_lowers_the_meta_loss_and_adapting_ranks_the_goal_first(family):
     train, test = family
     cfg = P.PriorConfig(meta_steps=60, batch_size=4, inner_steps=2, inner_lr=0.5,
@@ -60,11 +65,8 @@ def test_fit_prior_lowers_the_meta_loss_and_adapting_ranks_the_goal_first(family
         _, r = P.adapt(p, task, one, steps=2)
         chex.assert_shape(r, (SIZE * SIZE,))
         _, r0 = P.maxent_irl(Linear(), task, one, key=jax.random.key(1), steps=2, lr=0.05)
-        goal = reward > 0
-        # The goal's cells above the others: mean reward gap, normalised by spread.
-        gap = lambda x: (x[goal].mean() - x[~goal].mean()) / (x.std() + 1e-6)  # noqa: E731
-        adapted.append(float(gap(np.asarray(r))))
-        scratch.append(float(gap(np.asarray(r0))))
+        adapted.append(_gap(np.asarray(r), reward > 0))
+        scratch.append(_gap(np.asarray(r0), reward > 0))
     assert np.mean(adapted) > 0.5
     assert np.mean(adapted) > np.mean(scratch)
 
