@@ -82,6 +82,10 @@ def test_task_families_are_checked_with_clear_errors(family):
     few = train[1].replace(demos=train[1].demos[:1])
     with pytest.raises(ValueError, match=r"task 1's demos are \(1, 9\).*K >= 2"):
         P.fit_prior([train[0], few], Linear(), cfg, jax.random.key(0))
+    _, trace = P.maxent_irl(Linear(), train[0], key=jax.random.key(0), steps=3, trace=True)
+    _, last = P.maxent_irl(Linear(), train[0], key=jax.random.key(0), steps=3)
+    chex.assert_shape(trace, (4, SIZE * SIZE))  # the reward after 0 .. 3 steps
+    np.testing.assert_allclose(trace[-1], last, rtol=1e-6)
     with pytest.raises(ValueError, match="PriorConfig.inner_lr must be"):
         P.PriorConfig(inner_lr=0.0)
     with pytest.raises(ValueError, match=r"demos must be \[K, T\+1 = 9\]"):

@@ -170,7 +170,7 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
                  losses=np.asarray(losses))
 
 
-def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx):
+def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False):
     demos = task.demos if demos is None else jnp.asarray(demos)
     if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
         raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "
@@ -178,29 +178,32 @@ def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx):
     reward_fn, grad = _fns(net)
     target = maml.demo_target(task.mdp, task.inputs, demos)
     state = tx.init(params)
+    rewards = [reward_fn(params, task.inputs)] if trace else []
     for _ in range(steps):
         updates, state = tx.update(grad(params, task.mdp, target), state, params)
         params = optax.apply_updates(params, updates)
-    return params, reward_fn(params, task.inputs)
+        if trace:
+            rewards.append(reward_fn(params, task.inputs))
+    return params, (jnp.stack(rewards) if trace else reward_fn(params, task.inputs))
 
 
 def adapt(prior: Prior, task: Task, demos=None, *, steps: int | None = None,
-          lr: float | None = None):
+          lr: float | None = None, trace: bool = False):
     """Few-shot IRL from the prior: `steps` (default: the inner steps) of SGD at `lr`
     (default: the inner rate) on `demos` [K, T+1] (default: the task's). Returns the
-    adapted parameters and the reward [S]."""
+    adapted parameters and the reward [S] (with `trace`: after every step, [steps+1, S])."""
     cfg = prior.config
     return _fit(prior.params, prior.reward_net, task, demos,
                 cfg.inner_steps if steps is None else steps,
-                maml.inner_sgd(cfg.inner_lr if lr is None else lr))
+                maml.inner_sgd(cfg.inner_lr if lr is None else lr), trace)
 
 
 def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
-               steps: int = 100, lr: float = 1e-2):
+               steps: int = 100, lr: float = 1e-2, trace: bool = False):
     """MaxEnt IRL from scratch (the net's own init), by Adam: the baseline a prior must
-    beat. Returns the parameters and the reward [S]."""
+    beat. Returns the parameters and the reward [S] (with `trace`, [steps+1, S])."""
     params = reward_net.init(key, task.inputs)
-    return _fit(params, reward_net, task, demos, steps, optax.adam(lr))
+    return _fit(params, reward_net, task, demos, steps, optax.adam(lr), trace)
 
 
 __all__ = ["Task", "PriorConfig", "Prior", "fit_prior", "adapt", "maxent_irl"]
