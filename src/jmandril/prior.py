@@ -26,7 +26,7 @@ from flax import linen as nn
 from flax import struct
 from tqdm.auto import tqdm
 
-from jmandril import maml
+from jmandril import maml, parallel
 from jmandril.mdp import TabularMDP
 
 
@@ -57,8 +57,12 @@ class PriorConfig:
     inner_lr: float = 0.1
     outer_lr: float = 1e-3
     train_demos: int = 1
+    task_map: str = "auto"  # parallel.map_tasks: unrolled on the CPU, vmap elsewhere
 
     def __post_init__(self):
+        if self.task_map not in parallel.TASK_MAPS:
+            raise ValueError(f"PriorConfig.task_map must be one of {parallel.TASK_MAPS}, "
+                             f"got {self.task_map!r}.")
         for name in ("meta_steps", "batch_size", "inner_steps", "train_demos"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"PriorConfig.{name} must be an int >= 1, got "
@@ -154,8 +158,8 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     def step(params, opt_state, key):
         idx = jax.random.choice(key, N, (min(config.batch_size, N),), replace=False)
         batch = jax.tree_util.tree_map(lambda x: x[idx], family)
-        loss, grads = jax.value_and_grad(
-            lambda p: jnp.mean(jax.vmap(lambda t: task_loss(p, t))(batch)))(params)
+        loss, grads = jax.value_and_grad(lambda p: jnp.mean(parallel.map_tasks(
+            lambda t: task_loss(p, t), batch, config.task_map)))(params)
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
