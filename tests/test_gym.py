@@ -167,6 +167,14 @@ def test_bad_trajectories_are_rejected_with_the_step_named(traj, match):
         G.demo_states(g, [traj])
 
 
+def test_demos_out_of_range_are_refused_on_the_way_back():
+    g = G.from_toy_text("CliffWalking-v1", horizon=3)
+    with pytest.raises(G.TrajectoryError, match=r"demo 0, step 2: state 48 is not in"):
+        G.to_trajectories(g, np.array([[36, 24, 48, 48]]), np.zeros((1, 3), int))
+    with pytest.raises(G.TrajectoryError, match=r"states must be \[N, T\+1\]"):
+        G.to_trajectories(g, np.array([[36, 24]]), np.zeros((1, 1), int))
+
+
 def test_environments_that_cannot_be_tabular_say_why():
     with pytest.raises(ValueError, match="no transition table `P`"):
         G.from_toy_text("CartPole-v1", horizon=5)

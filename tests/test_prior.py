@@ -86,6 +86,9 @@ def test_task_families_are_checked_with_clear_errors(family):
     _, last = P.maxent_irl(Linear(), train[0], key=jax.random.key(0), steps=3)
     chex.assert_shape(trace, (4, SIZE * SIZE))  # the reward after 0 .. 3 steps
     np.testing.assert_allclose(trace[-1], last, rtol=1e-6)
+    short = train[1].replace(inputs=train[1].inputs[:5])
+    with pytest.raises(ValueError, match=r"the task's inputs are \(5, 3\); .*S = 25"):
+        P.maxent_irl(Linear(), short, key=jax.random.key(0), steps=1)
     with pytest.raises(ValueError, match="PriorConfig.inner_lr must be"):
         P.PriorConfig(inner_lr=0.0)
     with pytest.raises(ValueError, match=r"demos must be \[K, T\+1 = 9\]"):

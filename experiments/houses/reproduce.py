@@ -24,7 +24,7 @@ from jmandril import config as config_lib
 from jmandril import evaluate, report
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
-from jmandril.io import atomic_path, write_json, write_text
+from jmandril.io import atomic_path, check_output, write_json, write_text
 
 PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV / TOTAL
     "dagger": (1.0, 12.8, 7.5, 7.4, 15.5, 11.8),
@@ -62,6 +62,13 @@ def main(argv=None) -> int:
     if args.small:
         args.preset, args.data, args.out = "small", "data/houses-small", "runs/houses-small"
         overrides = {**SMALL, **overrides}
+    try:  # every output is checked before hours of work, not after
+        check_output(args.out, "dir")
+        for flag, path in (("--page", args.page), ("--json", args.json)):
+            if path:
+                check_output(path, "file", flag)
+    except (ValueError, PermissionError) as err:
+        raise SystemExit(f"houses reproduce: error: {err}") from None
     cfg = config_lib.load(args.config, **overrides)
     if cfg.env != "houses":
         raise SystemExit(f"config {args.config!r} is not a Houses config (env {cfg.env!r}).")
@@ -81,9 +88,7 @@ def main(argv=None) -> int:
     curves = report.houses_curves(per_seed)
     paired = report.houses_paired(per_seed, list(M.METHODS))
     headline = report.houses_json(per_seed, tab, paired, curves)
-    chosen = {str(r["seed"]): {m: next(iter(per["chosen_steps"].values()))
-                               for m, per in r["methods"].items()
-                               if per["rates_tried"]} for r in per_seed}
+    chosen = _picked(per_seed, "chosen_steps")
     seconds = time.perf_counter() - t0
     write_json(out / "results.json", {
         "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
@@ -91,9 +96,7 @@ def main(argv=None) -> int:
         "eval_envs": {s: len(per_seed[0]["reference_tasks"][s]["expert"])
                       for s in report.HOUSES_SPLITS},
         "table": tab, "paired": paired, "headline": headline, "chosen_steps": chosen,
-        "chosen_lr": {str(r["seed"]): {m: next(iter(per["chosen_lr"].values()))
-                                       for m, per in r["methods"].items() if per["rates_tried"]}
-                      for r in per_seed},
+        "chosen_lr": _picked(per_seed, "chosen_lr"),
         "success_by_adaptation_step": curves,
         "paper": {m: dict(zip([f"{s}/{g}" for s in report.HOUSES_SPLITS
                                for g in report.GROUPS], v, strict=True))
@@ -112,22 +115,34 @@ def main(argv=None) -> int:
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
     for m, by_split in paired.items():
         print(f"  MandRIL minus {report.HOUSES_NAMES[m]}: " + "; ".join(
-            f"{report.HOUSES_SPLITS[s]} {v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, "
-            f"{v['ci_high']:+.1f}]" for s, v in by_split.items()))
+            f"{report.HOUSES_SPLITS[s]} {_diff(v)}" for s, v in by_split.items()))
     command = " ".join([".venv/bin/python experiments/houses/reproduce.py",
                         *(sys.argv[1:] if argv is None else argv)])
     if args.json:
         write_json(args.json, headline)
         print(f"wrote {args.json}")
     if args.page:
-        _write_page(Path(args.page), per_seed, md, curves, chosen, paired, out, command)
+        _write_page(Path(args.page), per_seed, md, curves, chosen, paired, out, command,
+                    every_env=args.eval_envs == 0)
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0
 
 
+def _picked(per_seed: list[dict], key: str) -> dict:
+    """{seed: {method: its pick}} of `key` ("chosen_steps" / "chosen_lr") for every
+    method that picks (one demo count in Houses)."""
+    return {str(r["seed"]): {m: next(iter(per[key].values()))
+                             for m, per in r["methods"].items() if per["rates_tried"]}
+            for r in per_seed}
+
+
+def _diff(v: dict) -> str:
+    return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
+
+
 def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paired: dict,
-                out: Path, command: str) -> None:
+                out: Path, command: str, every_env: bool) -> None:
     """The results page: its command, when and where, the table, the curves, the plots."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = per_seed[0].get("measured", {})
@@ -144,19 +159,18 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paire
                  "|---" * (1 + len(report.HOUSES_SPLITS)) + "|"]
     for m, by_split in paired.items():
         pair_rows.append(f"| {report.HOUSES_NAMES[m]} | " + " | ".join(
-            f"{by_split[s]['diff_mean']:+.1f} [{by_split[s]['ci_low']:+.1f}, "
-            f"{by_split[s]['ci_high']:+.1f}]" if s in by_split else "–"
-            for s in report.HOUSES_SPLITS) + " |")
+            _diff(by_split[s]) if s in by_split else "–" for s in report.HOUSES_SPLITS) + " |")
     for name in ("houses_success.png", "houses_adaptation.png"):
         with atomic_path(page.parent / name) as tmp:
             tmp.write_bytes((out / name).read_bytes())
+    scope = " (all of them)" if every_env else " (the first of each split)"
     text = f"""# Houses results
 
 Regenerate this page: `{command}`.
 
 Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
-UNSEEN HOUSES environments (all of them). Success rate (%) of the optimal policy of the
+UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
 seeds (a two-level bootstrap), Table 5's layout; each method at the rate and step count
 picked on the validation houses (steps per seed: {chosen}).

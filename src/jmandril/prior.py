@@ -133,7 +133,8 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     """Meta-trains `reward_net`'s initialisation over the task family (MandRIL).
 
     Each meta-step draws `batch_size` tasks; each adapts on its first `train_demos`
-    demos and is scored on the rest (so every task needs train_demos + 1 demos).
+    demos and is scored on the rest (so every task needs train_demos + 1 demos; tasks
+    with more demos than the fewest any task has use only that many, so that they stack).
     """
     family = _stack(tasks, config.train_demos + 1)
     N = family.demos.shape[0]
@@ -175,6 +176,9 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
 
 
 def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False):
+    if np.shape(task.inputs)[:1] != (task.mdp.num_states,):
+        raise ValueError(f"the task's inputs are {np.shape(task.inputs)}; they must be "
+                         f"[S = {task.mdp.num_states}, ...], one row per state.")
     demos = task.demos if demos is None else jnp.asarray(demos)
     if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
         raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "

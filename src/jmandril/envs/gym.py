@@ -328,6 +328,11 @@ def to_trajectories(g: GymMDP, states: np.ndarray, actions: np.ndarray) -> list[
     if states.ndim != 2 or states.shape[1] != T + 1 or actions.shape != (states.shape[0], T):
         raise TrajectoryError(f"states must be [N, T+1] and actions [N, T] with T = {T}, got "
                               f"{states.shape} and {actions.shape}.")
+    bad = np.argwhere((states < 0) | (states >= g.num_states))
+    if bad.size:
+        n, t = bad[0]
+        raise TrajectoryError(f"demo {n}, step {t}: state {states[n, t]} is not in "
+                              f"[0, {g.num_states}).")
     out = []
     for s, a in zip(states, actions, strict=True):
         hit = np.flatnonzero(g.terminal[s])

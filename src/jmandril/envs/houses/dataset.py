@@ -133,6 +133,7 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
               for _ in range(n_train + n_val + n_unseen)]
     unseen = [i >= n_train + n_val for i in range(len(houses))]
     val = [n_train <= i < n_train + n_val for i in range(len(houses))]
+    tables = [task_lib.next_state_table(h) for h in houses]
     # PICK/NAV over all environments, in a fixed shuffled order.
     total = sum(cfg["sizes"].values())
     is_pick = rng.permutation(np.arange(total) < cfg["pick"])
@@ -161,13 +162,14 @@ def generate(out: str | os.PathLike, *, seed: int = 0, preset: str = "small",
                 for _ in range(100):  # a house without a feasible task: draw another
                     hi = int(rng.choice(choices))
                     try:
-                        env = task_lib.draw_environment(rng, houses[hi], pick=pick)
+                        env = task_lib.draw_environment(rng, houses[hi], pick=pick,
+                                                        table=tables[hi])
                         break
                     except RuntimeError:
                         continue
                 else:
                     raise RuntimeError(f"preset {preset!r}: no feasible task in 100 houses.")
-                mdp = task_lib.house_mdp(houses[hi], env.init)
+                mdp = task_lib.house_mdp(houses[hi], env.init, table=tables[hi])
                 states, actions = task_lib.sample_demos(
                     jax.random.fold_in(key, offset + j), mdp, env.log_policy, NUM_DEMOS)
                 rows.append(dict(

@@ -105,9 +105,11 @@ def success_states(house: House, spec: TaskSpec) -> np.ndarray:
     return (held_ok[:, None] & pose_ok[None]).ravel()
 
 
-def house_mdp(house: House, init: np.ndarray | None = None) -> mdp_lib.TabularMDP:
-    """The house's MDP, gamma = 0.99, T = 40 (init: uniform over free empty-hand poses)."""
-    table = next_state_table(house)
+def house_mdp(house: House, init: np.ndarray | None = None, *,
+              table: np.ndarray | None = None) -> mdp_lib.TabularMDP:
+    """The house's MDP, gamma = 0.99, T = 40 (init: uniform over free empty-hand poses);
+    `table`: its `next_state_table`, if already built."""
+    table = next_state_table(house) if table is None else table
     if init is None:
         init = np.zeros(table.shape[0])
         poses = np.repeat(house.free.ravel(), 4)
@@ -232,14 +234,16 @@ class Environment:
 
 
 def draw_environment(rng: np.random.Generator, house: House, *, tries: int = 50,
-                     pick: bool | None = None) -> Environment:
+                     pick: bool | None = None, table: np.ndarray | None = None
+                     ) -> Environment:
     """Draws a task (`sample_task`) until the expert succeeds with >= MIN_EXPERT_SUCCESS
-    from the spread-out starts."""
+    from the spread-out starts (`table`: the house's `next_state_table`, if built)."""
+    table = next_state_table(house) if table is None else table
     for _ in range(tries):
         spec = sample_task(rng, house, pick)
         success = success_states(house, spec)
         init = uniform_start(house, success)
-        log_pi, rate = expert(house_mdp(house, init), success)
+        log_pi, rate = expert(house_mdp(house, init, table=table), success)
         if rate >= MIN_EXPERT_SUCCESS:
             return Environment(spec, init, success, log_pi, rate)
     raise RuntimeError(f"no task with an expert success >= {MIN_EXPERT_SUCCESS} in {tries} "
