@@ -37,10 +37,13 @@ train: $(STAMP)
 	$(BIN)/python experiments/spriteworld/quickstart.py
 
 # The whole SpriteWorld experiment: every method at the config's seeds (SEEDS=0 for
-# one), every demo count, pooled tables, plots. Resumes where it stopped.
+# one), every demo count, pooled tables, plots, the results page. Resumes where it
+# stopped; each evaluated seed is kept in docs/results/spriteworld-seeds, and a seed
+# kept there is reused (remove its file to recompute it), so it completes in parts.
 SEEDS ?=
 reproduce: $(STAMP)
-	$(BIN)/python experiments/spriteworld/reproduce.py $(if $(SEEDS),--seeds $(SEEDS))
+	$(BIN)/python experiments/spriteworld/reproduce.py --keep docs/results/spriteworld-seeds \
+		--page docs/results/spriteworld.md $(if $(SEEDS),--seeds $(SEEDS))
 
 # The Houses experiment (Table 5's layout, the config's 3 seeds, every method, every
 # TEST and UNSEEN HOUSES environment; houses_cpu config). Resumes where it stopped.

@@ -817,6 +817,75 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
         [(s.name, s.overrides) for s in specs]
 
 
+def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
+    trained, evaluated = [], []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        trained.append((cfg.seed, Path(out).name))
+        return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
+
+    def fake_evaluate(runs, *, seed, **kw):
+        evaluated.append(seed)
+        return {**_fake_results(seed, shift=1.0), "runs": runs}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(evaluate, "evaluate_runs", fake_evaluate)
+    base = config.load("cpu")
+    specs = methods.run_specs(base)
+    keep = tmp_path / "keep"
+    kw = dict(data_dir="d", specs=specs, demos=[1, 2], keep=str(keep), progress=False)
+    # Part 1, on one machine: seed 0 (with the tuning runs) is kept.
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], **kw)
+    assert [r["seed"] for r in got] == [0] and evaluated == [0]
+    assert {s for s, _ in trained} == {0} and len(set(trained)) == 7  # + 2 unpicked rates
+    assert json.loads((keep / "tuning.json").read_text())["lstm"]["picked"] == 1.5e-3
+    assert json.loads((keep / "seed0.json").read_text())["protocol"]["demos"] == [1, 2]
+    # Part 2, elsewhere (a fresh OUT): seed 1 takes the kept picks, seed 0 is reused,
+    # and the seeds returned (pooled) are both.
+    trained.clear()
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "b"), seeds=[1], **kw)
+    assert [r["seed"] for r in got] == [0, 1] and evaluated == [0, 1]
+    assert trained == [(1, "mandril_expert"), (1, "mandril_demos"), (1, "pretrain"),
+                       (1, "democond-lr0.0015"), (1, "lstm-lr0.0015")]
+    pooled = evaluate.pool_seeds(got)
+    assert pooled["seeds"] == [0, 1]
+    # Asking for a kept seed again recomputes nothing.
+    trained.clear()
+    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0, 1], **kw)
+    assert trained == [] and evaluated == [0, 1]
+    # Kept results made otherwise are refused in one line, before any work.
+    with pytest.raises(ValueError, match=r"seed0.json was made with another protocol "
+                                         r"\(demos differ\)"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **{**kw, "demos": [1]})
+    (keep / "seed1.json").write_text("{not json")
+    with pytest.raises(ValueError, match="seed1.json is not a kept seed's results"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    tuning = json.loads((keep / "tuning.json").read_text())
+    tuning["lstm"]["picked"] = 0.1
+    (keep / "tuning.json").write_text(json.dumps(tuning))
+    (keep / "seed1.json").unlink()
+    with pytest.raises(ValueError, match="holds no pick of 'lstm'"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    assert trained == []
+
+
+def test_a_partial_page_says_which_seeds_are_still_out(tmp_path):
+    pooled = evaluate.pool_seeds([_fake_results(0, shift=2.0)],
+                                 rename={"mandril_expert": "mandril"})
+    pooled["seeds_planned"] = [0, 1, 2]
+    (tmp_path / "results.json").write_text(json.dumps(pooled))
+    report.write_page(tmp_path / "results.json", tmp_path / "page.md", "make reproduce")
+    text = (tmp_path / "page.md").read_text()
+    assert "**Partial: training seed(s) [0] of the pre-registered [0, 1, 2] are in; " \
+        "[1, 2] still to run.**" in text
+    headline = json.loads((tmp_path / "page.json").read_text())
+    assert headline["seeds"] == [0] and headline["seeds_planned"] == [0, 1, 2]
+    pooled["seeds_planned"] = [0]
+    (tmp_path / "results.json").write_text(json.dumps(pooled))
+    report.write_page(tmp_path / "results.json", tmp_path / "page.md", "make reproduce")
+    assert "Partial" not in (tmp_path / "page.md").read_text()
+
+
 def test_slots_draw_their_demo_counts_from_each_methods_range(data_dir):
     split = methods.to_device(sw.load_split(data_dir, "meta_train"))
     mdp = sw.spriteworld_mdp()

@@ -8,6 +8,12 @@ scratch on both meta-test splits for each number of demos (each seed's results c
 in OUT/seedN/eval) -> pool the seeds (bootstrap over seeds and tasks) into
 OUT/eval-all/results.json/csv, EVD plots, and the tables. Prints the time it took.
 `--seeds 0` runs one seed; the `paper` config runs unchanged on a GPU.
+
+With `--keep DIR` each evaluated seed's results (and the first seed's tuning picks) are
+also kept in DIR, and a seed already there is reused, not recomputed: the three seeds,
+about six hours here, can be completed in parts on different machines (`make reproduce`
+keeps them in docs/results/spriteworld-seeds). `--page` writes the results page from
+every seed of the config that is in, saying which are still missing.
 """
 
 import argparse
@@ -17,6 +23,7 @@ from pathlib import Path
 from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import headline_names, run_specs
+from jmandril.io import check_output, write_json
 
 
 def main(argv=None) -> int:
@@ -31,8 +38,25 @@ def main(argv=None) -> int:
                         help="train every run, evaluate nothing")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config key (use a fresh --out)")
+    parser.add_argument("--keep", default="", metavar="DIR",
+                        help="keep each evaluated seed's results in DIR and reuse those "
+                             "found there (e.g. docs/results/spriteworld-seeds)")
+    parser.add_argument("--page", default="", metavar="PAGE.md",
+                        help="also write the results page (and its JSON) there, from "
+                             "every seed in (e.g. docs/results/spriteworld.md)")
     args = parser.parse_args(argv)
+    try:
+        return _run(args)
+    except (ValueError, PermissionError) as err:  # DataError is a ValueError
+        raise SystemExit(f"spriteworld reproduce: error: {err}") from None
+
+
+def _run(args) -> int:
     t0 = time.perf_counter()
+    if args.page:
+        check_output(args.page, "file", "--page")
+    if args.keep:
+        check_output(args.keep, "dir", "--keep")
     if not Path(args.data).exists():
         dataset.generate(args.data, seed=0)
     overrides = config.parse_overrides(args.set)
@@ -41,17 +65,22 @@ def main(argv=None) -> int:
     demos = [int(n) for n in args.demos.split(",")]
     per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
-                                  train_only=args.train_only)
+                                  train_only=args.train_only, keep=args.keep or None)
     if args.train_only:
         print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
         return 0
     out = Path(args.out) / "eval-all"
-    results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg), out=str(out))
+    results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg))
+    results["seeds_planned"] = list(cfg.train_seeds)  # the page says which are still out
+    write_json(out / "results.json", results)
+    (out / "results.csv").write_text(evaluate.to_csv(results))
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
     first = Path(args.out) / f"seed{seeds[0]}" / f"mandril_{cfg.spriteworld.d_tr}"
-    report.plot_rewards(str(first), args.data, str(out / "rewards.png"), demos=min(5, max(demos)))
+    if (first / "summary.json").is_file():  # a kept seed's runs may be on another machine
+        report.plot_rewards(str(first), args.data, str(out / "rewards.png"),
+                            demos=min(5, max(demos)))
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))
@@ -61,7 +90,13 @@ def main(argv=None) -> int:
     print(report.table(results, "evd_train_hard"))
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
-    print(f"the results page: jmandril table {out} --page docs/results/spriteworld.md")
+    if args.page:
+        command = "make reproduce" if args.keep else (
+            f"jmandril table {out} --page {args.page}")
+        written = report.write_page(out / "results.json", args.page, command)
+        print("wrote " + ", ".join(map(str, written)))
+    else:
+        print(f"the results page: jmandril table {out} --page docs/results/spriteworld.md")
     return 0
 
 

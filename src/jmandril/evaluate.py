@@ -517,22 +517,28 @@ def _train_one(method, cfg, run: Path, data_dir, config_name, progress):
 
 
 def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir: str,
-               out: str, config_name: str = "", progress: bool = True) -> dict[int, list[str]]:
+               out: str, config_name: str = "", progress: bool = True,
+               tuned: dict | None = None) -> dict[int, list[str]]:
     """Trains every spec at every seed into OUT/seedN/NAME (finished runs are kept,
     interrupted ones resumed); returns {seed: run directories, in spec order}.
 
     A spec with outer rates is tuned first (`TUNE_RULE`) at the config's first seed,
-    into OUT/seedF/NAME-lrR; the picks are written to OUT/tuning.json.
+    into OUT/seedF/NAME-lrR; the picks are written to OUT/tuning.json. `tuned` (a
+    tuning.json written earlier, `check_tuning`) gives the picks instead, so that later
+    seeds need not retrain the first seed's rates.
     """
     fam = family_lib.get(base.env)
     first = base.train_seeds[0]
-    picked, tuning = {}, {}
+    picked, tuning = {}, dict(tuned or {})
     for spec in specs:
         if spec.method not in fam.methods:
             raise ValueError(f"unknown method {spec.method!r} for env {base.env!r}; choose "
                              f"from {', '.join(fam.methods)}.")
         if len(spec.outer_lrs) < 2:
             picked[spec.name] = spec.outer_lrs[0] if spec.outer_lrs else None
+            continue
+        if tuned and spec.name in tuned:
+            picked[spec.name] = tuned[spec.name]["picked"]
             continue
         scores = {}
         for lr in spec.outer_lrs:
@@ -560,31 +566,100 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
     return runs
 
 
+def check_tuning(tuning: dict, specs: list[RunSpec], first: int, source: str) -> dict:
+    """Checks a tuning.json against the specs it is to pick for; returns it."""
+    for spec in specs:
+        if len(spec.outer_lrs) < 2:
+            continue
+        entry = tuning.get(spec.name)
+        if not isinstance(entry, dict) or entry.get("picked") not in spec.outer_lrs:
+            raise ValueError(f"{source} holds no pick of {spec.name!r} among its rates "
+                             f"{list(spec.outer_lrs)}; remove it to tune again.")
+        if entry.get("seed") != first:
+            raise ValueError(f"{source} tuned {spec.name!r} at seed {entry.get('seed')}, "
+                             f"not at the config's first seed {first}.")
+    return tuning
+
+
+def _protocol(config: str, base: Config, specs: list[RunSpec], demos: list[int] | None,
+              eval_limit: int) -> dict:
+    """What a kept seed's results were made with; a later run reuses them only if equal."""
+    return {"config_name": config, "config": base.replace(seed=0).to_json(),
+            "runs": [dataclasses.asdict(s) for s in specs], "demos": demos,
+            "eval_limit": eval_limit}
+
+
+def _kept(path: Path, protocol: dict) -> dict | None:
+    """A seed's results kept at `path` by an earlier run, if they match `protocol`."""
+    if not path.is_file():
+        return None
+    try:
+        kept = json.loads(path.read_text())
+        stored = kept["protocol"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ValueError(f"{path} is not a kept seed's results (unreadable or no "
+                         "protocol); remove it to recompute that seed.") from None
+    stored = json.loads(json.dumps(stored))  # the same normal form as the new protocol
+    differ = sorted(k for k in protocol if stored.get(k) != json.loads(json.dumps(protocol[k])))
+    if differ:
+        raise ValueError(f"{path} was made with another protocol ({', '.join(differ)} "
+                         "differ); remove it to recompute that seed, or pass --keep ''.")
+    return kept
+
+
 def reproduce(
     config: str, *, data_dir: str, out: str, seeds: list[int] | None = None,
     methods: list[str] | None = None, specs: list[RunSpec] | None = None,
     demos: list[int] | None = None, eval_limit: int = 0, overrides: dict | None = None,
-    progress: bool = True, train_only: bool = False,
+    progress: bool = True, train_only: bool = False, keep: str | None = None,
 ) -> list[dict]:
     """Trains every run (`specs`, else one per method of the config's family) at each
     seed (default: the config's `seeds`) with `train_runs`, and evaluates each seed's
     runs beside the baselines (seeded alike); returns each seed's results, kept in
-    OUT/seedN/eval/results.json so that a rerun reads them back."""
+    OUT/seedN/eval/results.json so that a rerun reads them back.
+
+    `keep` (a directory) makes the experiment complete in parts across machines: each
+    evaluated seed's results are also written to KEEP/seedN.json, and the first seed's
+    tuning picks to KEEP/tuning.json; a seed found there (made with the same protocol)
+    is neither trained nor evaluated again, and later seeds take the tuning picks from
+    there instead of retraining the first seed's rates. The seeds returned are then
+    every one of the config's seeds that is in, kept or computed, so that the pooled
+    results grow as the parts come in.
+    """
     base = config_lib.load(config, **(overrides or {}))
     fam = family_lib.get(base.env)
     if specs is None:
         methods = list(methods or fam.methods)
         specs = [RunSpec(m, m) for m in methods]
     seeds = list(base.train_seeds if seeds is None else seeds)
+    protocol = _protocol(config, base, specs, demos, eval_limit)
+    keep_dir = Path(keep) if keep else None
+    kept = {s: _kept(keep_dir / f"seed{s}.json", protocol) for s in seeds} if keep_dir else {}
+    tuned = None
+    first = base.train_seeds[0]
+    if keep_dir and (keep_dir / "tuning.json").is_file() and first not in [
+            s for s in seeds if kept.get(s) is None]:
+        path = keep_dir / "tuning.json"
+        try:
+            tuned = json.loads(path.read_text())
+        except (OSError, ValueError):
+            raise ValueError(f"{path} is not readable JSON; remove it to tune again.") from None
+        tuned = check_tuning(tuned, specs, first, str(path))
     if train_only:
-        train_runs(base, specs, seeds, data_dir=data_dir, out=out, config_name=config,
-                   progress=progress)
+        train_runs(base, specs, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
+                   out=out, config_name=config, progress=progress, tuned=tuned)
         return []
     names = [spec.name for spec in specs]
     per_seed = []
     for seed in seeds:  # each seed evaluated once trained, so that parts finish early
+        if kept.get(seed) is not None:
+            if progress:
+                print(f"seed {seed}: its results are kept in {keep_dir}; reusing them",
+                      flush=True)
+            per_seed.append(kept[seed])
+            continue
         runs = train_runs(base, specs, [seed], data_dir=data_dir, out=out,
-                          config_name=config, progress=progress)
+                          config_name=config, progress=progress, tuned=tuned)
         root = Path(out) / f"seed{seed}"
         saved = root / "eval" / "results.json"
         if saved.is_file():
@@ -598,5 +673,21 @@ def reproduce(
                                     out=str(root / "eval"), demos=demos,
                                     baseline_config=base.replace(seed=seed), seed=seed,
                                     eval_limit=eval_limit, progress=progress)
+        if keep_dir:
+            # Unsorted keys: the methods', splits' and demo counts' order is the tables'.
+            write_text(keep_dir / f"seed{seed}.json",
+                       json.dumps({**results, "protocol": protocol}, indent=1) + "\n")
+            tuning = Path(out) / "tuning.json"
+            if seed == first and tuning.is_file():
+                write_json(keep_dir / "tuning.json", json.loads(tuning.read_text()))
         per_seed.append(results)
+    if keep_dir:  # pool every seed that is in, in the config's order, not only these
+        done = dict(zip(seeds, per_seed, strict=True))
+        for s in base.train_seeds:
+            if s not in done:
+                found = _kept(keep_dir / f"seed{s}.json", protocol)
+                if found is not None:
+                    done[s] = found
+        order = list(base.train_seeds) + [s for s in seeds if s not in base.train_seeds]
+        per_seed = [done[s] for s in order if s in done]
     return per_seed

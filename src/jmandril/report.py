@@ -718,6 +718,7 @@ def headline(results: dict) -> dict:
     and the same cells and pairs for runs beside the headline methods ("variants")."""
     demos = [str(n) for n in results["demos"]]
     out = {"seeds": results.get("seeds", [results.get("seed")]),
+           "seeds_planned": results.get("seeds_planned", results.get("seeds")),
            "measured": results.get("measured", {}), "code_version": results.get("code_version"),
            "data_seed": results.get("data_seed"), "cells": [], "paired": [],
            "references": {}, "variants": {"cells": [], "paired": []}}
@@ -781,6 +782,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         f"The headline in machine-readable form: `{stem}.json` beside this page (every "
         f"cell, paired difference and reference); every method's config and per-task "
         f"scores: `{stem}_full.json`; `{stem}.csv`.",
+        *_partial_text(results),
         _spread_text(results),
         "## Test environment, hard policy (the paper's Figs. 4/5)",
         table(results, "evd_test_hard", markdown=True),
@@ -816,6 +818,18 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         written.append(target)
     write_text(page, "\n\n".join(parts) + "\n")
     return [page] + written
+
+
+def _partial_text(results: dict) -> list[str]:
+    """A banner where fewer seeds are in than the protocol fixed (`seeds_planned`)."""
+    seeds, planned = results.get("seeds") or [], results.get("seeds_planned") or []
+    missing = [s for s in planned if s not in seeds]
+    if not missing:
+        return []
+    return [f"**Partial: training seed(s) {seeds} of the pre-registered {planned} are in; "
+            f"{missing} still to run.** Every cell, interval and bar below is over the "
+            "seeds in only; `make reproduce` computes the rest (each seed's results are "
+            "kept in `spriteworld-seeds/`, so the experiment completes in parts)."]
 
 
 def _spread_text(results: dict) -> str:
