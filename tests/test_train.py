@@ -944,9 +944,13 @@ def test_the_spriteworld_reproduce_command_trains_every_seed_pools_and_resumes(
             "adapt_lrs=[0.001]", "scratch_lrs=[0.01]", "spriteworld.widths=[4,4,4,4]",
             "spriteworld.cond_demos=[1,2]", "spriteworld.lstm_hidden=4",
             "spriteworld.lstm_embedding=4", "spriteworld.cond_embedding=4"]
-    argv = ["--data", str(data_dir), "--out", str(out), "--seeds", "0,1", "--demos", "1,2"]
+    argv = ["--data", str(data_dir), "--out", str(out), "--seeds", "0,1", "--demos", "1,2",
+            "--keep", str(tmp_path / "keep"), "--page", str(tmp_path / "page.md")]
     argv += [x for item in sets for x in ("--set", item)]
     assert mod.main(argv) == 0
+    assert sorted(p.name for p in (tmp_path / "keep").iterdir()) == [
+        "seed0.json", "seed1.json", "tuning.json"]
+    assert "[2] still to run" in (tmp_path / "page.md").read_text()  # the config has 0, 1, 2
     printed = capsys.readouterr().out
     assert "reproduce took" in printed and "the default is" in printed
     pooled = json.loads((out / "eval-all" / "results.json").read_text())
