@@ -80,6 +80,12 @@ def _show_rewards(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _serve(args: argparse.Namespace) -> None:
+    from jmandril import serve
+
+    serve.serve(args.run, args.data, port=args.port, which=args.checkpoint)
+
+
 def _show_sprites(args: argparse.Namespace) -> None:
     from jmandril.envs.spriteworld import show
 
@@ -512,6 +518,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write a results page (every table, the picks, the plots found "
                          "beside results.json) instead of printing")
     tb.set_defaults(func=_table)
+
+    sv = commands.add_parser(
+        "serve", help="a local page to draw a demo on and see the prior adapt to it")
+    sv.add_argument("run", help="a SpriteWorld mandril or pretrain run directory")
+    sv.add_argument("--data", default="data/spriteworld", help="its SpriteWorld data set")
+    sv.add_argument("--port", type=_at_least(0), default=8000,
+                    help="port on 127.0.0.1 (0: any free one)")
+    sv.add_argument("--checkpoint", default="best", choices=["best", "latest"],
+                    help="which checkpoint to adapt")
+    sv.set_defaults(func=_serve)
 
     demo = commands.add_parser("demo", help="small self-contained demonstrations")
     demo_cases = demo.add_subparsers(dest="case", required=True)
