@@ -93,3 +93,16 @@ def test_task_families_are_checked_with_clear_errors(family):
         P.PriorConfig(inner_lr=0.0)
     with pytest.raises(ValueError, match=r"demos must be \[K, T\+1 = 9\]"):
         P.maxent_irl(Linear(), train[0], train[0].demos[:, :4], key=jax.random.key(0))
+
+
+def test_the_adapted_net_can_be_read_on_another_environment(family):
+    train, _ = family
+    a, b = train[0], train[1]  # b: another layout of the same kinds
+    params, trace = P.maxent_irl(Linear(), a, key=jax.random.key(0), steps=3, trace=True,
+                                 on=b.inputs)
+    chex.assert_shape(trace, (4, SIZE * SIZE))
+    np.testing.assert_allclose(trace[-1], Linear().apply(params, b.inputs), rtol=1e-6)
+    _, here = P.maxent_irl(Linear(), a, key=jax.random.key(0), steps=3)
+    assert not np.allclose(trace[-1], here)  # b's cells hold other kinds than a's
+    with pytest.raises(ValueError, match=r"`on` inputs are \(25, 2\); they must be \[S', 3\]"):
+        P.maxent_irl(Linear(), a, key=jax.random.key(0), steps=1, on=b.inputs[:, :2])

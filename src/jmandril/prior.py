@@ -83,12 +83,12 @@ class Prior:
     losses: np.ndarray  # [meta_steps] meta-loss per step
 
 
-_FNS: dict[int, tuple] = {}  # id(net) -> (net, reward_fn, jitted loss gradient)
+_FNS: dict[int, tuple] = {}  # id(net) -> (net, reward_fn, its jit, jitted loss gradient)
 
 
 def _fns(net: nn.Module):
-    """The net's reward function and jitted IRL gradient, made once per net (so that
-    adapting many tasks compiles once)."""
+    """The net's reward function, its jitted form and the jitted IRL gradient, made once
+    per net (so that adapting many tasks compiles once)."""
     if id(net) not in _FNS:
         def reward_fn(params, inputs):
             r = net.apply(params, inputs)
@@ -96,7 +96,7 @@ def _fns(net: nn.Module):
 
         grad = jax.jit(lambda p, mdp, target: jax.grad(maml.irl_loss)(p, mdp, reward_fn,
                                                                        target))
-        _FNS[id(net)] = (net, reward_fn, grad)
+        _FNS[id(net)] = (net, reward_fn, jax.jit(reward_fn), grad)
     return _FNS[id(net)][1:]
 
 
@@ -175,43 +175,53 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
                  losses=np.asarray(losses))
 
 
-def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False):
+def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False,
+         on=None):
     if np.shape(task.inputs)[:1] != (task.mdp.num_states,):
         raise ValueError(f"the task's inputs are {np.shape(task.inputs)}; they must be "
                          f"[S = {task.mdp.num_states}, ...], one row per state.")
+    if on is not None and np.shape(on)[1:] != np.shape(task.inputs)[1:]:
+        raise ValueError(f"`on` inputs are {np.shape(on)}; they must be [S', "
+                         f"{', '.join(map(str, np.shape(task.inputs)[1:]))}] like the task's.")
+    scored = task.inputs if on is None else on
     demos = task.demos if demos is None else jnp.asarray(demos)
     if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
         raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "
                          f"{demos.shape}.")
-    reward_fn, grad = _fns(net)
+    _, reward_fn, grad = _fns(net)
     target = maml.demo_target(task.mdp, task.inputs, demos)
     state = tx.init(params)
-    rewards = [reward_fn(params, task.inputs)] if trace else []
+    rewards = [reward_fn(params, scored)] if trace else []
     for _ in range(steps):
         updates, state = tx.update(grad(params, task.mdp, target), state, params)
         params = optax.apply_updates(params, updates)
         if trace:
-            rewards.append(reward_fn(params, task.inputs))
-    return params, (jnp.stack(rewards) if trace else reward_fn(params, task.inputs))
+            rewards.append(reward_fn(params, scored))
+    return params, (jnp.stack(rewards) if trace else reward_fn(params, scored))
 
 
 def adapt(prior: Prior, task: Task, demos=None, *, steps: int | None = None,
-          lr: float | None = None, trace: bool = False):
+          lr: float | None = None, trace: bool = False, on=None):
     """Few-shot IRL from the prior: `steps` (default: the inner steps) of SGD at `lr`
     (default: the inner rate) on `demos` [K, T+1] (default: the task's). Returns the
-    adapted parameters and the reward [S] (with `trace`: after every step, [steps+1, S])."""
+    adapted parameters and the reward [S] (with `trace`: after every step, [steps+1, S]).
+
+    `on` [S', ...] (inputs of another environment, e.g. a new layout of the same task)
+    gives the reward there instead: what the adapted net says where it never saw a demo.
+    """
     cfg = prior.config
     return _fit(prior.params, prior.reward_net, task, demos,
                 cfg.inner_steps if steps is None else steps,
-                maml.inner_sgd(cfg.inner_lr if lr is None else lr), trace)
+                maml.inner_sgd(cfg.inner_lr if lr is None else lr), trace, on)
 
 
 def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
-               steps: int = 100, lr: float = 1e-2, trace: bool = False):
+               steps: int = 100, lr: float = 1e-2, trace: bool = False, on=None):
     """MaxEnt IRL from scratch (the net's own init), by Adam: the baseline a prior must
-    beat. Returns the parameters and the reward [S] (with `trace`, [steps+1, S])."""
+    beat. Returns the parameters and the reward [S] (with `trace`, [steps+1, S]; with
+    `on`, of those inputs, as in `adapt`)."""
     params = reward_net.init(key, task.inputs)
-    return _fit(params, reward_net, task, demos, steps, optax.adam(lr), trace)
+    return _fit(params, reward_net, task, demos, steps, optax.adam(lr), trace, on)
 
 
 __all__ = ["Task", "PriorConfig", "Prior", "fit_prior", "adapt", "maxent_irl"]
