@@ -12,22 +12,34 @@ from jmandril import config, evaluate, report, train
 from jmandril.envs.spriteworld import dataset
 
 
-def main() -> None:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     parser.add_argument("--out", default="runs/spriteworld-cpu", help="runs directory")
     parser.add_argument("--config", default="cpu", help="a shipped config or a JSON path")
     parser.add_argument("--demos", default="1,5", help="comma-separated demo counts")
     parser.add_argument("--seed", type=int, default=0, help="the data set's seed")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    try:
+        _run(args)
+    except (ValueError, PermissionError) as err:  # a bad data set, config or run: one line
+        raise SystemExit(f"make train: error: {err}") from None
+    return 0
+
+
+def _run(args) -> None:
     t0 = time.perf_counter()
+    cfg = config.load(args.config)  # a bad config stops before any work
+    try:
+        demos = [int(n) for n in args.demos.split(",")]
+    except ValueError:
+        raise ValueError(f"--demos takes comma-separated ints, got {args.demos!r}.") from None
     if not Path(args.data).exists():
         print(f"[1/4] generating SpriteWorld into {args.data}", flush=True)
         dataset.generate(args.data, seed=args.seed)
     else:
         dataset.read_manifest(args.data)  # fail early and clearly on a bad data set
         print(f"[1/4] using the data set in {args.data}")
-    cfg = config.load(args.config)
     # The run `make reproduce` makes first (its seed, its D_tr form), so it is reused there.
     run = Path(args.out) / f"seed{cfg.seed}" / f"mandril_{cfg.spriteworld.d_tr}"
     if (run / "summary.json").exists():  # train() checks its config and reuses it
@@ -39,7 +51,6 @@ def main() -> None:
                 resume=(run / "run.json").exists(), config_name=args.config)
     print("[3/4] adapting on the meta-test tasks (MandRIL and learning from scratch)",
           flush=True)
-    demos = [int(n) for n in args.demos.split(",")]
     out = Path(args.out) / "quickstart"
     # The config's step-size grids, not those stored with a run trained before they existed.
     results = evaluate.evaluate_runs([str(run)], names=["mandril"], data_dir=args.data,
@@ -61,4 +72,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -62,7 +62,10 @@ def _run(args) -> int:
     overrides = config.parse_overrides(args.set)
     cfg = config.load(args.config, **overrides)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else list(cfg.train_seeds)
-    demos = [int(n) for n in args.demos.split(",")]
+    try:
+        demos = [int(n) for n in args.demos.split(",")]
+    except ValueError:
+        raise ValueError(f"--demos takes comma-separated ints, got {args.demos!r}.") from None
     per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
                                   train_only=args.train_only, keep=args.keep or None)

@@ -1,0 +1,258 @@
+"""The MiniGrid tutorial (docs/tutorials/minigrid.md): a prior over intent for a
+MiniGrid task family, fitted with `jmandril.prior`, beside MaxEnt IRL from scratch.
+
+    .venv/bin/python experiments/tutorials/minigrid_prior.py --out docs/tutorials
+
+The family: a 7x7 MiniGrid room (5x5 inside) holding a red ball, a green key and a blue
+box at random cells. A task's goal is one of the three, and it lives only in the
+reward: the agent is rewarded for facing it. Nothing in the grid says which one it is;
+a demonstration does. Each test task has two layouts of the same three objects: the
+demos are drawn in one, and the learned reward is scored in the other, so a reward that
+memorised cells rather than the object fails.
+
+Every choice is fixed here before anything is scored: the meta-test step counts and
+rates of both methods are picked on validation tasks (the highest mean success) from
+the grids below, and the test tasks are scored once at the pick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import linen as nn
+
+from jmandril import planning, prior
+from jmandril.envs import gym as G
+
+SIZE = 7  # the room with its walls
+HORIZON = 10
+EXPERT_SCALE = 3.0  # the expert's reward per step facing the goal (its soft-optimality)
+OBJECTS = (("ball", "red"), ("key", "green"), ("box", "blue"))
+DEMOS = (1, 5)
+ADAPT_STEPS = (0, 1, 2, 3, 5, 10)
+ADAPT_LRS = (0.03, 0.1, 0.3)
+SCRATCH_STEPS = (0, 5, 10, 20, 50, 100, 200)
+SCRATCH_LRS = (3e-3, 1e-2, 3e-2)
+
+
+def make_env(seed: int):
+    """The room with the three objects and the agent at random cells (seeded)."""
+    from minigrid.core.grid import Grid
+    from minigrid.core.mission import MissionSpace
+    from minigrid.core.world_object import Ball, Box, Key
+    from minigrid.minigrid_env import MiniGridEnv
+
+    kinds = {"ball": Ball, "key": Key, "box": Box}
+
+    class Room(MiniGridEnv):
+        def __init__(self):
+            super().__init__(mission_space=MissionSpace(mission_func=lambda: "face the goal"),
+                             grid_size=SIZE, max_steps=HORIZON, see_through_walls=True)
+
+        def _gen_grid(self, width, height):
+            self.grid = Grid(width, height)
+            self.grid.wall_rect(0, 0, width, height)
+            for kind, colour in OBJECTS:
+                self.place_obj(kinds[kind](colour))
+            self.place_agent()
+            self.mission = "face the goal"
+
+    return Room(), seed
+
+
+def layout(seed: int) -> tuple[G.GymMDP, np.ndarray]:
+    """One layout as an MDP (uniform starts) and each object's true reward [3, S]: 1 where
+    the agent faces it."""
+    env, seed = make_env(seed)
+    g = G.from_minigrid(env, HORIZON, seed=seed, init="uniform")
+    grid = env.unwrapped.grid
+    dirs = np.array([(1, 0), (0, 1), (-1, 0), (0, -1)])  # MiniGrid's DIR_TO_VEC
+    front = g.poses[:, :2] + dirs[g.poses[:, 2]]
+    reward = np.zeros((len(OBJECTS), g.num_states))
+    for k, (kind, colour) in enumerate(OBJECTS):
+        for i, (x, y) in enumerate(front):
+            cell = grid.get(int(x), int(y))
+            reward[k, i] = float(cell is not None and cell.type == kind and cell.color == colour)
+    return g, reward
+
+
+def one_hot(inputs: np.ndarray) -> np.ndarray:
+    """MiniGrid's encoding [S, W, H, 3] (type, colour, state) as one-hot channels:
+    11 object types, 6 colours, and the agent's 4 directions at its cell."""
+    from minigrid.core.constants import OBJECT_TO_IDX
+
+    kind = np.eye(11, dtype=np.float32)[inputs[..., 0]]
+    colour = np.eye(6, dtype=np.float32)[inputs[..., 1]]
+    agent = (inputs[..., 0] == OBJECT_TO_IDX["agent"])[..., None]
+    direction = np.eye(4, dtype=np.float32)[np.minimum(inputs[..., 2], 3)] * agent
+    return np.concatenate([kind, colour, direction], -1)
+
+
+class RewardNet(nn.Module):
+    """Reads one state's grid [S, W, H, 21]: two 3x3 convolutions, a sum over cells, a
+    linear reward. The same net for both methods."""
+
+    features: int = 16
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Conv(self.features, (3, 3))(x))
+        x = nn.relu(nn.Conv(self.features, (3, 3))(x))
+        return nn.Dense(1)(x.sum((1, 2)))[:, 0]
+
+
+def expert_demos(key, g: G.GymMDP, reward: np.ndarray, n: int) -> np.ndarray:
+    _, log_policy = planning.soft_value_iteration(g.mdp, jnp.asarray(EXPERT_SCALE * reward))
+    states, _ = planning.sample_trajectories(key, g.mdp, log_policy, n)
+    return np.asarray(states)
+
+
+_hard = jax.jit(planning.hard_value_iteration)
+
+
+def success(g: G.GymMDP, true: np.ndarray, learned) -> float:
+    """The share of start poses from which the learned reward's hard-optimal policy
+    faces the goal at some step within the horizon."""
+    _, log_policy = _hard(g.mdp, jnp.asarray(learned, jnp.float32))
+    pi = np.asarray(log_policy).argmax(-1)  # [T, S]
+    nxt = np.asarray(g.mdp.next_state)
+    s = np.flatnonzero(np.asarray(g.mdp.init) > 0)
+    hit = true[s] > 0
+    for t in range(HORIZON):
+        s = nxt[s, pi[t, s]]
+        hit |= true[s] > 0
+    return float(hit.mean())
+
+
+def make_tasks(seed: int, n: int, demos: int):
+    """n tasks: (goal, the demo layout and its demos, the scored layout)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        goal = int(rng.integers(len(OBJECTS)))
+        a, ra = layout(int(rng.integers(2**31)))
+        b, rb = layout(int(rng.integers(2**31)))
+        states = expert_demos(jax.random.key(seed * 100_003 + i), a, ra[goal], demos)
+        out.append({"goal": goal, "demo": prior.Task(a.mdp, one_hot(a.inputs), states),
+                    "scored": (b, one_hot(b.inputs), rb[goal])})
+    return out
+
+
+def _reward(net, params, inputs):
+    return np.asarray(net.apply(params, inputs))
+
+
+def curves(method: str, tasks, n: int, lr: float, steps: tuple[int, ...], p, net, key):
+    """Success on each task's scored layout after each step count: [tasks, len(steps)].
+    The net adapts on the demo layout's first n demos and is read on the scored one."""
+    out = np.zeros((len(tasks), len(steps)))
+    for i, t in enumerate(tasks):
+        g, inputs, true = t["scored"]
+        demos = t["demo"].demos[:n]
+        if method == "mandril":
+            _, rewards = prior.adapt(p, t["demo"], demos, steps=max(steps), lr=lr,
+                                     trace=True, on=inputs)
+        else:
+            _, rewards = prior.maxent_irl(net, t["demo"], demos, key=jax.random.fold_in(key, i),
+                                          steps=max(steps), lr=lr, trace=True, on=inputs)
+        rewards = np.asarray(rewards)
+        out[i] = [success(g, true, rewards[k]) for k in steps]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="docs/tutorials", help="where minigrid.json/.png go")
+    ap.add_argument("--train-tasks", type=int, default=300)
+    ap.add_argument("--val-tasks", type=int, default=20)
+    ap.add_argument("--test-tasks", type=int, default=40)
+    ap.add_argument("--meta-steps", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("building the task family ...", flush=True)
+    train = make_tasks(args.seed, args.train_tasks, 6)
+    val = make_tasks(args.seed + 1, args.val_tasks, max(DEMOS))
+    test = make_tasks(args.seed + 2, args.test_tasks, max(DEMOS))
+    net = RewardNet()
+    cfg = prior.PriorConfig(meta_steps=args.meta_steps, batch_size=8, inner_steps=1,
+                            inner_lr=0.1, outer_lr=1e-3, train_demos=1)
+    key = jax.random.key(args.seed)
+    p = prior.fit_prior([t["demo"] for t in train], net, cfg, key)
+    results = {"config": vars(args), "prior_config": cfg.__dict__, "objects": OBJECTS,
+               "horizon": HORIZON, "cells": {}}
+    for method, lrs, steps in (("mandril", ADAPT_LRS, ADAPT_STEPS),
+                               ("scratch", SCRATCH_LRS, SCRATCH_STEPS)):
+        for n in DEMOS:
+            scores = {lr: curves(method, val, n, lr, steps, p, net, jax.random.key(1)).mean(0)
+                      for lr in lrs}
+            lr = max(lrs, key=lambda r: (scores[r].max(), -lrs.index(r)))
+            j = int(np.argmax(scores[lr]))  # first best: fewest steps
+            col = curves(method, test, n, lr, steps[: j + 1], p, net, jax.random.key(2))[:, j]
+            lo, hi = _bootstrap(col)
+            results["cells"][f"{method}/{n}"] = {"lr": lr, "steps": steps[j],
+                                                 "mean": float(col.mean()), "ci": [lo, hi],
+                                                 "tasks": col.tolist()}
+            print(f"{method:8} {n} demo(s): lr {lr:g}, {steps[j]:3d} steps: success "
+                  f"{col.mean():.3f} [{lo:.3f}, {hi:.3f}]", flush=True)
+    prior_col = np.array([success(t["scored"][0], t["scored"][2],
+                                  _reward(net, p.params, t["scored"][1])) for t in test])
+    results["prior"] = {"mean": float(prior_col.mean()), "ci": list(_bootstrap(prior_col))}
+    expert = np.array([success(t["scored"][0], t["scored"][2], t["scored"][2]) for t in test])
+    results["expert"] = {"mean": float(expert.mean())}  # the true reward's own success
+    results["losses"] = p.losses.tolist()
+    results["seconds"] = time.perf_counter() - t0
+    (out / "minigrid.json").write_text(json.dumps(results, indent=1) + "\n")
+    _plot(results, out / "minigrid.png")
+    print(f"prior alone: success {prior_col.mean():.3f}; the true reward: "
+          f"{expert.mean():.3f}; took {results['seconds']:.0f} s; "
+          f"wrote {out / 'minigrid.json'} and {out / 'minigrid.png'}")
+    return 0
+
+
+def _bootstrap(x: np.ndarray, reps: int = 10_000) -> tuple[float, float]:
+    rng = np.random.default_rng(0)
+    means = rng.choice(x, (reps, len(x))).mean(1)
+    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def _plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.4))
+    x = np.arange(len(DEMOS))
+    for k, (method, label) in enumerate((("mandril", "MandRIL prior, adapted"),
+                                         ("scratch", "MaxEnt IRL from scratch"))):
+        cells = [results["cells"][f"{method}/{n}"] for n in DEMOS]
+        means = np.array([c["mean"] for c in cells])
+        err = np.array([[m - c["ci"][0], c["ci"][1] - m] for m, c in zip(means, cells,
+                                                                         strict=True)]).T
+        ax.bar(x + (k - 0.5) * 0.38, means, 0.38, yerr=err, capsize=3, label=label)
+    ax.axhline(results["prior"]["mean"], color="grey", ls="--", lw=1, label="prior alone")
+    ax.set_xticks(x, [f"{n} demo{'s' * (n > 1)}" for n in DEMOS])
+    ax.set_ylabel("success on a new layout")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title("few-shot IRL, 95% CI over test tasks", fontsize=10)
+    bx.plot(results["losses"], lw=0.8)
+    bx.set_xlabel("meta-step")
+    bx.set_ylabel("meta-loss")
+    bx.set_title("fitting the prior", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
