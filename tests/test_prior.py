@@ -106,3 +106,21 @@ def test_the_adapted_net_can_be_read_on_another_environment(family):
     assert not np.allclose(trace[-1], here)  # b's cells hold other kinds than a's
     with pytest.raises(ValueError, match=r"`on` inputs are \(25, 2\); they must be \[S', 3\]"):
         P.maxent_irl(Linear(), a, key=jax.random.key(0), steps=1, on=b.inputs[:, :2])
+
+
+def test_a_family_with_test_environments_is_scored_there(family):
+    train, test = family
+    # Each task's test environment: another task's layout of the same goal kind.
+    paired = [t.replace(test=train[(i + 2) % len(train)]) for i, t in enumerate(train)]
+    cfg = P.PriorConfig(meta_steps=60, batch_size=4, inner_steps=2, inner_lr=0.5,
+                        outer_lr=0.05, train_demos=1)
+    p = P.fit_prior(paired, Linear(), cfg, jax.random.key(0), progress=False)
+    assert p.losses[-10:].mean() < p.losses[:10].mean()
+    gaps = [_gap(np.asarray(P.adapt(p, task, task.demos[:1], steps=2)[1]), reward > 0)
+            for task, reward in test]
+    assert np.mean(gaps) > 0.5
+    with pytest.raises(ValueError, match="task 1 has no test environment and task 0 has"):
+        P.fit_prior([paired[0], train[1]], Linear(), cfg, jax.random.key(0))
+    nested = paired[1].replace(test=paired[2])
+    with pytest.raises(ValueError, match="cannot have its own test"):
+        P.fit_prior([paired[0], nested], Linear(), cfg, jax.random.key(0))

@@ -18,6 +18,7 @@ the grids below, and the test tasks are scored once at the pick.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -107,10 +108,15 @@ class RewardNet(nn.Module):
         return nn.Dense(1)(x.sum((1, 2)))[:, 0]
 
 
+@functools.partial(jax.jit, static_argnums=3)
+def _expert_demos(key, mdp, reward, n: int):
+    _, log_policy = planning.soft_value_iteration(mdp, EXPERT_SCALE * reward)
+    return planning.sample_trajectories(key, mdp, log_policy, n)[0]
+
+
 def expert_demos(key, g: G.GymMDP, reward: np.ndarray, n: int) -> np.ndarray:
-    _, log_policy = planning.soft_value_iteration(g.mdp, jnp.asarray(EXPERT_SCALE * reward))
-    states, _ = planning.sample_trajectories(key, g.mdp, log_policy, n)
-    return np.asarray(states)
+    """n demos [n, T+1] of the expert, soft-optimal for EXPERT_SCALE * reward."""
+    return np.asarray(_expert_demos(key, g.mdp, jnp.asarray(reward, jnp.float32), n))
 
 
 _hard = jax.jit(planning.hard_value_iteration)
@@ -131,16 +137,19 @@ def success(g: G.GymMDP, true: np.ndarray, learned) -> float:
 
 
 def make_tasks(seed: int, n: int, demos: int):
-    """n tasks: (goal, the demo layout and its demos, the scored layout)."""
+    """n tasks: a goal, the demo layout with `demos` demos, and a second layout of the
+    same goal (`test`, with its own demos: where meta-training scores an adaptation)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
         goal = int(rng.integers(len(OBJECTS)))
         a, ra = layout(int(rng.integers(2**31)))
         b, rb = layout(int(rng.integers(2**31)))
-        states = expert_demos(jax.random.key(seed * 100_003 + i), a, ra[goal], demos)
-        out.append({"goal": goal, "demo": prior.Task(a.mdp, one_hot(a.inputs), states),
-                    "scored": (b, one_hot(b.inputs), rb[goal])})
+        key_a, key_b = jax.random.split(jax.random.key(seed * 100_003 + i))
+        test = prior.Task(b.mdp, one_hot(b.inputs), expert_demos(key_b, b, rb[goal], demos))
+        task = prior.Task(a.mdp, one_hot(a.inputs), expert_demos(key_a, a, ra[goal], demos),
+                          test=test)
+        out.append({"goal": goal, "demo": task, "scored": (b, test.inputs, rb[goal])})
     return out
 
 

@@ -38,11 +38,17 @@ class Task:
       mdp: its MDP (S states, horizon T).
       inputs: [S, ...] what the reward net reads for each state.
       demos: [K, T+1] int demonstration states.
+      test: optional, the same task in another environment (a new layout of the same
+        intent, as SpriteWorld's and Houses' test environments): a Task of the same S
+        and T, without its own `test`. With it, `fit_prior` scores each adaptation on
+        that environment's demos, so the prior learns what carries over (the paper's
+        D_test); without it, on the task's own demos after the first `train_demos`.
     """
 
     mdp: TabularMDP
     inputs: jax.Array
     demos: jax.Array
+    test: Task | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +117,20 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
     for i, t in enumerate(tasks):
         if not isinstance(t, Task):
             raise TypeError(f"task {i} is a {type(t).__name__}, not a prior.Task.")
+        if (t.test is None) != (first.test is None):
+            raise ValueError(f"task {i} {'has no' if t.test is None else 'has a'} test "
+                             f"environment and task 0 {'has' if t.test is None else 'has not'}"
+                             ": give every task one, or none.")
+    if first.test is not None:
+        if any(t.test.test is not None for t in tasks):
+            raise ValueError("a task's test environment cannot have its own test.")
+        tests = _stack([t.test for t in tasks], 1)
+        own = _stack([t.replace(test=None) for t in tasks], need_demos)
+        if (tests.mdp.num_states, tests.mdp.horizon) != (own.mdp.num_states, own.mdp.horizon) \
+                or tests.inputs.shape[1:] != own.inputs.shape[1:]:
+            raise ValueError("the test environments' S, T or inputs differ from the tasks'.")
+        return own.replace(test=tests)
+    for i, t in enumerate(tasks):
         S = t.mdp.num_states
         if (S, t.mdp.horizon) != (first.mdp.num_states, first.mdp.horizon):
             raise ValueError(f"task {i} has {S} states and T = {t.mdp.horizon}; task 0 has "
@@ -133,10 +153,11 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     """Meta-trains `reward_net`'s initialisation over the task family (MandRIL).
 
     Each meta-step draws `batch_size` tasks; each adapts on its first `train_demos`
-    demos and is scored on the rest (so every task needs train_demos + 1 demos; tasks
-    with more demos than the fewest any task has use only that many, so that they stack).
+    demos and is scored on its test environment's demos where tasks have one, else on
+    its own other demos (then every task needs train_demos + 1; tasks with more demos
+    than the fewest any task has use only that many, so that they stack).
     """
-    family = _stack(tasks, config.train_demos + 1)
+    family = _stack(tasks, config.train_demos + (tasks[0].test is None))
     N = family.demos.shape[0]
     key_init, key_steps = jax.random.split(key)
     params = reward_net.init(key_init, tasks[0].inputs)
@@ -150,8 +171,9 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     k = config.train_demos
 
     def task_loss(params, t: Task):
-        meta = maml.MetaTask(train=maml.demo_target(t.mdp, t.inputs, t.demos[:k]),
-                             test=maml.demo_target(t.mdp, t.inputs, t.demos[k:]))
+        test = (maml.demo_target(t.mdp, t.inputs, t.demos[k:]) if t.test is None
+                else maml.demo_target(t.test.mdp, t.test.inputs, t.test.demos))
+        meta = maml.MetaTask(train=maml.demo_target(t.mdp, t.inputs, t.demos[:k]), test=test)
         return maml.meta_loss(params, t.mdp, reward_fn, meta, inner_steps=config.inner_steps,
                               inner_lr=config.inner_lr)
 
