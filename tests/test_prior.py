@@ -91,6 +91,8 @@ def test_task_families_are_checked_with_clear_errors(family):
         P.maxent_irl(Linear(), short, key=jax.random.key(0), steps=1)
     with pytest.raises(ValueError, match="PriorConfig.inner_lr must be"):
         P.PriorConfig(inner_lr=0.0)
+    with pytest.raises(ValueError, match="PriorConfig.clip_norm must be None or"):
+        P.PriorConfig(clip_norm=-1.0)
     with pytest.raises(ValueError, match=r"demos must be \[K, T\+1 = 9\]"):
         P.maxent_irl(Linear(), train[0], train[0].demos[:, :4], key=jax.random.key(0))
 
@@ -113,7 +115,7 @@ def test_a_family_with_test_environments_is_scored_there(family):
     # Each task's test environment: another task's layout of the same goal kind.
     paired = [t.replace(test=train[(i + 2) % len(train)]) for i, t in enumerate(train)]
     cfg = P.PriorConfig(meta_steps=60, batch_size=4, inner_steps=2, inner_lr=0.5,
-                        outer_lr=0.05, train_demos=1)
+                        outer_lr=0.05, train_demos=1, clip_norm=100.0)
     p = P.fit_prior(paired, Linear(), cfg, jax.random.key(0), progress=False)
     assert p.losses[-10:].mean() < p.losses[:10].mean()
     gaps = [_gap(np.asarray(P.adapt(p, task, task.demos[:1], steps=2)[1]), reward > 0)

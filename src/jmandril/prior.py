@@ -54,8 +54,9 @@ class Task:
 @dataclasses.dataclass(frozen=True)
 class PriorConfig:
     """MandRIL's settings for `fit_prior`: the inner rule (SGD at inner_lr for
-    inner_steps on the first train_demos demos of a task), the outer Adam rate, the
-    meta-batch and the number of meta-steps."""
+    inner_steps on the first train_demos demos of a task), the outer Adam rate (and an
+    optional clip of the meta-gradient's global norm), the meta-batch and the number of
+    meta-steps."""
 
     meta_steps: int = 300
     batch_size: int = 8
@@ -64,6 +65,7 @@ class PriorConfig:
     outer_lr: float = 1e-3
     train_demos: int = 1
     task_map: str = "auto"  # parallel.map_tasks: unrolled on the CPU, vmap elsewhere
+    clip_norm: float | None = None  # clip each meta-gradient to this global norm
 
     def __post_init__(self):
         if self.task_map not in parallel.TASK_MAPS:
@@ -73,6 +75,9 @@ class PriorConfig:
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"PriorConfig.{name} must be an int >= 1, got "
                                  f"{getattr(self, name)!r}.")
+        if self.clip_norm is not None and not 0 < self.clip_norm < float("inf"):
+            raise ValueError(f"PriorConfig.clip_norm must be None or a finite number > 0, "
+                             f"got {self.clip_norm!r}.")
         for name in ("inner_lr", "outer_lr"):
             if not 0 < getattr(self, name) < float("inf"):
                 raise ValueError(f"PriorConfig.{name} must be a finite number > 0, got "
@@ -167,6 +172,8 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
         raise ValueError(f"reward_net maps inputs {np.shape(tasks[0].inputs)} to {r.shape}; "
                          f"it must give one reward per state, [{tasks[0].mdp.num_states}].")
     tx = optax.adam(config.outer_lr)
+    if config.clip_norm is not None:  # second-order steps can spike; clipping tames them
+        tx = optax.chain(optax.clip_by_global_norm(config.clip_norm), tx)
     opt_state = tx.init(params)
     k = config.train_demos
 
