@@ -42,7 +42,7 @@ def main(argv=None) -> int:
         for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
                      "--no-first-run", "--disable-background-networking",
                      "--disable-component-update", "--disable-sync",
-                     "--window-size=1060,900", f"--user-data-dir={profile}"):
+                     "--window-size=1060,1130", f"--user-data-dir={profile}"):
             options.add_argument(flag)
         driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")),
                                   options=options)

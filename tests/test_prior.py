@@ -126,3 +126,34 @@ def test_a_family_with_test_environments_is_scored_there(family):
     nested = paired[1].replace(test=paired[2])
     with pytest.raises(ValueError, match="cannot have its own test"):
         P.fit_prior([paired[0], nested], Linear(), cfg, jax.random.key(0))
+
+
+def test_a_test_environment_is_scored_in_its_own_mdp():
+    """The test layout's demos are scored with its dynamics: on a grid whose moves are
+    permuted, the first layout's MDP would make them infeasible. The first meta-step's
+    loss (all tasks in the batch, init params) equals the loss computed by hand."""
+    rng = np.random.default_rng(1)
+    tasks = []
+    for i in range(3):
+        a, _ = _task(rng, 0, jax.random.key(10 + i), demos=2)
+        b, _ = _task(rng, 0, jax.random.key(20 + i), demos=2)
+        perm = rng.permutation(SIZE * SIZE)  # b's states renamed: other next-state tables
+        inv = np.argsort(perm)
+        nxt = np.asarray(b.mdp.next_state)
+        b = b.replace(mdp=b.mdp.replace(next_state=jnp.asarray(inv[nxt[perm]]),
+                                        init=b.mdp.init[perm]),
+                      inputs=b.inputs[perm], demos=jnp.asarray(inv[np.asarray(b.demos)]))
+        tasks.append(a.replace(test=b))
+    cfg = P.PriorConfig(meta_steps=1, batch_size=3, inner_steps=1, inner_lr=0.5,
+                        outer_lr=0.05, train_demos=1)
+    p = P.fit_prior(tasks, Linear(), cfg, jax.random.key(0), progress=False)
+    params = Linear().init(jax.random.split(jax.random.key(0))[0], tasks[0].inputs)
+    fn = P._reward_fn(Linear())
+    by_hand = np.mean([float(P.meta_loss(params, fn, t, cfg)) for t in tasks])
+    np.testing.assert_allclose(p.losses[0], by_hand, rtol=1e-5)
+    # Deterministic dynamics: the demos' negative log-likelihood is >= 0 in their own MDP.
+    assert all(float(P.meta_loss(params, fn, t, cfg)) >= 0 for t in tasks)
+    # Scored in the first layout's MDP instead, the same demos give other losses.
+    wrong = [t.replace(test=t.test.replace(mdp=t.mdp)) for t in tasks]
+    assert not np.allclose([float(P.meta_loss(params, fn, t, cfg)) for t in wrong],
+                           [float(P.meta_loss(params, fn, t, cfg)) for t in tasks])

@@ -183,7 +183,12 @@ def main(argv=None) -> int:
     ap.add_argument("--test-tasks", type=int, default=40)
     ap.add_argument("--meta-steps", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--table", metavar="MINIGRID.json",
+                    help="only print the table of results written before")
     args = ap.parse_args(argv)
+    if args.table:
+        print(table(json.loads(Path(args.table).read_text())))
+        return 0
     t0 = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -221,10 +226,31 @@ def main(argv=None) -> int:
     results["seconds"] = time.perf_counter() - t0
     (out / "minigrid.json").write_text(json.dumps(results, indent=1) + "\n")
     _plot(results, out / "minigrid.png")
+    print(table(results))
     print(f"prior alone: success {prior_col.mean():.3f}; the true reward: "
           f"{expert.mean():.3f}; took {results['seconds']:.0f} s; "
           f"wrote {out / 'minigrid.json'} and {out / 'minigrid.png'}")
     return 0
+
+
+def table(results: dict) -> str:
+    """The page's table: each method's success per demo count, and MandRIL minus
+    scratch paired over the same test tasks (mean, 95% bootstrap interval)."""
+    rows = ["| demos | MandRIL (rate, steps) | from scratch (rate, steps) | MandRIL - scratch |",
+            "|---|---|---|---|"]
+    for n in DEMOS:
+        m, sc = results["cells"][f"mandril/{n}"], results["cells"][f"scratch/{n}"]
+        diff = np.asarray(m["tasks"]) - np.asarray(sc["tasks"])
+        lo, hi = _bootstrap(diff)
+        cell = lambda c: (f"{c['mean']:.3f} [{c['ci'][0]:.3f}, {c['ci'][1]:.3f}] "  # noqa: E731
+                          f"({c['lr']:g}, {c['steps']})")
+        rows.append(f"| {n} | {cell(m)} | {cell(sc)} | {diff.mean():+.3f} [{lo:+.3f}, "
+                    f"{hi:+.3f}] |")
+    pr = results["prior"]
+    rows.append(f"| (none) | the prior alone: {pr['mean']:.3f} [{pr['ci'][0]:.3f}, "
+                f"{pr['ci'][1]:.3f}] | | |")
+    rows.append(f"| (true reward) | {results['expert']['mean']:.3f} | | |")
+    return "\n".join(rows)
 
 
 def _bootstrap(x: np.ndarray, reps: int = 10_000) -> tuple[float, float]:

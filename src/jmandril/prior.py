@@ -153,6 +153,22 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
                                   *[t.replace(demos=jnp.asarray(t.demos[:K])) for t in tasks])
 
 
+def meta_loss(params, reward_fn, task: Task, config: PriorConfig) -> jax.Array:
+    """One task's MandRIL loss: adapt on its first `train_demos` demos in its own MDP,
+    then the MaxEnt loss of the test environment's demos in *that* environment's MDP
+    (or of the task's other demos, without one). A scalar."""
+    k = config.train_demos
+    phi = maml.adapt(params, task.mdp, reward_fn,
+                     maml.demo_target(task.mdp, task.inputs, task.demos[:k]),
+                     inner_steps=config.inner_steps, inner_lr=config.inner_lr)
+    where = task if task.test is None else task.test
+    demos = task.demos[k:] if task.test is None else task.test.demos
+    # The test demos are scored in their own MDP: a new layout has other dynamics, where
+    # the first layout's would make the demos infeasible (and the loss unbounded below).
+    return maml.irl_loss(phi, where.mdp, reward_fn,
+                         maml.demo_target(where.mdp, where.inputs, demos))
+
+
 def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
               key: jax.Array, *, progress: bool = True) -> Prior:
     """Meta-trains `reward_net`'s initialisation over the task family (MandRIL).
@@ -175,14 +191,9 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     if config.clip_norm is not None:  # second-order steps can spike; clipping tames them
         tx = optax.chain(optax.clip_by_global_norm(config.clip_norm), tx)
     opt_state = tx.init(params)
-    k = config.train_demos
 
     def task_loss(params, t: Task):
-        test = (maml.demo_target(t.mdp, t.inputs, t.demos[k:]) if t.test is None
-                else maml.demo_target(t.test.mdp, t.test.inputs, t.test.demos))
-        meta = maml.MetaTask(train=maml.demo_target(t.mdp, t.inputs, t.demos[:k]), test=test)
-        return maml.meta_loss(params, t.mdp, reward_fn, meta, inner_steps=config.inner_steps,
-                              inner_lr=config.inner_lr)
+        return meta_loss(params, reward_fn, t, config)
 
     @jax.jit
     def step(params, opt_state, key):
@@ -253,4 +264,4 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     return _fit(params, reward_net, task, demos, steps, optax.adam(lr), trace, on)
 
 
-__all__ = ["Task", "PriorConfig", "Prior", "fit_prior", "adapt", "maxent_irl"]
+__all__ = ["Task", "PriorConfig", "Prior", "meta_loss", "fit_prior", "adapt", "maxent_irl"]
