@@ -95,13 +95,28 @@ def _code_version() -> str:
         return __version__
 
 
+def _cpu_model() -> str:
+    """The CPU's model name: XLA:CPU's float rounding depends on the instruction set, so
+    the same seed can train to other numbers on another CPU."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or "unknown"
+    name = next((x.split(":", 1)[1].strip() for x in info if x.startswith("model name")),
+                platform.processor() or "unknown")
+    flags = next((x.split(":", 1)[1].split() for x in info if x.startswith("flags")), [])
+    simd = [f for f in ("avx512f", "avx2", "fma") if f in flags]
+    return f"{name} ({', '.join(simd)})" if simd else name
+
+
 def _measured() -> dict:
     """When and where results were measured, for the pages that print them."""
     import jax
 
     return {"date": datetime.date.today().isoformat(),
             "machine": f"{os.cpu_count()}-core {platform.machine()} {platform.system()}, "
-                       f"{jax.default_backend()} backend ({jax.devices()[0].device_kind})"}
+                       f"{jax.default_backend()} backend ({jax.devices()[0].device_kind})",
+            "cpu": _cpu_model()}
 
 
 def _suffix(kind: str) -> str:
@@ -674,6 +689,7 @@ def reproduce(
                                     baseline_config=base.replace(seed=seed), seed=seed,
                                     eval_limit=eval_limit, progress=progress)
         if keep_dir:
+            results.setdefault("measured", {}).setdefault("cpu", _cpu_model())  # evaluated here
             # Unsorted keys: the methods', splits' and demo counts' order is the tables'.
             write_text(keep_dir / f"seed{seed}.json",
                        json.dumps({**results, "protocol": protocol}, indent=1) + "\n")

@@ -777,7 +777,8 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         f"# SpriteWorld results\n\nRegenerate this page: `{command}` (after `make reproduce`, "
         f"which writes `{src}`).",
         f"Measured {measured.get('date', '(date not recorded)')} on "
-        f"{measured.get('machine', '(machine not recorded)')}; jmandril "
+        f"{measured.get('machine', '(machine not recorded)')}"
+        f"{', CPU ' + measured['cpu'] if measured.get('cpu') else ''}; jmandril "
         f"{results.get('code_version', '?')}; data seed {results.get('data_seed', '?')}. "
         f"The headline in machine-readable form: `{stem}.json` beside this page (every "
         f"cell, paired difference and reference); every method's config and per-task "
