@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ def test_the_minigrid_tutorial_runs_and_writes_its_results_and_plot(tmp_path):
     path = ROOT / "experiments" / "tutorials" / "minigrid_prior.py"
     spec = importlib.util.spec_from_file_location("minigrid_prior", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["minigrid_prior"] = mod  # its flax module is a dataclass: it looks itself up
     spec.loader.exec_module(mod)
     assert mod.main(["--out", str(tmp_path), "--train-tasks", "6", "--val-tasks", "2",
                      "--test-tasks", "3", "--meta-steps", "3"]) == 0
