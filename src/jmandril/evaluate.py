@@ -86,13 +86,22 @@ class Entry:
     run: str | None = None
 
 
-def _code_version() -> str:
+def _read_code_version() -> str:
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
         return f"{__version__}+{rev}"
     except (OSError, subprocess.CalledProcessError):
         return __version__
+
+
+# Read once, when this module is imported: the code a long run executes is the code it
+# started with, whatever is committed while it runs.
+_CODE_VERSION = _read_code_version()
+
+
+def _code_version() -> str:
+    return _CODE_VERSION
 
 
 def _cpu_model() -> str:

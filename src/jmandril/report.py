@@ -774,8 +774,9 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
     stem = page.stem
     measured = results.get("measured", {})
     parts = [
-        f"# SpriteWorld results\n\nRegenerate this page: `{command}` (after `make reproduce`, "
-        f"which writes `{src}`).",
+        f"# SpriteWorld results\n\nRegenerate this page: `{command}`"
+        + ("." if command.startswith("make reproduce") else
+           f" (after `make reproduce`, which writes `{src}`)."),
         f"Measured {measured.get('date', '(date not recorded)')} on "
         f"{measured.get('machine', '(machine not recorded)')}"
         f"{', CPU ' + measured['cpu'] if measured.get('cpu') else ''}; jmandril "
