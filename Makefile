@@ -49,7 +49,7 @@ reproduce: $(STAMP)
 # TEST and UNSEEN HOUSES environment; houses_cpu config). Resumes where it stopped.
 reproduce-houses: $(STAMP)
 	$(BIN)/python experiments/houses/reproduce.py --page docs/results/houses.md \
-		--json docs/results/houses.json
+		--json docs/results/houses.json --keep docs/results/houses-seeds
 
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo

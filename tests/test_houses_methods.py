@@ -294,8 +294,10 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     # A rerun finds the trained runs and the saved evaluation and gives the same table,
     # and writes the results page with the command at its top.
     page = tmp_path / "docs" / "houses.md"
-    assert mod.main(argv + ["--page", str(page)]) == 0
+    assert mod.main(argv + ["--page", str(page), "--keep", str(tmp_path / "keep")]) == 0
     assert (out / "results.csv").read_text() == first
+    assert (tmp_path / "keep" / "seed0.json").is_file()  # kept, for a later part
+    assert "[1, 2] still to run" in page.read_text()  # the config's seeds are 0, 1, 2
     headline = tmp_path / "docs" / "houses.json"
     assert mod.main(argv + ["--json", str(headline)]) == 0
     assert json.loads(headline.read_text()) == results["headline"]

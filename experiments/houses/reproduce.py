@@ -53,6 +53,10 @@ def main(argv=None) -> int:
     p.add_argument("--page", default=None, metavar="PAGE.md",
                    help="also write a results page there (e.g. docs/results/houses.md), "
                         "with the plots beside it")
+    p.add_argument("--keep", default="", metavar="DIR",
+                   help="keep each evaluated seed's results in DIR and reuse those found "
+                        "there (e.g. docs/results/houses-seeds), so that the seeds can be "
+                        "completed in parts on different machines")
     p.add_argument("--small", action="store_true",
                    help="a smoke run: the small preset (data/houses-small, runs/houses-small) "
                         "and 20 meta-steps")
@@ -67,6 +71,8 @@ def main(argv=None) -> int:
         for flag, path in (("--page", args.page), ("--json", args.json)):
             if path:
                 check_output(path, "file", flag)
+        if args.keep:
+            check_output(args.keep, "dir", "--keep")
     except (ValueError, PermissionError) as err:
         raise SystemExit(f"houses reproduce: error: {err}") from None
     cfg = config_lib.load(args.config, **overrides)
@@ -78,8 +84,13 @@ def main(argv=None) -> int:
     out = Path(args.out)
     seeds = (list(cfg.seeds or (cfg.seed,)) if args.seeds is None
              else [int(s) for s in args.seeds.split(",")])
-    per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=str(out), seeds=seeds,
-                                  eval_limit=args.eval_envs, overrides=overrides)
+    try:
+        per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=str(out),
+                                      seeds=seeds, eval_limit=args.eval_envs,
+                                      overrides=overrides, keep=args.keep or None)
+    except (ValueError, PermissionError) as err:  # a kept file of another protocol, ...
+        raise SystemExit(f"houses reproduce: error: {err}") from None
+    seeds = [r["seed"] for r in per_seed]  # with --keep: every seed that is in
     shown = list(M.METHODS) + ["expert", "zero_reward"]
     tab = report.houses_table(per_seed, shown)
     md = report.houses_markdown(tab)
@@ -123,7 +134,7 @@ def main(argv=None) -> int:
         print(f"wrote {args.json}")
     if args.page:
         _write_page(Path(args.page), per_seed, md, curves, chosen, paired, out, command,
-                    every_env=args.eval_envs == 0)
+                    every_env=args.eval_envs == 0, planned=list(cfg.seeds or (cfg.seed,)))
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0
@@ -142,7 +153,7 @@ def _diff(v: dict) -> str:
 
 
 def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paired: dict,
-                out: Path, command: str, every_env: bool) -> None:
+                out: Path, command: str, every_env: bool, planned: list[int]) -> None:
     """The results page: its command, when and where, the table, the curves, the plots."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = per_seed[0].get("measured", {})
@@ -164,11 +175,14 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paire
         with atomic_path(page.parent / name) as tmp:
             tmp.write_bytes((out / name).read_bytes())
     scope = " (all of them)" if every_env else " (the first of each split)"
+    missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
+    partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
+               f"{planned} are in; {missing} still to run.**\n\n" if missing else "")
     text = f"""# Houses results
 
 Regenerate this page: `{command}`.
 
-Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
+{partial}Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
 UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
