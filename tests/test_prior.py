@@ -157,3 +157,31 @@ def test_a_test_environment_is_scored_in_its_own_mdp():
     wrong = [t.replace(test=t.test.replace(mdp=t.mdp)) for t in tasks]
     assert not np.allclose([float(P.meta_loss(params, fn, t, cfg)) for t in wrong],
                            [float(P.meta_loss(params, fn, t, cfg)) for t in tasks])
+
+
+def test_spriteworld_is_a_prior_task_family(data_dir):
+    from jmandril import config, maml, nets
+    from jmandril.envs import spriteworld as sw
+    from jmandril.envs.spriteworld import methods
+
+    split = sw.load_split(data_dir, "meta_train")
+    tasks = methods.prior_tasks(split)
+    assert len(tasks) == split.num_tasks and tasks[0].test is not None
+    net = nets.RewardCNN((4, 4, 4, 4))
+    cfg = P.PriorConfig(meta_steps=2, batch_size=2, inner_lr=1e-3, train_demos=1)
+    p = P.fit_prior(tasks, net, cfg, jax.random.key(0), progress=False)
+    assert np.isfinite(p.losses).all()
+    # The prior's reward is the SpriteWorld method's reward of the same image ...
+    fn = P._reward_fn(net)
+    sw_cfg = config.from_dict({"spriteworld": {"widths": [4, 4, 4, 4]}})
+    np.testing.assert_allclose(fn(p.params, tasks[0].inputs),
+                               methods.reward_fn("mandril", sw_cfg)(p.params, split.image[0, 0]),
+                               rtol=1e-4, atol=1e-7)  # float32 rounding
+    # ... and a task's meta-loss is MandRIL's: adapt on the training environment's demo,
+    # score the test environment's demos.
+    t = tasks[0]
+    by_maml = maml.meta_loss(p.params, t.mdp, fn, maml.MetaTask(
+        train=maml.demo_target(t.mdp, t.inputs, t.demos[:1]),
+        test=maml.demo_target(t.test.mdp, t.test.inputs, t.test.demos)),
+        inner_steps=1, inner_lr=1e-3)
+    np.testing.assert_allclose(P.meta_loss(p.params, fn, t, cfg), by_maml, rtol=1e-5)

@@ -36,7 +36,9 @@ class Task:
 
     Attributes:
       mdp: its MDP (S states, horizon T).
-      inputs: [S, ...] what the reward net reads for each state.
+      inputs: what the reward net reads, giving [S] rewards: [S, ...] rows, one per state
+        (MiniGrid's grids), or one observation of the whole environment (SpriteWorld's
+        image).
       demos: [K, T+1] int demonstration states.
       test: optional, the same task in another environment (a new layout of the same
         intent, as SpriteWorld's and Houses' test environments): a Task of the same S
@@ -141,9 +143,10 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
             raise ValueError(f"task {i} has {S} states and T = {t.mdp.horizon}; task 0 has "
                              f"{first.mdp.num_states} and T = {first.mdp.horizon}: a family "
                              "shares its state space and horizon.")
-        if np.shape(t.inputs) != np.shape(first.inputs) or np.shape(t.inputs)[0] != S:
+        if np.shape(t.inputs) != np.shape(first.inputs):
             raise ValueError(f"task {i}'s inputs are {np.shape(t.inputs)}; they must be "
-                             f"[S = {S}, ...] like task 0's {np.shape(first.inputs)}.")
+                             f"shaped like task 0's {np.shape(first.inputs)} (e.g. [S = {S}, "
+                             "...] rows, or one image).")
         if np.ndim(t.demos) != 2 or np.shape(t.demos)[1] != t.mdp.horizon + 1 or \
                 np.shape(t.demos)[0] < need_demos:
             raise ValueError(f"task {i}'s demos are {np.shape(t.demos)}; they must be [K, "
@@ -217,9 +220,12 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
 
 def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False,
          on=None):
-    if np.shape(task.inputs)[:1] != (task.mdp.num_states,):
-        raise ValueError(f"the task's inputs are {np.shape(task.inputs)}; they must be "
-                         f"[S = {task.mdp.num_states}, ...], one row per state.")
+    _, reward_fn, grad = _fns(net)
+    S = task.mdp.num_states
+    r = jax.eval_shape(reward_fn, params, task.inputs)
+    if r.shape != (S,):
+        raise ValueError(f"the task's inputs are {np.shape(task.inputs)}; the reward net "
+                         f"gives {r.shape} from them, not one reward per state [S = {S}].")
     if on is not None and np.shape(on)[1:] != np.shape(task.inputs)[1:]:
         raise ValueError(f"`on` inputs are {np.shape(on)}; they must be [S', "
                          f"{', '.join(map(str, np.shape(task.inputs)[1:]))}] like the task's.")
@@ -228,7 +234,6 @@ def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool 
     if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
         raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "
                          f"{demos.shape}.")
-    _, reward_fn, grad = _fns(net)
     target = maml.demo_target(task.mdp, task.inputs, demos)
     state = tx.init(params)
     rewards = [reward_fn(params, scored)] if trace else []

@@ -27,7 +27,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from jmandril import family, irl, maml, nets, parallel, planning
+from jmandril import family, irl, maml, nets, parallel, planning, prior
 from jmandril.config import TRAINED, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import task as task_lib
@@ -549,6 +549,19 @@ def run_specs(cfg: Config) -> list[family.RunSpec]:
     specs += [family.RunSpec(m, m, pin, outer_lrs=tuple(cfg.spriteworld.cond_outer_lrs))
               for m in METHODS if is_conditional(m)]
     return specs
+
+
+def prior_tasks(split: dataset_lib.Split) -> list[prior.Task]:
+    """A split's tasks as a `jmandril.prior` task family: each task's training
+    environment (its image in [0, 1] and its demos) with the test environment, the same
+    units elsewhere, as its `test`. `prior.fit_prior(tasks, nets.RewardCNN(...), ...)`
+    then meta-trains MandRIL with the paper's D_tr (sampled demos) and a demo D_test."""
+    def env(i: int, e: int) -> prior.Task:
+        return prior.Task(task_lib.spriteworld_mdp(split.init[i, e]),
+                          nets.image_to_input(jnp.asarray(split.image[i, e])),
+                          jnp.asarray(split.demo_states[i, e], jnp.int32))
+
+    return [env(i, 0).replace(test=env(i, 1)) for i in range(split.num_tasks)]
 
 
 def headline_names(cfg: Config) -> dict[str, str]:
