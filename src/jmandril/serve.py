@@ -58,16 +58,19 @@ class DemoPage:
         fn = methods.reward_fn(method, cfg)
         self._reward = jax.jit(fn)
 
-        def grad(params, image, states):
-            target = maml.demo_target(mdp, image, states)
-            return jax.grad(maml.irl_loss)(params, mdp, fn, target)
+        def step(params, image, states, lr):
+            """One SGD step, and whether its gradient was finite (one device call)."""
+            grads = jax.grad(maml.irl_loss)(params, mdp, fn, maml.demo_target(mdp, image, states))
+            finite = jnp.all(jnp.stack([jnp.isfinite(g).all()
+                                        for g in jax.tree_util.tree_leaves(grads)]))
+            return jax.tree_util.tree_map(lambda p, g: p - lr * g, params, grads), finite
 
-        self._grad = jax.jit(grad)
+        self._step = jax.jit(step)
 
         def judge(reward, cost, init):
             env = mdp.replace(init=init)
-            _, log_policy = planning.hard_value_iteration(env, reward)
-            return irl.evd_of_reward(env, -cost, reward), log_policy
+            _, log_policy = planning.hard_value_iteration(env, reward)  # planned once
+            return irl.expected_value_difference(env, -cost, log_policy), log_policy
 
         self._judge = jax.jit(judge)
 
@@ -99,12 +102,12 @@ class DemoPage:
         lr = self.cfg.inner_lr if lr is None else _rate(lr)
         params = self.params
         image = data.image[i, 0]
+        demo = jnp.asarray(states[None])
         for k in range(steps):
-            grads = self._grad(params, image, jnp.asarray(states[None]))
-            if not all(bool(jnp.isfinite(g).all()) for g in jax.tree_util.tree_leaves(grads)):
+            params, finite = self._step(params, image, demo, lr)
+            if not bool(finite):
                 raise RequestError(f"adaptation step {k + 1} is not finite at lr {lr:g}; "
                                    "lower the rate.")
-            params = jax.tree_util.tree_map(lambda p, g: p - lr * g, params, grads)
         out = {"split": split, "index": i, "steps": steps, "lr": lr, "path": path,
                "adapted": [], "evd_prior": [], "evd_adapted": []}
         for e in (0, 1):
