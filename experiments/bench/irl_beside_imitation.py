@@ -127,6 +127,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON line")
     args = p.parse_args(argv)
+    if args.demos < 1 or args.iterations < 1 or not 0 < args.lr < float("inf"):
+        raise SystemExit("irl_beside_imitation: error: --demos and --iterations must be "
+                         ">= 1 and --lr a finite number > 0.")
     if not pathlib.Path(args.peer_python).is_file():
         raise SystemExit(f"irl_beside_imitation: error: --peer-python {args.peer_python} "
                          "does not exist; make the peer venv first (see --help).")

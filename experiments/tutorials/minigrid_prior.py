@@ -30,6 +30,7 @@ from flax import linen as nn
 
 from jmandril import planning, prior
 from jmandril.envs import gym as G
+from jmandril.io import atomic_path, write_text
 
 SIZE = 7  # the room with its walls
 HORIZON = 10
@@ -187,8 +188,17 @@ def main(argv=None) -> int:
                     help="only print the table of results written before")
     args = ap.parse_args(argv)
     if args.table:
-        print(table(json.loads(Path(args.table).read_text())))
+        try:
+            print(table(json.loads(Path(args.table).read_text())))
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise SystemExit(f"minigrid_prior: error: {args.table} is not this tutorial's "
+                             f"results ({type(err).__name__}: {err}).") from None
         return 0
+    for name in ("train_tasks", "val_tasks", "test_tasks", "meta_steps"):
+        if getattr(args, name) < (2 if name == "train_tasks" else 1):
+            raise SystemExit(f"minigrid_prior: error: --{name.replace('_', '-')} must be "
+                             f">= {2 if name == 'train_tasks' else 1}, got "
+                             f"{getattr(args, name)}.")
     t0 = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -224,7 +234,7 @@ def main(argv=None) -> int:
     results["expert"] = {"mean": float(expert.mean())}  # the true reward's own success
     results["losses"] = p.losses.tolist()
     results["seconds"] = time.perf_counter() - t0
-    (out / "minigrid.json").write_text(json.dumps(results, indent=1) + "\n")
+    write_text(out / "minigrid.json", json.dumps(results, indent=1) + "\n")  # atomic
     _plot(results, out / "minigrid.png")
     print(table(results))
     print(f"prior alone: success {prior_col.mean():.3f}; the true reward: "
@@ -286,7 +296,8 @@ def _plot(results: dict, path: Path) -> None:
     bx.set_ylabel("meta-loss")
     bx.set_title("fitting the prior", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:  # no half-written picture if interrupted
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
 
