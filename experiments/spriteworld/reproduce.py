@@ -17,13 +17,14 @@ every seed of the config that is in, saying which are still missing.
 """
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import headline_names, run_specs
-from jmandril.io import check_output, write_json
+from jmandril.io import check_output, write_json, write_text
 
 
 def main(argv=None) -> int:
@@ -76,7 +77,7 @@ def _run(args) -> int:
     results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg))
     results["seeds_planned"] = list(cfg.train_seeds)  # the page says which are still out
     write_json(out / "results.json", results)
-    (out / "results.csv").write_text(evaluate.to_csv(results))
+    write_text(out / "results.csv", evaluate.to_csv(results))
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
@@ -94,8 +95,9 @@ def _run(args) -> int:
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
     if args.page:
-        command = "make reproduce" if args.keep else (
-            f"jmandril table {out} --page {args.page}")
+        made = ("docs/results/spriteworld-seeds", "docs/results/spriteworld.md")
+        command = "make reproduce" if (args.keep, args.page) == made else (
+            "python experiments/spriteworld/reproduce.py " + " ".join(sys.argv[1:]))
         written = report.write_page(out / "results.json", args.page, command)
         print("wrote " + ", ".join(map(str, written)))
     else:
