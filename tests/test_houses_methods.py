@@ -245,6 +245,38 @@ def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):
     assert float(row.init[states[0]]) > 0  # it starts from the randomised start
 
 
+def test_houses_is_a_prior_task_family(tiny_data):
+    from jmandril import prior as P
+
+    data = M.to_device(M.load_fields(tiny_data, "train"))
+    tasks = M.prior_tasks(data)
+    assert len(tasks) == data.num_envs and tasks[0].expert_counts is not None
+    K = data.demo_states.shape[1]
+    cfg = P.PriorConfig(meta_steps=2, batch_size=2, inner_lr=0.1, train_demos=K)
+    p = P.fit_prior(tasks, M.reward_net(), cfg, jax.random.key(0), progress=False)
+    assert np.isfinite(p.losses).all()  # every demo goes to D_tr: D_test is the expert's
+    fn = P._reward_fn(M.reward_net())
+    row = jax.tree_util.tree_map(lambda x: x[1], data)
+    np.testing.assert_array_equal(fn(p.params, tasks[1].inputs), M.reward_fn(p.params, row.code))
+    # A task's meta-loss is the Houses method's: SGD on the demos, then the MaxEnt loss of
+    # the expert's exact visitations.
+    by_method = maml.meta_loss(p.params, M.env_mdp(row), M.reward_fn, maml.MetaTask(
+        train=M.demo_target(row, K), test=M.expert_target(row)), inner_steps=1, inner_lr=0.1)
+    np.testing.assert_allclose(P.meta_loss(p.params, fn, tasks[1], cfg), by_method, rtol=1e-5)
+    # Without the counts it is scored on demos, which all went to D_tr: refused.
+    with pytest.raises(ValueError, match=f"K >= {K + 1}"):
+        P.fit_prior([t.replace(expert_counts=None) for t in tasks], M.reward_net(), cfg,
+                    jax.random.key(0), progress=False)
+    with pytest.raises(ValueError, match="expert_counts"):
+        P.fit_prior([tasks[0].replace(expert_counts=None), *tasks[1:]], M.reward_net(), cfg,
+                    jax.random.key(0), progress=False)
+    # Adapting a prior reads the patch pytree too; another house's code is read with `on`.
+    _, r = P.adapt(p, tasks[0], steps=1, on=tasks[1].inputs)
+    chex.assert_shape(r, (tasks[1].mdp.num_states,))
+    with pytest.raises(ValueError, match="same kind of pytree"):
+        P.adapt(p, tasks[0], steps=1, on={"pixel": tasks[1].inputs.pixel})
+
+
 def test_houses_config_errors_are_clear():
     with pytest.raises(ValueError, match="env must be"):
         _cfg(env="sprites")

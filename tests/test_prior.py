@@ -82,6 +82,13 @@ def test_task_families_are_checked_with_clear_errors(family):
     few = train[1].replace(demos=train[1].demos[:1])
     with pytest.raises(ValueError, match=r"task 1's demos are \(1, 9\).*K >= 2"):
         P.fit_prior([train[0], few], Linear(), cfg, jax.random.key(0))
+    counted = [t.replace(expert_counts=jnp.ones(SIZE * SIZE)) for t in train[:2]]
+    with pytest.raises(ValueError, match=r"task 1's expert_counts are \(3,\); .*S = 25"):
+        P.fit_prior([counted[0], counted[1].replace(expert_counts=jnp.ones(3))], Linear(), cfg,
+                    jax.random.key(0))
+    # With expert counts a task needs no held-out demos: its one demo trains.
+    P.fit_prior([c.replace(demos=c.demos[:1]) for c in counted], Linear(), cfg,
+                jax.random.key(0), progress=False)
     _, trace = P.maxent_irl(Linear(), train[0], key=jax.random.key(0), steps=3, trace=True)
     _, last = P.maxent_irl(Linear(), train[0], key=jax.random.key(0), steps=3)
     chex.assert_shape(trace, (4, SIZE * SIZE))  # the reward after 0 .. 3 steps

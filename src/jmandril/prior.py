@@ -9,7 +9,9 @@ plain functions, parameters in and out.
 A task is an MDP, what the reward net reads per state (`inputs` [S, ...]) and its
 demonstrations (states [K, T+1], e.g. from `envs.gym.demo_states`). MandRIL meta-trains
 the net's initialisation so that `inner_steps` of SGD on `train_demos` demos minimise
-the MaxEnt loss of the task's other demos (second-order MAML through the planner).
+the MaxEnt loss of the task's other demos (second-order MAML through the planner), of
+a test environment's demos, or of the expert's exact visitations where a task has them.
+SpriteWorld and Houses are families of this kind (`envs.*.methods.prior_tasks`).
 """
 
 from __future__ import annotations
@@ -37,20 +39,26 @@ class Task:
     Attributes:
       mdp: its MDP (S states, horizon T).
       inputs: what the reward net reads, giving [S] rewards: [S, ...] rows, one per state
-        (MiniGrid's grids), or one observation of the whole environment (SpriteWorld's
-        image).
+        (MiniGrid's grids), one observation of the whole environment (SpriteWorld's
+        image), or any pytree the net takes (Houses' `patches.PatchCode`).
       demos: [K, T+1] int demonstration states.
       test: optional, the same task in another environment (a new layout of the same
-        intent, as SpriteWorld's and Houses' test environments): a Task of the same S
-        and T, without its own `test`. With it, `fit_prior` scores each adaptation on
-        that environment's demos, so the prior learns what carries over (the paper's
+        intent, as SpriteWorld's test environments): a Task of the same S and T, without
+        its own `test`. With it, `fit_prior` scores each adaptation on that
+        environment's demos, so the prior learns what carries over (the paper's
         D_test); without it, on the task's own demos after the first `train_demos`.
+      expert_counts: optional [S], the expert's discounted visitation counts over
+        t = 0..T-1 from the MDP's start distribution (`planning.visitation_counts`).
+        Where the scored environment (`test`, else the task) has them, the adaptation
+        is scored on these exact visitations instead of demos: a D_test that cannot be
+        overfitted (Houses' MandRIL), and all K demos may then go to `train_demos`.
     """
 
     mdp: TabularMDP
-    inputs: jax.Array
+    inputs: Any
     demos: jax.Array
     test: Task | None = None
+    expert_counts: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +125,13 @@ def _reward_fn(net: nn.Module):
     return _fns(net)[0]
 
 
+def _shapes(inputs) -> Any:
+    """The inputs' shape (a pytree's: its structure with each leaf's shape)."""
+    if isinstance(inputs, (jax.Array, np.ndarray)):
+        return np.shape(inputs)
+    return jax.tree_util.tree_map(np.shape, inputs)
+
+
 def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
     if len(tasks) < 2:
         raise ValueError(f"a task family needs at least 2 tasks, got {len(tasks)}.")
@@ -128,13 +143,18 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
             raise ValueError(f"task {i} {'has no' if t.test is None else 'has a'} test "
                              f"environment and task 0 {'has' if t.test is None else 'has not'}"
                              ": give every task one, or none.")
+        if (t.expert_counts is None) != (first.expert_counts is None):
+            raise ValueError(f"task {i} {'has no' if t.expert_counts is None else 'has'} "
+                             f"expert_counts and task 0 "
+                             f"{'has' if t.expert_counts is None else 'has not'}: give every "
+                             "task them, or none.")
     if first.test is not None:
         if any(t.test.test is not None for t in tasks):
             raise ValueError("a task's test environment cannot have its own test.")
         tests = _stack([t.test for t in tasks], 1)
         own = _stack([t.replace(test=None) for t in tasks], need_demos)
         if (tests.mdp.num_states, tests.mdp.horizon) != (own.mdp.num_states, own.mdp.horizon) \
-                or tests.inputs.shape[1:] != own.inputs.shape[1:]:
+                or _shapes(tests.inputs) != _shapes(own.inputs):
             raise ValueError("the test environments' S, T or inputs differ from the tasks'.")
         return own.replace(test=tests)
     for i, t in enumerate(tasks):
@@ -143,10 +163,13 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
             raise ValueError(f"task {i} has {S} states and T = {t.mdp.horizon}; task 0 has "
                              f"{first.mdp.num_states} and T = {first.mdp.horizon}: a family "
                              "shares its state space and horizon.")
-        if np.shape(t.inputs) != np.shape(first.inputs):
-            raise ValueError(f"task {i}'s inputs are {np.shape(t.inputs)}; they must be "
-                             f"shaped like task 0's {np.shape(first.inputs)} (e.g. [S = {S}, "
-                             "...] rows, or one image).")
+        if _shapes(t.inputs) != _shapes(first.inputs):
+            raise ValueError(f"task {i}'s inputs are {_shapes(t.inputs)}; they must be "
+                             f"shaped like task 0's {_shapes(first.inputs)} (e.g. [S = {S}, "
+                             "...] rows, one image, or pytrees padded to one shape).")
+        if t.expert_counts is not None and np.shape(t.expert_counts) != (S,):
+            raise ValueError(f"task {i}'s expert_counts are {np.shape(t.expert_counts)}; "
+                             f"they must be [S = {S}].")
         if np.ndim(t.demos) != 2 or np.shape(t.demos)[1] != t.mdp.horizon + 1 or \
                 np.shape(t.demos)[0] < need_demos:
             raise ValueError(f"task {i}'s demos are {np.shape(t.demos)}; they must be [K, "
@@ -165,11 +188,14 @@ def meta_loss(params, reward_fn, task: Task, config: PriorConfig) -> jax.Array:
                      maml.demo_target(task.mdp, task.inputs, task.demos[:k]),
                      inner_steps=config.inner_steps, inner_lr=config.inner_lr)
     where = task if task.test is None else task.test
-    demos = task.demos[k:] if task.test is None else task.test.demos
+    if where.expert_counts is not None:
+        target = maml.IRLTarget(where.inputs, where.mdp.init, where.expert_counts)
+    else:
+        demos = task.demos[k:] if task.test is None else task.test.demos
+        target = maml.demo_target(where.mdp, where.inputs, demos)
     # The test demos are scored in their own MDP: a new layout has other dynamics, where
     # the first layout's would make the demos infeasible (and the loss unbounded below).
-    return maml.irl_loss(phi, where.mdp, reward_fn,
-                         maml.demo_target(where.mdp, where.inputs, demos))
+    return maml.irl_loss(phi, where.mdp, reward_fn, target)
 
 
 def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
@@ -179,9 +205,12 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     Each meta-step draws `batch_size` tasks; each adapts on its first `train_demos`
     demos and is scored on its test environment's demos where tasks have one, else on
     its own other demos (then every task needs train_demos + 1; tasks with more demos
-    than the fewest any task has use only that many, so that they stack).
+    than the fewest any task has use only that many, so that they stack), or on the
+    scored environment's `expert_counts` where tasks give them.
     """
-    family = _stack(tasks, config.train_demos + (tasks[0].test is None))
+    scored = tasks[0] if tasks[0].test is None else tasks[0].test
+    family = _stack(tasks, config.train_demos + (
+        tasks[0].test is None and scored.expert_counts is None))
     N = family.demos.shape[0]
     key_init, key_steps = jax.random.split(key)
     params = reward_net.init(key_init, tasks[0].inputs)
@@ -226,9 +255,15 @@ def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool 
     if r.shape != (S,):
         raise ValueError(f"the task's inputs are {np.shape(task.inputs)}; the reward net "
                          f"gives {r.shape} from them, not one reward per state [S = {S}].")
-    if on is not None and np.shape(on)[1:] != np.shape(task.inputs)[1:]:
-        raise ValueError(f"`on` inputs are {np.shape(on)}; they must be [S', "
-                         f"{', '.join(map(str, np.shape(task.inputs)[1:]))}] like the task's.")
+    if on is not None:
+        if isinstance(task.inputs, (jax.Array, np.ndarray)):
+            if np.shape(on)[1:] != np.shape(task.inputs)[1:]:
+                raise ValueError(f"`on` inputs are {np.shape(on)}; they must be [S', "
+                                 f"{', '.join(map(str, np.shape(task.inputs)[1:]))}] like "
+                                 "the task's.")
+        elif jax.tree_util.tree_structure(on) != jax.tree_util.tree_structure(task.inputs):
+            raise ValueError(f"`on` inputs are a {type(on).__name__}; they must be the same "
+                             f"kind of pytree as the task's {type(task.inputs).__name__}.")
     scored = task.inputs if on is None else on
     demos = task.demos if demos is None else jnp.asarray(demos)
     if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:

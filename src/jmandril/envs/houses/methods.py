@@ -37,7 +37,7 @@ import optax
 from flax import struct
 from tqdm.auto import tqdm
 
-from jmandril import family, maml, nets, parallel, planning
+from jmandril import family, maml, nets, parallel, planning, prior
 from jmandril import mdp as mdp_lib
 from jmandril.config import TRAINED, Config
 from jmandril.envs.houses import dataset as dataset_lib
@@ -207,6 +207,18 @@ def demo_target(row: HouseSplit, num_demos: int) -> maml.IRLTarget:
 
 def expert_target(row: HouseSplit) -> maml.IRLTarget:
     return maml.IRLTarget(row.code, row.init, row.expert_counts)
+
+
+def prior_tasks(split: HouseSplit) -> list[prior.Task]:
+    """A split's environments as a `jmandril.prior` task family: each environment's MDP,
+    its house's patch code (what `reward_net()` reads), its demos, and its expert's
+    exact visitations as `expert_counts`, so that `prior.fit_prior(tasks, reward_net(),
+    PriorConfig(train_demos=5, ...), key)` meta-trains Houses' MandRIL (D_tr the demos,
+    D_test the expert's visitations)."""
+    split.check()
+    return [prior.Task(env_mdp(row), row.code, row.demo_states,
+                       expert_counts=row.expert_counts)
+            for row in (_row(split, i) for i in range(split.num_envs))]
 
 
 def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
