@@ -555,6 +555,29 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert {p.name for p in written} >= {"sw.md", "sw.json", "sw.csv"}
 
 
+def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path):
+    cfg = _cfg(meta_steps=1, adapt_steps=1, scratch_steps=1)
+    for method in ("mandril", "democond"):
+        train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
+                    progress=False)
+    split = methods.to_device(sw.load_split(data_dir, "test_new_positions"))
+    name, reward = report._conditional_reward(str(tmp_path / "democond"), split, 1, 2)
+    _, _, params = train.load_params(str(tmp_path / "democond"), "best")
+    scored = methods.adapt_and_score("democond", cfg, params, split, num_demos=2, steps=0,
+                                     lr=cfg.inner_lr)["evd_test_hard"][1, 0]
+    mdp = sw.spriteworld_mdp(np.asarray(split.init[1, 1]))
+    assert name == "democond"
+    assert float(irl.evd_of_reward(mdp, -split.cost[1, 1], reward)) == pytest.approx(
+        float(scored), rel=1e-5, abs=1e-5)
+    out = tmp_path / "rewards.png"
+    report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1, demos=2,
+                        conditional=[str(tmp_path / "democond")])
+    assert out.stat().st_size > 0
+    with pytest.raises(ValueError, match="not a SpriteWorld conditional"):
+        report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1,
+                            demos=2, conditional=[str(tmp_path / "mandril")])
+
+
 def test_expert_starts_target_is_the_demos_in_expectation(data_dir):
     # Visitations are linear in the start distribution: from every free cell at once
     # (the data's own start distribution) they must be the cached expert counts, which

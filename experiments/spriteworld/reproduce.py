@@ -17,6 +17,7 @@ every seed of the config that is in, saying which are still missing.
 """
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -52,6 +53,22 @@ def main(argv=None) -> int:
         raise SystemExit(f"spriteworld reproduce: error: {err}") from None
 
 
+def _conditional_runs(args, cfg, seed_dir: Path) -> list[str]:
+    """The seed's finished conditional runs at their tuned outer rates (for the reward
+    pictures beside MandRIL's)."""
+    tuning = Path(args.out) / "tuning.json"
+    if not tuning.is_file() and args.keep:
+        tuning = Path(args.keep) / "tuning.json"
+    picks = json.loads(tuning.read_text()) if tuning.is_file() else {}
+    runs = []
+    for spec in run_specs(cfg):
+        if spec.outer_lrs and spec.name in picks:
+            run = seed_dir / f"{spec.name}-lr{picks[spec.name]['picked']:g}"
+            if (run / "summary.json").is_file():
+                runs.append(str(run))
+    return runs
+
+
 def _run(args) -> int:
     t0 = time.perf_counter()
     if args.page:
@@ -84,7 +101,8 @@ def _run(args) -> int:
     first = Path(args.out) / f"seed{seeds[0]}" / f"mandril_{cfg.spriteworld.d_tr}"
     if (first / "summary.json").is_file():  # a kept seed's runs may be on another machine
         report.plot_rewards(str(first), args.data, str(out / "rewards.png"),
-                            demos=min(5, max(demos)))
+                            demos=min(5, max(demos)),
+                            conditional=_conditional_runs(args, cfg, first.parent))
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))

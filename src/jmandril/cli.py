@@ -76,7 +76,7 @@ def _show_rewards(args: argparse.Namespace) -> None:
     from jmandril import report
 
     report.plot_rewards(args.run, args.data, args.out, split=args.split, tasks=args.tasks,
-                        demos=args.demos)
+                        demos=args.demos, conditional=args.conditional)
     print(f"wrote {args.out}")
 
 
@@ -399,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     show_rw.add_argument("--split", default="test_new_positions", help="the split to draw from")
     show_rw.add_argument("--tasks", type=_at_least(1), default=3, help="how many tasks to draw")
     show_rw.add_argument("--demos", type=_at_least(1), default=5, help="demos to adapt on")
+    show_rw.add_argument("--conditional", action="append", default=[], metavar="RUN",
+                         help="a democond or lstm run whose reward given the same demos is "
+                              "drawn beside (repeatable)")
     show_rw.set_defaults(func=_show_rewards)
     show_sprites = show_what.add_parser("sprites", help="the sprite sheet")
     show_sprites.add_argument("--out", required=True, help="PNG to write")

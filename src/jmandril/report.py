@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -651,13 +652,28 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
     plotting.save_png(fig, out)
 
 
+def _conditional_reward(run_dir: str, data, task: int, demos: int) -> tuple[str, np.ndarray]:
+    """A conditional run's reward [S] of a task's test environment given `demos` demos of
+    its training environment (their image and paths), and the run's method."""
+    import jax.numpy as jnp
+
+    method, cfg, params = train_lib.load_params(run_dir, "best")
+    if cfg.env != "spriteworld" or not methods.is_conditional(method):
+        raise ValueError(f"{run_dir} is a {cfg.env} {method} run, not a SpriteWorld "
+                         "conditional (democond, lstm) run.")
+    inputs = (data.image[task, 1], data.image[task, 0], data.demo_states[task, 0, :demos],
+              jnp.full((demos,), 1.0 / demos, jnp.float32))
+    return method, np.asarray(methods.reward_fn(method, cfg)(params, inputs))
+
+
 def plot_rewards(
     run_dir: str, root: str, out: str, *, split: str = "test_new_positions", tasks: int = 3,
-    demos: int = 5,
+    demos: int = 5, conditional: Sequence[str] = (),
 ) -> None:
     """Draws, per task, the test environment's image and true cost beside a run's learned
     reward before and after adapting on `demos` demos of the training environment, and
-    learning from scratch's. Each reward panel has its own colour scale (a reward's
+    learning from scratch's; then, for each run in `conditional` (democond, lstm), its
+    reward given those demos. Each reward panel has its own colour scale (a reward's
     scale is arbitrary): light = attractive (a high reward), dark = avoided."""
     import jax
 
@@ -665,7 +681,8 @@ def plot_rewards(
     method, cfg, params = train_lib.load_params(run_dir, "best")
     if cfg.env != "spriteworld" or methods.is_conditional(method):
         raise ValueError(f"{run_dir} is a {cfg.env} {method} run; reward pictures are drawn "
-                         "for SpriteWorld's mandril and pretrain runs.")
+                         "for SpriteWorld's mandril and pretrain runs (a conditional run "
+                         "goes in `conditional`).")
     split_data = dataset_lib.load_split(root, split)
     half = split_data.demo_states.shape[2] // 2
     if not 1 <= demos <= half:
@@ -674,7 +691,9 @@ def plot_rewards(
         raise ValueError(f"--tasks must lie in [1, {split_data.num_tasks}] for {split}, "
                          f"got {tasks}.")
     data = methods.to_device(split_data)
-    fig, axes = plt.subplots(tasks, 5, figsize=(15, 3.0 * tasks), squeeze=False)
+    columns = 5 + len(conditional)
+    fig, axes = plt.subplots(tasks, columns, figsize=(3.0 * columns, 3.0 * tasks),
+                             squeeze=False)
     for row in range(tasks):
         prior, adapted = methods.adapted_rewards(
             method, cfg, params, data, row, num_demos=demos, steps=cfg.adapt_steps,
@@ -689,6 +708,9 @@ def plot_rewards(
             (adapted, f"after {cfg.adapt_steps} steps"),
             (scratch, f"scratch after {cfg.scratch_steps} steps"),
         ]
+        for cond_dir in conditional:
+            cond, reward = _conditional_reward(cond_dir, data, row, demos)
+            panels.append((reward, f"{LABELS.get(cond, cond)}, {demos} demos"))
         for ax, (pic, title) in zip(axes[row], panels, strict=True):
             if pic.ndim == 1:
                 im = ax.imshow(pic.reshape(20, 20), cmap="magma")
