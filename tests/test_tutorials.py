@@ -27,6 +27,14 @@ def test_the_minigrid_tutorial_runs_and_writes_its_results_and_plot(tmp_path):
             assert cell["ci"][0] <= cell["mean"] <= cell["ci"][1]
     assert results["expert"]["mean"] > 0.9  # the true reward's own policy faces the goal
     assert (tmp_path / "minigrid.png").stat().st_size > 0
+    # The plot is redrawn from the results alone; a file that is not them is refused.
+    (tmp_path / "minigrid.png").unlink()
+    assert mod.main(["--out", str(tmp_path), "--plot", str(tmp_path / "minigrid.json")]) == 0
+    assert (tmp_path / "minigrid.png").stat().st_size > 0
+    (tmp_path / "other.json").write_text('{"cells": {}}')
+    with pytest.raises(SystemExit, match="is not this tutorial's results"):
+        mod.main(["--out", str(tmp_path / "x"), "--plot", str(tmp_path / "other.json")])
+    assert not (tmp_path / "x" / "minigrid.png").exists()
     # The doc's command is the one this runs.
     doc = (ROOT / "docs" / "tutorials" / "minigrid.md").read_text()
     assert "experiments/tutorials/minigrid_prior.py" in doc

@@ -186,12 +186,24 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table", metavar="MINIGRID.json",
                     help="only print the table of results written before")
+    ap.add_argument("--plot", metavar="MINIGRID.json",
+                    help="only redraw the plot (minigrid.png in --out) from results written "
+                         "before")
     args = ap.parse_args(argv)
-    if args.table:
+    for name in ("table", "plot"):
+        given = getattr(args, name)
+        if not given:
+            continue
         try:
-            print(table(json.loads(Path(args.table).read_text())))
+            results = json.loads(Path(given).read_text())
+            if name == "table":
+                print(table(results))
+            else:
+                Path(args.out).mkdir(parents=True, exist_ok=True)
+                _plot(results, Path(args.out) / "minigrid.png")
+                print(f"wrote {Path(args.out) / 'minigrid.png'}")
         except (OSError, ValueError, KeyError, TypeError) as err:
-            raise SystemExit(f"minigrid_prior: error: {args.table} is not this tutorial's "
+            raise SystemExit(f"minigrid_prior: error: {given} is not this tutorial's "
                              f"results ({type(err).__name__}: {err}).") from None
         return 0
     for name in ("train_tasks", "val_tasks", "test_tasks", "meta_steps"):
@@ -288,7 +300,9 @@ def _plot(results: dict, path: Path) -> None:
     ax.set_xticks(x, [f"{n} demo{'s' * (n > 1)}" for n in DEMOS])
     ax.set_ylabel("success on a new layout")
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=8, loc="lower right")
+    # Below the panel, so that it covers no bar.
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3,
+              frameon=False)
     ax.set_title("few-shot IRL, 95% CI over test tasks", fontsize=10)
     bx.plot(results["losses"], lw=0.8)
     bx.set_yscale("symlog")  # a spike would flatten the rest of the curve
