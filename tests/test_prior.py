@@ -192,3 +192,23 @@ def test_spriteworld_is_a_prior_task_family(data_dir):
         test=maml.demo_target(t.test.mdp, t.test.inputs, t.test.demos)),
         inner_steps=1, inner_lr=1e-3)
     np.testing.assert_allclose(P.meta_loss(p.params, fn, t, cfg), by_maml, rtol=1e-5)
+
+
+def test_a_net_compiles_once_however_many_tasks_it_adapts(family):
+    train, _ = family
+    for net in (Linear(), Listed(widths=[1])):  # hashable by value; a list field is not
+        assert P._fns(net) is P._fns(net)
+        P.maxent_irl(net, train[0], key=jax.random.key(0), steps=1)
+        _, _, grad = P._fns(net)
+        before = grad._cache_size()
+        P.maxent_irl(net, train[1], key=jax.random.key(0), steps=2)
+        assert grad._cache_size() == before  # no new compilation for another task
+    assert P._fns(Linear()) is P._fns(Linear())  # equal nets share one compiled set
+
+
+class Listed(nn.Module):
+    widths: list
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.widths[0])(x)[:, 0]

@@ -17,6 +17,7 @@ SpriteWorld and Houses are families of this kind (`envs.*.methods.prior_tasks`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -104,21 +105,34 @@ class Prior:
     losses: np.ndarray  # [meta_steps] meta-loss per step
 
 
-_FNS: dict[int, tuple] = {}  # id(net) -> (net, reward_fn, its jit, jitted loss gradient)
+def _make_fns(net: nn.Module):
+    def reward_fn(params, inputs):
+        r = net.apply(params, inputs)
+        return r.reshape(r.shape[0]) if r.ndim == 2 and r.shape[1] == 1 else r
+
+    grad = jax.jit(lambda p, mdp, target: jax.grad(maml.irl_loss)(p, mdp, reward_fn, target))
+    return reward_fn, jax.jit(reward_fn), grad
+
+
+# Linen modules hash by their fields, so equal nets share one compiled set; the cache is
+# bounded, so a session that makes many nets does not keep every one's compilations.
+_cached_fns = functools.lru_cache(maxsize=32)(_make_fns)
 
 
 def _fns(net: nn.Module):
     """The net's reward function, its jitted form and the jitted IRL gradient, made once
     per net (so that adapting many tasks compiles once)."""
-    if id(net) not in _FNS:
-        def reward_fn(params, inputs):
-            r = net.apply(params, inputs)
-            return r.reshape(r.shape[0]) if r.ndim == 2 and r.shape[1] == 1 else r
+    try:
+        return _cached_fns(net)
+    except TypeError:  # a field that does not hash (a list): kept by identity instead
+        if id(net) not in _BY_ID:
+            if len(_BY_ID) >= 32:
+                _BY_ID.pop(next(iter(_BY_ID)))  # the oldest
+            _BY_ID[id(net)] = (net, _make_fns(net))  # the net itself keeps its id unique
+        return _BY_ID[id(net)][1]
 
-        grad = jax.jit(lambda p, mdp, target: jax.grad(maml.irl_loss)(p, mdp, reward_fn,
-                                                                       target))
-        _FNS[id(net)] = (net, reward_fn, jax.jit(reward_fn), grad)
-    return _FNS[id(net)][1:]
+
+_BY_ID: dict[int, tuple] = {}
 
 
 def _reward_fn(net: nn.Module):
