@@ -312,6 +312,28 @@ def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir)
     assert evaluate._best_mean_ci(success, True) == evaluate.mean_ci(success[:, 1])
 
 
+def test_a_reward_that_overflows_with_finite_parameters_keeps_its_last_finite_score(
+        data_dir, monkeypatch):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
+    cfg = _cfg()
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    # Huge steps leave the parameters finite but overflow the reward (or its planner):
+    # the step's own check cannot see it, the scores would be NaN from there on.
+    kept = {lr: methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=4,
+                                        lr=lr) for lr in (1e2, 1e8)}
+    monkeypatch.setattr(methods, "_last_finite", lambda history, metrics: history)
+    for lr, out in kept.items():
+        raw = methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=4, lr=lr)
+        assert np.isnan(raw["evd_test_hard"]).any()  # the case exists
+        for k in methods.METRICS:
+            assert np.isfinite(out[k]).all(), k
+            for i, j in zip(*np.nonzero(np.isnan(raw[k])), strict=True):
+                assert out[k][i, j] == out[k][i, j - 1]  # its last finite score
+                assert out["diverged"][i, j]  # and it counts as diverged
+            np.testing.assert_array_equal(out[k][np.isfinite(raw[k])],
+                                          raw[k][np.isfinite(raw[k])])
+
+
 def test_adapt_start_init_takes_the_expected_visitations_over_the_whole_start_distribution(
         data_dir):
     split = sw.load_split(data_dir, "meta_val")

@@ -360,7 +360,28 @@ def adapt_and_score(
         history["diverged"].append(np.asarray(diverged))
         if keep_rewards:
             history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
-    return {k: np.stack(v, axis=1) for k, v in history.items()}
+    return _last_finite({k: np.stack(v, axis=1) for k, v in history.items()}, metrics)
+
+
+def _last_finite(history: dict[str, np.ndarray], metrics) -> dict[str, np.ndarray]:
+    """Where a task's reward went non-finite with finite parameters (an overflow that
+    the step's own check cannot see: the parameters stay where they are from then on),
+    its score is its last finite one, the score of its last finite reward, and the task
+    counts as diverged from there; a non-finite step itself is never taken
+    (`one_step`). Scores [N, K] over the K scored step counts."""
+    bad = np.zeros_like(history["diverged"])
+    for k in metrics:
+        x = history[k]
+        finite = np.isfinite(x)
+        if finite.all():
+            continue
+        bad |= ~finite
+        # Index of the last finite column at or before each column (-1: none yet).
+        last = np.maximum.accumulate(np.where(finite, np.arange(x.shape[1]), -1), axis=1)
+        filled = np.take_along_axis(x, np.maximum(last, 0), axis=1)
+        history[k] = np.where(last >= 0, filled, np.nan)
+    history["diverged"] = history["diverged"] | bad
+    return history
 
 
 ADAPT_STARTS = ("demos", "init")
