@@ -662,6 +662,15 @@ def test_pooled_seeds_give_bootstrap_intervals_and_the_page_and_json_agree(tmp_p
     pooled = evaluate.pool_seeds(per_seed, rename={"mandril_expert": "mandril"},
                                  out=str(tmp_path / "all"))
     assert pooled["seeds"] == [0, 1, 2] and list(pooled["methods"])[0] == "mandril"
+    # A kept file may hold its methods in another order (sorted keys): the same pool.
+    shuffled = dict(per_seed[1], methods=dict(sorted(per_seed[1]["methods"].items())))
+    assert list(shuffled["methods"]) != list(per_seed[0]["methods"])
+    again = evaluate.pool_seeds([per_seed[0], shuffled, per_seed[2]],
+                                rename={"mandril_expert": "mandril"})
+    assert json.dumps(again["methods"]) == json.dumps(pooled["methods"])  # NaN != NaN
+    with pytest.raises(ValueError, match="different methods"):
+        evaluate.pool_seeds([per_seed[0], dict(per_seed[1], methods={
+            k: v for k, v in per_seed[1]["methods"].items() if k != "scratch"})])
     cell = pooled["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
     tasks = np.array([r["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
                       ["tasks_evd_test_hard"] for r in per_seed])

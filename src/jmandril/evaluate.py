@@ -365,7 +365,7 @@ def pool_seeds(per_seed: list[dict], *, rename: dict[str, str] | None = None,
             if r.get(key) != first.get(key):
                 raise ValueError(f"per-seed results differ in {key}: {first.get(key)!r} vs "
                                  f"{r.get(key)!r}; pool results of one evaluation only.")
-        if list(r["methods"]) != list(first["methods"]):
+        if set(r["methods"]) != set(first["methods"]):  # the order a file keeps may differ
             raise ValueError("per-seed results hold different methods: "
                              f"{list(first['methods'])} vs {list(r['methods'])}.")
     rename = rename or {}
