@@ -938,6 +938,16 @@ def test_a_partial_page_says_which_seeds_are_still_out(tmp_path):
     (tmp_path / "results.json").write_text(json.dumps(pooled))
     report.write_page(tmp_path / "results.json", tmp_path / "page.md", "make reproduce")
     assert "Partial" not in (tmp_path / "page.md").read_text()
+    # Seeds from other code versions or machines: the page names each seed's.
+    other = _fake_results(1, shift=2.0)
+    other.update(code_version="y", measured={"date": "2026-01-02", "machine": "other"})
+    pooled = evaluate.pool_seeds([_fake_results(0, shift=2.0), other],
+                                 rename={"mandril_expert": "mandril"})
+    (tmp_path / "results.json").write_text(json.dumps(pooled))
+    report.write_page(tmp_path / "results.json", tmp_path / "page.md", "make reproduce")
+    text = (tmp_path / "page.md").read_text()
+    assert "seed 0: 2026-01-01 on 2-core test; jmandril x; seed 1: 2026-01-02 on other; " \
+        "jmandril y" in text
 
 
 def test_slots_draw_their_demo_counts_from_each_methods_range(data_dir):
@@ -977,6 +987,16 @@ def test_the_bars_are_read_off_the_results():
     lines = report.bars(pooled)
     assert all(line.startswith("[met]") for line in lines[:4]), lines[:4]
     assert any("every test-environment cell is finite" in line for line in lines)
+    catch = [line for line in lines if "scratch trails MandRIL" in line]
+    assert catch[0].startswith("[missed]")  # far behind at the most demos
+    # Scratch within noise of MandRIL at the most demos (paired CI holds 0): caught up.
+    for cells in pooled["methods"]["scratch"]["splits"].values():
+        tasks = np.asarray(cells["2"]["tasks_evd_test_hard"])
+        noise = np.where(np.arange(tasks.shape[-1]) % 2, -0.1, 0.2) * np.ones_like(tasks)
+        cells["2"]["tasks_evd_test_hard"] = noise.tolist()
+        cells["2"]["evd_test_hard"] = [float(noise.mean()), 0.1]
+    catch = [line for line in report.bars(pooled) if "scratch trails MandRIL" in line]
+    assert catch[0].startswith("[met]") and "paired CI" in catch[0], catch
     pooled["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]["evd_test_hard"][0] = \
         float("nan")
     assert any(line.startswith("[missed] every test-environment cell is finite")

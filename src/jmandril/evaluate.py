@@ -374,6 +374,9 @@ def pool_seeds(per_seed: list[dict], *, rename: dict[str, str] | None = None,
     pooled = {k: first[k] for k in keep if k in first}
     pooled["seeds"] = [r.get("seed") for r in per_seed]
     pooled["seconds_per_seed"] = [r.get("seconds") for r in per_seed]
+    # Seeds completed in parts may come from other code versions and machines.
+    pooled["code_versions"] = [r.get("code_version") for r in per_seed]
+    pooled["measured_per_seed"] = [r.get("measured", {}) for r in per_seed]
     pooled["runs"] = [r.get("runs") for r in per_seed]
     pooled["methods"] = {}
     for name in first["methods"]:

@@ -516,10 +516,18 @@ def bars(results: dict) -> list[str]:
         gaps = [np.mean([_cell(results, "scratch", sp, n)[0] - _cell(results, "mandril", sp, n)[0]
                          for sp in TEST_SPLITS]) for n in demos]
         fewer = [g for n, g in zip(demos, gaps, strict=True) if int(n) < 20]
-        ok = bool(fewer) and min(fewer) > 0 and gaps[-1] < gaps[0]
+        # Caught up: at the most demos the paired 95% CI of scratch minus MandRIL holds 0
+        # on every split (a narrowing gap alone is not catching up).
+        last = {sp: evaluate.interval(per_task(results, "scratch", sp, demos[-1])
+                                      - per_task(results, "mandril", sp, demos[-1]))
+                for sp in TEST_SPLITS}
+        caught = all(low <= 0 <= high for _, low, high in last.values())
+        ok = bool(fewer) and min(fewer) > 0 and caught
         out.append(f"[{mark(ok)}] paper: scratch trails MandRIL below 20 demos and catches "
                    "up with more: scratch minus MandRIL " + ", ".join(
-                       f"{n}: {g:+.2f}" for n, g in zip(demos, gaps, strict=True)))
+                       f"{n}: {g:+.2f}" for n, g in zip(demos, gaps, strict=True))
+                   + f"; at {_demos(demos[-1])} paired CI " + ", ".join(
+                       f"{sp}: {low:+.2f} to {high:+.2f}" for sp, (_, low, high) in last.items()))
     return out
 
 
@@ -794,15 +802,11 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         raise ValueError(f"--page takes a markdown file's path (PAGE.md), got {page}.")
     page.parent.mkdir(parents=True, exist_ok=True)
     stem = page.stem
-    measured = results.get("measured", {})
     parts = [
         f"# SpriteWorld results\n\nRegenerate this page: `{command}`"
         + ("." if command.startswith("make reproduce") else
            f" (after `make reproduce`, which writes `{src}`)."),
-        f"Measured {measured.get('date', '(date not recorded)')} on "
-        f"{measured.get('machine', '(machine not recorded)')}"
-        f"{', CPU ' + measured['cpu'] if measured.get('cpu') else ''}; jmandril "
-        f"{results.get('code_version', '?')}; data seed {results.get('data_seed', '?')}. "
+        f"Measured {_measured_text(results)}; data seed {results.get('data_seed', '?')}. "
         f"The headline in machine-readable form: `{stem}.json` beside this page (every "
         f"cell, paired difference and reference); every method's config and per-task "
         f"scores: `{stem}_full.json`; `{stem}.csv`.",
@@ -842,6 +846,23 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         written.append(target)
     write_text(page, "\n\n".join(parts) + "\n")
     return [page] + written
+
+
+def _measured_text(results: dict) -> str:
+    """Date, machine, CPU and code version: one phrase, or one per seed where the seeds
+    were completed in parts on other machines or code versions."""
+    def one(m: dict, version) -> str:
+        return (f"{m.get('date', '(date not recorded)')} on "
+                f"{m.get('machine', '(machine not recorded)')}"
+                f"{', CPU ' + m['cpu'] if m.get('cpu') else ''}; jmandril {version or '?'}")
+
+    seeds = results.get("seeds", [])
+    per = list(zip(results.get("measured_per_seed", []), results.get("code_versions", []),
+                   strict=False))
+    if len(per) == len(seeds) > 1 and len({json.dumps(p, sort_keys=True) for p in per}) > 1:
+        return "; ".join(f"seed {s}: {one(m, v)}" for s, (m, v)
+                         in zip(seeds, per, strict=True))
+    return one(results.get("measured", {}), results.get("code_version"))
 
 
 def _partial_text(results: dict) -> list[str]:
