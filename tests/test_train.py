@@ -911,6 +911,21 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"seed0.json was made with another protocol "
                                          r"\(demos differ\)"):
         evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **{**kw, "demos": [1]})
+    # A key added to the config since a seed was kept, at its default, changes nothing;
+    # a kept seed made with another value of a key is refused, the key named.
+    kept0 = json.loads((keep / "seed0.json").read_text())
+    del kept0["protocol"]["config"]["spriteworld"]["lstm_hidden"]
+    del kept0["protocol"]["config"]["l2"]
+    (keep / "seed0.json").write_text(json.dumps(kept0))
+    evaluated.clear()
+    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0], **kw)
+    assert evaluated == [] and trained == []  # reused, not recomputed
+    kept0["protocol"]["config"]["inner_lr"] = 0.5
+    (keep / "seed0.json").write_text(json.dumps(kept0))
+    with pytest.raises(ValueError, match=r"another protocol \(config.inner_lr differ\)"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **kw)
+    kept0["protocol"]["config"]["inner_lr"] = base.inner_lr
+    (keep / "seed0.json").write_text(json.dumps(kept0))
     (keep / "seed1.json").write_text("{not json")
     with pytest.raises(ValueError, match="seed1.json is not a kept seed's results"):
         evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)

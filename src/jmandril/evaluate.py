@@ -616,6 +616,23 @@ def _protocol(config: str, base: Config, specs: list[RunSpec], demos: list[int] 
             "eval_limit": eval_limit}
 
 
+def _config_differences(stored: dict, new: dict, default: dict, where: str) -> list[str]:
+    """Keys whose value differs between a kept seed's config and the new one. A key the
+    kept config lacks (one added to `Config` since) counts as the same where the new
+    config holds its default: what the kept seed ran with, before the key existed."""
+    out = []
+    for k in sorted(set(stored) | set(new)):
+        if k in stored and k in new:
+            if isinstance(stored[k], dict) and isinstance(new[k], dict):
+                out += _config_differences(stored[k], new[k], default.get(k) or {},
+                                           f"{where}{k}.")
+            elif stored[k] != new[k]:
+                out.append(where + k)
+        elif k not in new or k not in default or new[k] != default[k]:
+            out.append(where + k)
+    return out
+
+
 def _kept(path: Path, protocol: dict) -> dict | None:
     """A seed's results kept at `path` by an earlier run, if they match `protocol`."""
     if not path.is_file():
@@ -627,7 +644,13 @@ def _kept(path: Path, protocol: dict) -> dict | None:
         raise ValueError(f"{path} is not a kept seed's results (unreadable or no "
                          "protocol); remove it to recompute that seed.") from None
     stored = json.loads(json.dumps(stored))  # the same normal form as the new protocol
-    differ = sorted(k for k in protocol if stored.get(k) != json.loads(json.dumps(protocol[k])))
+    new = json.loads(json.dumps(protocol))
+    differ = sorted(k for k in new if k != "config" and stored.get(k) != new[k])
+    if isinstance(stored.get("config"), dict):
+        differ += _config_differences(stored["config"], new["config"],
+                                      config_lib.Config().to_json(), "config.")
+    elif stored.get("config") != new["config"]:
+        differ.append("config")
     if differ:
         raise ValueError(f"{path} was made with another protocol ({', '.join(differ)} "
                          "differ); remove it to recompute that seed, or pass --keep ''.")
