@@ -653,7 +653,8 @@ def _kept(path: Path, protocol: dict) -> dict | None:
         differ.append("config")
     if differ:
         raise ValueError(f"{path} was made with another protocol ({', '.join(differ)} "
-                         "differ); remove it to recompute that seed, or pass --keep ''.")
+                         "differ); remove it to recompute that seed, or keep the seeds in another "
+                         "directory.")
     return kept
 
 
