@@ -583,7 +583,8 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
                     progress=False)
     split = methods.to_device(sw.load_split(data_dir, "test_new_positions"))
-    name, reward = report._conditional_reward(str(tmp_path / "democond"), split, 1, 2)
+    name, reward_of = report._conditional_reward_fn(str(tmp_path / "democond"))
+    reward = reward_of(split, 1, 2)
     _, _, params = train.load_params(str(tmp_path / "democond"), "best")
     scored = methods.adapt_and_score("democond", cfg, params, split, num_demos=2, steps=0,
                                      lr=cfg.inner_lr)["evd_test_hard"][1, 0]

@@ -17,14 +17,13 @@ every seed of the config that is in, saying which are still missing.
 """
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
-from jmandril.envs.spriteworld.methods import headline_names, run_specs
+from jmandril.envs.spriteworld.methods import headline_names, is_conditional, run_specs
 from jmandril.io import check_output, write_json, write_text
 
 
@@ -53,20 +52,11 @@ def main(argv=None) -> int:
         raise SystemExit(f"spriteworld reproduce: error: {err}") from None
 
 
-def _conditional_runs(args, cfg, seed_dir: Path) -> list[str]:
-    """The seed's finished conditional runs at their tuned outer rates (for the reward
-    pictures beside MandRIL's)."""
-    tuning = Path(args.out) / "tuning.json"
-    if not tuning.is_file() and args.keep:
-        tuning = Path(args.keep) / "tuning.json"
-    picks = json.loads(tuning.read_text()) if tuning.is_file() else {}
-    runs = []
-    for spec in run_specs(cfg):
-        if spec.outer_lrs and spec.name in picks:
-            run = seed_dir / f"{spec.name}-lr{picks[spec.name]['picked']:g}"
-            if (run / "summary.json").is_file():
-                runs.append(str(run))
-    return runs
+def _conditional_runs(results: dict) -> list[str]:
+    """A seed's conditional runs that were evaluated (their tuned outer rates) and are on
+    this machine, for the reward pictures beside MandRIL's."""
+    return [m["run"] for m in results["methods"].values()
+            if is_conditional(m["method"]) and (Path(m["run"]) / "summary.json").is_file()]
 
 
 def _run(args) -> int:
@@ -102,7 +92,8 @@ def _run(args) -> int:
     if (first / "summary.json").is_file():  # a kept seed's runs may be on another machine
         report.plot_rewards(str(first), args.data, str(out / "rewards.png"),
                             demos=min(5, max(demos)),
-                            conditional=_conditional_runs(args, cfg, first.parent))
+                            conditional=_conditional_runs(next(r for r in per_seed
+                                                               if r["seed"] == seeds[0])))
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))

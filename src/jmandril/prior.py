@@ -17,7 +17,6 @@ SpriteWorld and Houses are families of this kind (`envs.*.methods.prior_tasks`).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -114,25 +113,25 @@ def _make_fns(net: nn.Module):
     return reward_fn, jax.jit(reward_fn), grad
 
 
-# Linen modules hash by their fields, so equal nets share one compiled set; the cache is
-# bounded, so a session that makes many nets does not keep every one's compilations.
-_cached_fns = functools.lru_cache(maxsize=32)(_make_fns)
+_FNS: dict = {}  # net (or its id, where a field does not hash) -> (net, compiled set)
+_FNS_MAX = 32  # bounded: a program that makes many nets does not keep every compilation
 
 
 def _fns(net: nn.Module):
     """The net's reward function, its jitted form and the jitted IRL gradient, made once
-    per net (so that adapting many tasks compiles once)."""
+    per net (so that adapting many tasks compiles once). Linen modules hash by their
+    fields, so equal nets share one set; a net with an unhashable field (a list) is
+    kept by identity, the stored net keeping its id from being reused."""
     try:
-        return _cached_fns(net)
-    except TypeError:  # a field that does not hash (a list): kept by identity instead
-        if id(net) not in _BY_ID:
-            if len(_BY_ID) >= 32:
-                _BY_ID.pop(next(iter(_BY_ID)))  # the oldest
-            _BY_ID[id(net)] = (net, _make_fns(net))  # the net itself keeps its id unique
-        return _BY_ID[id(net)][1]
-
-
-_BY_ID: dict[int, tuple] = {}
+        hash(net)
+        key = net
+    except TypeError:
+        key = ("id", id(net))
+    if key not in _FNS:
+        if len(_FNS) >= _FNS_MAX:
+            _FNS.pop(next(iter(_FNS)))  # the oldest
+        _FNS[key] = (net, _make_fns(net))
+    return _FNS[key][1]
 
 
 def _reward_fn(net: nn.Module):

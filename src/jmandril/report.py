@@ -660,18 +660,24 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
     plotting.save_png(fig, out)
 
 
-def _conditional_reward(run_dir: str, data, task: int, demos: int) -> tuple[str, np.ndarray]:
-    """A conditional run's reward [S] of a task's test environment given `demos` demos of
-    its training environment (their image and paths), and the run's method."""
+def _conditional_reward_fn(run_dir: str):
+    """A conditional run's method and `(data, task, demos) -> reward [S]`: its reward of a
+    task's test environment given `demos` demos of the training environment (their image
+    and paths). The run is loaded once."""
     import jax.numpy as jnp
 
     method, cfg, params = train_lib.load_params(run_dir, "best")
     if cfg.env != "spriteworld" or not methods.is_conditional(method):
         raise ValueError(f"{run_dir} is a {cfg.env} {method} run, not a SpriteWorld "
                          "conditional (democond, lstm) run.")
-    inputs = (data.image[task, 1], data.image[task, 0], data.demo_states[task, 0, :demos],
-              jnp.full((demos,), 1.0 / demos, jnp.float32))
-    return method, np.asarray(methods.reward_fn(method, cfg)(params, inputs))
+    fn = methods.reward_fn(method, cfg)
+
+    def reward(data, task: int, demos: int) -> np.ndarray:
+        inputs = (data.image[task, 1], data.image[task, 0],
+                  data.demo_states[task, 0, :demos], jnp.full((demos,), 1.0 / demos, jnp.float32))
+        return np.asarray(fn(params, inputs))
+
+    return method, reward
 
 
 def plot_rewards(
@@ -699,6 +705,7 @@ def plot_rewards(
         raise ValueError(f"--tasks must lie in [1, {split_data.num_tasks}] for {split}, "
                          f"got {tasks}.")
     data = methods.to_device(split_data)
+    cond_fns = [_conditional_reward_fn(run) for run in conditional]  # refused before drawing
     columns = 5 + len(conditional)
     fig, axes = plt.subplots(tasks, columns, figsize=(3.0 * columns, 3.0 * tasks),
                              squeeze=False)
@@ -716,9 +723,8 @@ def plot_rewards(
             (adapted, f"after {cfg.adapt_steps} steps"),
             (scratch, f"scratch after {cfg.scratch_steps} steps"),
         ]
-        for cond_dir in conditional:
-            cond, reward = _conditional_reward(cond_dir, data, row, demos)
-            panels.append((reward, f"{LABELS.get(cond, cond)}, {demos} demos"))
+        for cond, reward in cond_fns:
+            panels.append((reward(data, row, demos), f"{LABELS.get(cond, cond)}, {demos} demos"))
         for ax, (pic, title) in zip(axes[row], panels, strict=True):
             if pic.ndim == 1:
                 im = ax.imshow(pic.reshape(20, 20), cmap="magma")
