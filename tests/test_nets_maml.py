@@ -12,8 +12,10 @@ from jmandril import maml, nets, planning
 from jmandril.mdp import grid_mdp
 
 
+@pytest.mark.parametrize("form", [nets.conv2d, nets.strided_conv2d])
 @pytest.mark.parametrize("stride, pad, k", [(2, 3, 8), (2, 1, 4), (1, 1, 3), (1, 0, 1)])
-def test_conv2d_matches_lax_conv_to_second_order(stride, pad, k):
+def test_conv2d_matches_lax_conv_to_second_order(stride, pad, k, form):
+    # strided_conv2d runs the stride-2 cases as stride-1 convs on a space-to-depth image.
     kx, kw, kv = jax.random.split(jax.random.key(0), 3)
     x = jax.random.normal(kx, (1, 12, 12, 3))
     w = 0.3 * jax.random.normal(kw, (k, k, 3, 4))
@@ -26,7 +28,7 @@ def test_conv2d_matches_lax_conv_to_second_order(stride, pad, k):
         # A nonlinear scalar, so that second derivatives in x and w are not trivial.
         return lambda x, w: jnp.sum(jnp.tanh(conv(x, w)) ** 2)
 
-    ours = loss(lambda x, w: nets.conv2d(x, w, stride, pad))
+    ours = loss(lambda x, w: form(x, w, stride, pad))
     theirs = loss(ref)
     np.testing.assert_allclose(ours(x, w), theirs(x, w), rtol=1e-5)
     for a, b in zip(jax.grad(ours, (0, 1))(x, w), jax.grad(theirs, (0, 1))(x, w), strict=True):

@@ -88,6 +88,30 @@ _conv_dx.defvjp(_conv_dx_fwd, _conv_dx_bwd)
 _conv_dw.defvjp(_conv_dw_fwd, _conv_dw_bwd)
 
 
+def strided_conv2d(x: jax.Array, w: jax.Array, stride: int, pad: int) -> jax.Array:
+    """`conv2d` of x [N, H, W, C] with w [k, k, C, F], the same function, where a
+    stride-2 convolution with an even k (and an even padded size) runs as a stride-1
+    one on the space-to-depth image [N, (H + 2 pad) / 2, ., 4C] with the kernel
+    [k / 2, k / 2, 4C, F].
+
+    Why: the input-gradient of a strided convolution, and so every second-order term
+    through it, is a dilated convolution that XLA:CPU runs on a slow generic path
+    (the paper CNN's conv2: 3.3x its forward pass); at stride 1 all of its derivatives
+    stay on the fast form. Output pixel o reads padded input 2o + d, d = 2a + i, so
+    block (a, i) of the kernel meets phase i of the image.
+    """
+    k = w.shape[0]
+    n, h, wd, c = x.shape
+    if stride != 2 or k % 2 or (h + 2 * pad) % 2 or (wd + 2 * pad) % 2:
+        return conv2d(x, w, stride, pad)
+    f = w.shape[-1]
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    hh, ww = (h + 2 * pad) // 2, (wd + 2 * pad) // 2
+    xs = xp.reshape(n, hh, 2, ww, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hh, ww, 4 * c)
+    ws = w.reshape(k // 2, 2, k // 2, 2, c, f).transpose(0, 2, 1, 3, 4, 5)
+    return conv2d(xs, ws.reshape(k // 2, k // 2, 4 * c, f), 1, 0)
+
+
 class Conv(nn.Module):
     """A 2-D convolution layer with `conv2d`; the same parameters as `nn.Conv`.
 
@@ -109,7 +133,7 @@ class Conv(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         k = self.kernel_size
         kernel = self.param("kernel", GLOROT, (k, k, x.shape[-1], self.features), jnp.float32)
-        y = conv2d(x, kernel.astype(x.dtype), self.stride, self.padding)
+        y = strided_conv2d(x, kernel.astype(x.dtype), self.stride, self.padding)
         if not self.use_bias:
             return y
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
