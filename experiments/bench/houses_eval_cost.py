@@ -1,0 +1,75 @@
+"""What one Houses meta-test evaluation costs, piece by piece (houses_cpu config).
+
+    .venv/bin/python experiments/bench/houses_eval_cost.py [--data data/houses-cpu]
+
+Times the jitted pieces every environment's adaptation runs, on the first TEST
+environment: a BC / DAgger Adam step and the greedy policy's success, an IRL SGD step and
+the reward's success (ms, mean of 10 after a warm-up call), then the whole evaluation
+they add up to under the config's grids (validation environments x rates + every test
+environment, each scored after every step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jmandril import config
+from jmandril.envs.houses import dataset
+from jmandril.envs.houses import methods as M
+
+
+def _ms(fn, n: int = 10) -> float:
+    jax.block_until_ready(fn())
+    t = time.perf_counter()
+    for _ in range(n):
+        out = fn()
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / n * 1e3
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="data/houses-cpu")
+    args = p.parse_args()
+    cfg = config.load("houses_cpu")
+    row = M._row(M.load_eval(args.data, "test", cfg, limit=1), 0)
+    k = cfg.train_demos
+    states = jnp.asarray(np.asarray(row.demo_states[:k, :-1]).ravel())
+    actions = jnp.asarray(np.asarray(row.demo_actions[:k]).ravel())
+    weight = jnp.ones(states.shape)
+    bc = M.init_params("bc", None, jax.random.key(0))
+    adam = M._adam(cfg.houses.bc_lr)
+    bc_state = adam.init(bc)
+    irl = M.init_params("mandril", cfg, jax.random.key(0))
+    sgd = M.Rule(1, cfg.inner_lr).optimizer()
+    irl_state = sgd.init(irl)
+    t = {
+        "bc_step": _ms(lambda: M._bc_step(bc, bc_state, states, actions, weight, row.code,
+                                          tx=adam)),
+        "policy_success": _ms(lambda: M._policy_success_of(bc, row)),
+        "irl_step": _ms(lambda: M._irl_step(irl, irl_state, row, num_demos=k, tx=sgd)),
+        "reward_success": _ms(lambda: M._reward_success_of(irl, row)),
+    }
+    for name, ms in t.items():
+        print(f"{name:>15}: {ms:7.1f} ms")
+    splits = dataset.read_manifest(args.data)["splits"]
+    envs = cfg.val_tasks * len(cfg.houses.bc_lrs), sum(splits[s]["num_envs"]
+                                                        for s in M.TEST_SPLITS)
+    per_env = {"BC": cfg.houses.bc_steps,
+               "DAgger": cfg.houses.bc_steps + k * cfg.houses.dagger_steps}
+    for name, steps in per_env.items():
+        s = sum(envs) * steps * (t["bc_step"] + t["policy_success"]) / 1e3
+        print(f"{name:>15}: {steps} steps x {envs[0]} validation + {envs[1]} test runs "
+              f"~ {s / 60:.0f} min")
+    irl_runs = cfg.val_tasks * len(cfg.adapt_lrs) + envs[1]
+    s = irl_runs * cfg.adapt_steps * (t["irl_step"] + t["reward_success"]) / 1e3
+    print(f"{'an IRL method':>15}: {cfg.adapt_steps} steps x {irl_runs} runs ~ {s / 60:.0f} min")
+
+
+if __name__ == "__main__":
+    main()
