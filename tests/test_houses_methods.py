@@ -199,6 +199,15 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
     np.testing.assert_array_equal(
         M.adapt("bc", cfg, None, data, num_demos=5, lr=hs.bc_lrs[0], seed=1)["success"],
         res["bc"])
+    # BC and DAgger compute only the steps asked for (meta-test's picked ones): the same
+    # values, DAgger's rollouts included.
+    last = hs.bc_steps + 5 * hs.dagger_steps
+    some = [0, hs.bc_steps + 1, last]
+    np.testing.assert_array_equal(
+        M.adapt("dagger", cfg, None, data, num_demos=5, lr=hs.bc_lrs[0], seed=1,
+                score_steps=some)["success"], res["dagger"][:, some])
+    with pytest.raises(ValueError, match="score_steps must lie in"):
+        M.adapt("bc", cfg, None, data, num_demos=5, lr=hs.bc_lrs[0], score_steps=[last])
     # The table: one seed's generic results, grouped as Table 5.
     fam = M.FAMILY
     entries = [evaluate.Entry("mandril", "mandril", cfg, prior), evaluate.Entry("bc", "bc", cfg)]
@@ -319,7 +328,10 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     seed0 = json.loads((out / "seed0" / "eval" / "results.json").read_text())
     for m, k in steps.items():
         cell = seed0["methods"][m]["splits"]["test"]["5"]
-        assert cell["curve_success"][k] == pytest.approx(cell["success"][0])
+        if m in M.IRL_METHODS:  # BC and DAgger are scored at their picked step only
+            assert cell["curve_success"][k] == pytest.approx(cell["success"][0])
+        else:
+            assert "curve_success" not in cell
         assert results["table"][m]["test"]["TOTAL"]["mean"] == pytest.approx(
             100 * np.mean(cell["tasks_success"]))
     first = (out / "results.csv").read_text()

@@ -5,8 +5,9 @@
 Times the jitted pieces every environment's adaptation runs, on the first TEST
 environment: a BC / DAgger Adam step and the greedy policy's success, an IRL SGD step and
 the reward's success (ms, mean of 10 after a warm-up call), then the whole evaluation
-they add up to under the config's grids (validation environments x rates + every test
-environment, each scored after every step).
+they add up to under the config's grids (validation environments x rates, scored after
+every step; every test environment, BC and DAgger scored at their picked step, the IRL
+methods after every step for the curves).
 """
 
 from __future__ import annotations
@@ -62,8 +63,9 @@ def main() -> None:
                                                         for s in M.TEST_SPLITS)
     per_env = {"BC": cfg.houses.bc_steps,
                "DAgger": cfg.houses.bc_steps + k * cfg.houses.dagger_steps}
-    for name, steps in per_env.items():
-        s = sum(envs) * steps * (t["bc_step"] + t["policy_success"]) / 1e3
+    for name, steps in per_env.items():  # validation scores every step, a test run once
+        s = steps * (envs[0] * (t["bc_step"] + t["policy_success"])
+                     + envs[1] * t["bc_step"]) / 1e3
         print(f"{name:>15}: {steps} steps x {envs[0]} validation + {envs[1]} test runs "
               f"~ {s / 60:.0f} min")
     irl_runs = cfg.val_tasks * len(cfg.adapt_lrs) + envs[1]

@@ -88,12 +88,17 @@ def _run(args) -> int:
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
-    first = Path(args.out) / f"seed{seeds[0]}" / f"mandril_{cfg.spriteworld.d_tr}"
-    if (first / "summary.json").is_file():  # a kept seed's runs may be on another machine
-        report.plot_rewards(str(first), args.data, str(out / "rewards.png"),
-                            demos=min(5, max(demos)),
-                            conditional=_conditional_runs(next(r for r in per_seed
-                                                               if r["seed"] == seeds[0])))
+    # The picture's seed by a fixed rule, whichever seeds this call ran: the config's
+    # first whose runs are on this machine (a kept seed's may be on another).
+    pooled = {r["seed"]: r for r in per_seed}
+    for seed in [s for s in cfg.train_seeds if s in pooled] + sorted(set(pooled) -
+                                                                     set(cfg.train_seeds)):
+        first = Path(args.out) / f"seed{seed}" / f"mandril_{cfg.spriteworld.d_tr}"
+        if (first / "summary.json").is_file():
+            report.plot_rewards(str(first), args.data, str(out / "rewards.png"),
+                                demos=min(5, max(demos)),
+                                conditional=_conditional_runs(pooled[seed]))
+            break
     print(report.table(results))
     print(report.paired_table(results))
     print(report.tails(results))

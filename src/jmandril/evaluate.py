@@ -299,7 +299,8 @@ def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_inde
         columns[None, 0] = {k: v[:, 0] for k, v in scores.items()}
     for lr in dict.fromkeys(lr for lr, _ in picked.values() if lr is not None):
         steps_at = sorted({0} | {t for r, t in picked.values() if r == lr})
-        if sc.full_curves:  # every step, for the curves; columns read off it
+        if sc.full_curves is True or e.method in (sc.full_curves or ()):
+            # every step, for the curves; columns read off it
             scores = sc.adapt(e.method, e.cfg, e.params, data, lr=lr, **kw)
             if curve is None:  # the curve at the first kind's picked step size
                 curve = {k: v.mean(0).tolist() for k, v in scores.items()}

@@ -46,7 +46,9 @@ class Scoring:
         column for a method that does not adapt). `params` None: from scratch.
       references: (data_dir, split, data) -> {name: [N]} reference scores.
       groups: (data) -> {group: [N] bool}: task groups tables also report.
-      full_curves: whether meta-test also records the mean of every step (curves).
+      full_curves: whether meta-test also records the mean of every step (curves): for
+        every method (True) or for the methods named (a tuple); the others are scored
+        only at the steps their cells read.
       score_grid: (method, cfg) -> the step counts validation scores and picks among
         (None: every step). An adaptation may also return "diverged" [N, K] bool (a
         task hit a non-finite step and kept its last finite parameters).
@@ -66,7 +68,7 @@ class Scoring:
     adapt: Callable[..., dict]
     references: Callable[..., dict]
     groups: Callable[[Split], dict]
-    full_curves: bool = False
+    full_curves: bool | tuple[str, ...] = False
     score_grid: Callable[[str, Config], list[int] | None] = lambda method, cfg: None
     default_demos: tuple[int, ...] = ()
 

@@ -734,8 +734,9 @@ def plot_rewards(
             ax.set_title(title, fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
-    fig.suptitle(f"{split}, task 0-{tasks - 1}: rewards learned from {demos} demos of the "
-                 "training environment, shown in the test environment (light = attractive)",
+    fig.suptitle(f"{split}, task 0-{tasks - 1}, training seed {cfg.seed}: rewards learned "
+                 f"from {demos} demos of the training environment, shown in the test "
+                 "environment (light = attractive)",
                  fontsize=9)
     # Room for the title above the first row's panel titles, however many rows.
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / fig.get_figheight()))

@@ -365,9 +365,10 @@ def _policy_success_of(params, row):
 
 
 def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: float,
-          dagger_rounds: int = 0, dagger_steps: int = 0) -> np.ndarray:
+          dagger_rounds: int = 0, dagger_steps: int = 0, score_steps=None) -> np.ndarray:
     """BC (dagger_rounds = 0) or DAgger on one environment: the greedy policy's success
-    after 0 .. steps + dagger_rounds * dagger_steps Adam steps, [total + 1].
+    after 0 .. steps + dagger_rounds * dagger_steps Adam steps, [total + 1], or after
+    each of `score_steps` only (the same values; the others are not computed).
 
     The data set is fixed-size (demos, then one rollout per round, masked until
     filled) so that every update runs one compiled step. DAgger's rounds follow the
@@ -384,13 +385,26 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     params = init_params("bc", None, key_init)
     tx = _adam(lr)
     opt_state = tx.init(params)
-    curve = [_policy_success_of(params, row)]
+    total = steps + dagger_rounds * dagger_steps
+    wanted = range(total + 1) if score_steps is None else [int(k) for k in score_steps]
+    if any(not 0 <= k <= total for k in wanted):
+        raise ValueError(f"score_steps must lie in [0, {total}], got {list(wanted)}.")
+    scored = {}  # step -> success, at the wanted steps only (each costs a forward pass)
+    done = 0
+
+    def score(params, k):
+        if k in wanted:
+            scored[k] = _policy_success_of(params, row)
+
+    score(params, 0)
 
     def fit(params, opt_state, n):
+        nonlocal done
         s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
         for _ in range(n):
             params, opt_state = _bc_step(params, opt_state, s, a, w, row.code, tx=tx)
-            curve.append(_policy_success_of(params, row))
+            done += 1
+            score(params, done)
         return params, opt_state
 
     params, opt_state = fit(params, opt_state, steps)
@@ -399,7 +413,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
         lo = (num_demos + r) * T
         states[lo:lo + T], actions[lo:lo + T], weight[lo:lo + T] = visited, labels, 1.0
         params, opt_state = fit(params, opt_state, dagger_steps)
-    return np.asarray(jax.device_get(curve), np.float64)
+    return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
 
 
 # ---- The scoring protocol (`family.Scoring`) --------------------------------------
@@ -455,12 +469,12 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
             rounds = num_demos if method == "dagger" else 0
             curve = clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
                           steps=hs.bc_steps, lr=lr, dagger_rounds=rounds,
-                          dagger_steps=hs.dagger_steps)
+                          dagger_steps=hs.dagger_steps, score_steps=score_steps)
         else:
             raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
         curves.append(curve)
     curves = np.stack(curves)
-    if score_steps is not None:
+    if score_steps is not None and method not in ("bc", "dagger"):  # clone took them
         curves = curves[:, list(score_steps)]
     return {"success": curves}
 
@@ -488,7 +502,7 @@ SCORING = family.Scoring(
     metric_kind={"success": "hard"}, higher_is_better=True,
     baselines=("scratch", "bc", "dagger"), load=load_eval,
     max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
-    references=references, groups=groups, full_curves=True)
+    references=references, groups=groups, full_curves=IRL_METHODS)
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
     dataset_lib.load_houses(data_dir)
