@@ -872,6 +872,44 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
         [(s.name, s.overrides) for s in specs]
 
 
+def test_an_evaluation_interrupted_within_a_method_resumes_where_it_stopped(tmp_path):
+    # Each validation step size and each test split is kept as it finishes: a run killed
+    # after the first step size recomputes nothing of it, and ends with the same cell as
+    # an uninterrupted run; the pieces go once the method's cell is written.
+    grid = [0, 5, 50]
+    test = np.tile(np.linspace(9, 1, 51), (2, 1)).astype(np.float32)
+    ok = np.zeros((2, 51))
+    fam = _toy_family({0.1: (np.tile([9.0, 6.0, 4.0], (2, 1)), test, ok),
+                       1.0: (np.tile([9.0, 2.0, 8.0], (2, 1)), test, ok)}, grid)
+    entry = evaluate.Entry("toy", "toy", config.Config())
+    whole = evaluate.evaluate_entries(fam, [entry], data_dir="", demos=[1], progress=False)
+    calls = []
+
+    def adapt(*args, lr, **kw):
+        calls.append((lr, kw["split_index"]))
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # killed while validating the second step size
+        return fam.scoring.adapt(*args, lr=lr, **kw)
+
+    killed = dataclasses.replace(fam, scoring=dataclasses.replace(fam.scoring, adapt=adapt))
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate_entries(killed, [entry], data_dir="", demos=[1], progress=False,
+                                  cache=str(tmp_path))
+    assert [p.name for p in tmp_path.iterdir()] == ["toy.val-1-0.1.json"]
+    again = evaluate.evaluate_entries(killed, [entry], data_dir="", demos=[1], progress=False,
+                                      cache=str(tmp_path))
+    assert calls[2:] == [(1.0, -1), (1.0, 0)]  # 0.1 kept; then the picked 1.0 on test
+    assert json.loads(json.dumps(again["methods"])) == json.loads(json.dumps(whole["methods"]))
+    assert [p.name for p in tmp_path.iterdir()] == ["toy.json"]
+    # A kept piece comes back with its dtypes: float32 scores resume as float32.
+    value = {"x": np.float32([1 / 3, 2.5]), "d": np.array([True, False])}
+    args = (tmp_path / "m.json", "p", {"run": None, "method": "m", "config": {}}, 0, [1], 0)
+    evaluate._piece(*args, lambda: value)
+    back = evaluate._piece(*args, lambda: 1 / 0)  # not recomputed
+    assert {k: v.dtype for k, v in back.items()} == {"x": np.float32, "d": np.bool_}
+    np.testing.assert_array_equal(back["x"], value["x"])
+
+
 def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     trained, evaluated = [], []
 

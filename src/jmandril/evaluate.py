@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import platform
@@ -243,9 +244,12 @@ def evaluate_entries(
                 # Only the picking metrics are needed on validation, at the family's
                 # step counts (None: every step).
                 grid = sc.score_grid(e.method, e.cfg)
-                curves = {lr: sc.adapt(e.method, e.cfg, e.params, val, num_demos=n, lr=lr,
-                                       seed=s, split_index=-1, test_only=True,
-                                       **({} if grid is None else {"score_steps": grid}))
+                curves = {lr: _piece(part, f"val-{n}-{lr:g}", per, s, demos, eval_limit,
+                                     functools.partial(
+                                         sc.adapt, e.method, e.cfg, e.params, val,
+                                         num_demos=n, lr=lr, seed=s, split_index=-1,
+                                         test_only=True,
+                                         **({} if grid is None else {"score_steps": grid})))
                           for lr in rates}
                 eligible = _eligible(curves)
                 picked = {}
@@ -264,8 +268,10 @@ def evaluate_entries(
                 per["chosen_lr" + _suffix(kind)][str(n)] = lr
                 per["chosen_steps" + _suffix(kind)][str(n)] = step
             for j, (split, data) in enumerate(tests.items()):
-                per["splits"].setdefault(split, {})[str(n)] = _score_split(
-                    sc, e, data, n, picked, s, j, rates)
+                per["splits"].setdefault(split, {})[str(n)] = _piece(
+                    part, f"{split}-{n}", per, s, demos, eval_limit,
+                    functools.partial(_score_split, sc, e, data, n, picked, s, j, rates),
+                    arrays=False)
             if progress:
                 lr, step = picked[kinds[0]]
                 first = sc.picks[kinds[0]]
@@ -277,9 +283,38 @@ def evaluate_entries(
         results["methods"][e.name] = per
         if part is not None:
             write_json(part, {"key": _cache_key(per, s, demos, eval_limit), "per": per})
+            for piece in part.parent.glob(f"{part.stem}.*.json"):  # the method's pieces
+                piece.unlink()
     bar.close()
     results["seconds"] = time.perf_counter() - t0
     return results
+
+
+def _piece(part: Path | None, name: str, per: dict, seed: int, demos: list[int],
+           eval_limit: int, compute, arrays: bool = True):
+    """`compute()`, kept beside the method's part as PART.NAME.json until the method is
+    done, so that an evaluation interrupted within a method (a validation step size, a
+    test split) resumes there. arrays: the value is {key: array} (dtypes kept exactly);
+    otherwise it is JSON already (a split's cell)."""
+    if part is None:
+        return compute()
+    path = part.with_name(f"{part.stem}.{name}.json")
+    key = _cache_key(per, seed, demos, eval_limit)
+    if path.is_file():
+        kept = json.loads(path.read_text())
+        if kept.get("key") == key:
+            if not arrays:
+                return kept["value"]
+            return {k: np.asarray(v, dtype=kept["dtypes"][k]) for k, v in kept["value"].items()}
+    value = compute()
+    if arrays:
+        value = {k: np.asarray(v) for k, v in value.items()}
+        write_json(path, {"key": key, "value": {k: v.tolist() for k, v in value.items()},
+                          "dtypes": {k: v.dtype.str for k, v in value.items()}})
+    else:
+        value = json.loads(json.dumps(value))
+        write_json(path, {"key": key, "value": value})
+    return value
 
 
 def _cache_key(per: dict, seed: int, demos: list[int], eval_limit: int) -> dict:
