@@ -4,7 +4,7 @@
 
 Times the jitted pieces every environment's adaptation runs, on the first TEST
 environment: a BC / DAgger Adam step and the greedy policy's success, an IRL SGD step and
-the reward's success (ms, mean of 10 after a warm-up call), then the whole evaluation
+the reward's success (ms, median of 10 after a warm-up call), then the whole evaluation
 they add up to under the config's grids (validation environments x rates, scored after
 every step; every test environment, BC and DAgger scored at their picked step, the IRL
 methods after every step for the curves).
@@ -13,30 +13,30 @@ methods after every step for the curves).
 from __future__ import annotations
 
 import argparse
-import time
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jmandril import config
+from jmandril.bench import median_seconds
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
 
 
-def _ms(fn, n: int = 10) -> float:
-    jax.block_until_ready(fn())
-    t = time.perf_counter()
-    for _ in range(n):
-        out = fn()
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t) / n * 1e3
+def _ms(fn) -> float:
+    return 1e3 * median_seconds(fn, repeats=10)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/houses-cpu")
     args = p.parse_args()
+    if not (Path(args.data) / "manifest.json").is_file():
+        sys.exit(f"houses_eval_cost: error: no Houses data set in {args.data} (make one with "
+                 "experiments/houses/reproduce.py, which generates it, or --data DIR).")
     cfg = config.load("houses_cpu")
     row = M._row(M.load_eval(args.data, "test", cfg, limit=1), 0)
     k = cfg.train_demos

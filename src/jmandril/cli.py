@@ -572,11 +572,13 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("JMANDRIL_DEBUG") == "1":
             raise
         print(f"jmandril {args.command}: error: {err}", file=sys.stderr)
-        # The line above is the whole report: orbax's other reads of a damaged checkpoint
-        # may still fail in the background (how many depends on timing) and would print
-        # their tracebacks at exit, as unraisable exceptions or asyncio's "never retrieved".
-        sys.unraisablehook = lambda info: None
-        logging.getLogger("asyncio").disabled = True
+        if argv is None:  # the program, about to exit (not a caller in this process)
+            # The line above is the whole report: orbax's other reads of a damaged
+            # checkpoint may still fail in the background (how many depends on timing)
+            # and would print tracebacks at exit, as unraisable exceptions or as
+            # asyncio's "Task exception was never retrieved".
+            sys.unraisablehook = lambda info: None
+            logging.getLogger("asyncio").disabled = True
         return 2
     return 0
 

@@ -244,7 +244,7 @@ def evaluate_entries(
                 # Only the picking metrics are needed on validation, at the family's
                 # step counts (None: every step).
                 grid = sc.score_grid(e.method, e.cfg)
-                curves = {lr: _piece(part, f"val-{n}-{lr:g}", per, s, demos, eval_limit,
+                curves = {lr: _piece(part, f"val-{n}-{lr!r}", per, s, demos, eval_limit,
                                      functools.partial(
                                          sc.adapt, e.method, e.cfg, e.params, val,
                                          num_demos=n, lr=lr, seed=s, split_index=-1,

@@ -113,7 +113,7 @@ def strided_conv2d(x: jax.Array, w: jax.Array, stride: int, pad: int) -> jax.Arr
 
 
 class Conv(nn.Module):
-    """A 2-D convolution layer with `conv2d`; the same parameters as `nn.Conv`.
+    """A 2-D convolution layer with `strided_conv2d`; the same parameters as `nn.Conv`.
 
     Attributes:
       features: output channels F.

@@ -313,16 +313,27 @@ def _reward_success_of(params, row):
     return reward_success(row, reward_fn(params, row.code))
 
 
-def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int) -> np.ndarray:
+def _wanted_steps(score_steps, total: int) -> list[int]:
+    wanted = list(range(total + 1)) if score_steps is None else [int(k) for k in score_steps]
+    if any(not 0 <= k <= total for k in wanted):
+        raise ValueError(f"score_steps must lie in [0, {total}], got {wanted}.")
+    return wanted
+
+
+def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
+              score_steps=None) -> np.ndarray:
     """MaxEnt IRL on one environment's demos from `params`; [steps + 1] success rates
-    of the hard-optimal policy after 0..steps updates."""
+    of the hard-optimal policy after 0..steps updates, or after each of `score_steps`
+    only (the others are not computed)."""
+    wanted = _wanted_steps(score_steps, rule.steps)
     tx = rule.optimizer()
     state = tx.init(params)
-    out = [_reward_success_of(params, row)]
-    for _ in range(rule.steps):
+    scored = {0: _reward_success_of(params, row)} if 0 in wanted else {}
+    for k in range(1, rule.steps + 1):
         params, state = _irl_step(params, state, row, num_demos=num_demos, tx=tx)
-        out.append(_reward_success_of(params, row))
-    return np.asarray(jax.device_get(out), np.float64)
+        if k in wanted:
+            scored[k] = _reward_success_of(params, row)
+    return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
 
 
 def validate(method: str, cfg: Config, params, val: HouseSplit) -> float:
@@ -385,10 +396,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     params = init_params("bc", None, key_init)
     tx = _adam(lr)
     opt_state = tx.init(params)
-    total = steps + dagger_rounds * dagger_steps
-    wanted = range(total + 1) if score_steps is None else [int(k) for k in score_steps]
-    if any(not 0 <= k <= total for k in wanted):
-        raise ValueError(f"score_steps must lie in [0, {total}], got {list(wanted)}.")
+    wanted = _wanted_steps(score_steps, steps + dagger_rounds * dagger_steps)
     scored = {}  # step -> success, at the wanted steps only (each costs a forward pass)
     done = 0
 
@@ -461,10 +469,10 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
     for i in range(data.num_envs):
         row, k = _row(data, i), jax.random.fold_in(key, i)
         if method in ("mandril", "pretrain"):
-            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos)
+            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps)
         elif method == "scratch":
             curve = adapt_irl(init_params("scratch", cfg, k), row,
-                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos)
+                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos, score_steps)
         elif method in ("bc", "dagger"):
             rounds = num_demos if method == "dagger" else 0
             curve = clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
@@ -473,10 +481,7 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
         else:
             raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
         curves.append(curve)
-    curves = np.stack(curves)
-    if score_steps is not None and method not in ("bc", "dagger"):  # clone took them
-        curves = curves[:, list(score_steps)]
-    return {"success": curves}
+    return {"success": np.stack(curves)}
 
 
 def references(data_dir: str, split: str, data: HouseSplit) -> dict[str, np.ndarray]:
