@@ -42,6 +42,33 @@ def test_conv2d_matches_lax_conv_to_second_order(stride, pad, k, form):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("pixels", [16, 6])  # in 8 blocks of pixels, and in one
+def test_gathered_linear_matches_the_expression_to_second_order(pixels):
+    kt, ki, kk, kv = jax.random.split(jax.random.key(0), 4)
+    table = jax.random.normal(kt, (9, 3))
+    index = jax.random.randint(ki, (5, pixels), 0, 9)
+    kernel = 0.3 * jax.random.normal(kk, (pixels * 3, 4))
+
+    def loss(linear):
+        return lambda t, k: jnp.sum(jnp.tanh(linear(t, k)) ** 2)
+
+    ours = loss(lambda t, k: nets.gathered_linear(t, index, k))
+    theirs = loss(lambda t, k: t[index].reshape(index.shape[0], -1) @ k)
+    np.testing.assert_allclose(ours(table, kernel), theirs(table, kernel), rtol=1e-6)
+    for a, b in zip(jax.grad(ours, (0, 1))(table, kernel), jax.grad(theirs, (0, 1))(table, kernel),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    for arg, v in enumerate((jax.random.normal(kv, table.shape),
+                             jax.random.normal(kv, kernel.shape))):
+        def hvp(f, arg=arg, v=v):  # every second derivative, through each backward map
+            return jax.grad(lambda t, k: jnp.vdot(jax.grad(f, arg)(t, k), v), (0, 1))(
+                table, kernel)
+
+        for a, b in zip(hvp(ours), hvp(theirs), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+
 def test_reward_cnn_maps_an_image_to_400_rewards_and_matches_flax_conv():
     net = nets.RewardCNN((8, 8, 4, 4))
     image = jax.random.uniform(jax.random.key(0), (80, 80, 3))

@@ -112,6 +112,81 @@ def strided_conv2d(x: jax.Array, w: jax.Array, stride: int, pad: int) -> jax.Arr
     return conv2d(xs, ws.reshape(k // 2, k // 2, 4 * c, f), 1, 0)
 
 
+# A gathered linear map with hand-closed derivatives (the Houses net's first MLP layer).
+#
+# z = rows @ kernel, rows [V, P * C] the rows of table [U, C] that index [V, P] names,
+# flattened per view. Autodiff's kernel gradient contracts only the V ~ 280 views into
+# a [P * C, K] ~ [24576, 128] output, a shape XLA:CPU runs at a quarter of its matmul
+# speed (77 ms against the forward's 12). Split into blocks of pixels, gathered
+# straight into that layout, it is a batched matmul that runs fast (~2x the whole
+# step). As for the convolutions, the three bilinear maps are each other's
+# transposes, so every derivative of any order stays on them.
+
+_PIXEL_BLOCKS = 8
+
+
+def _gathered(table, index, kernel):
+    return table[index].reshape(index.shape[0], -1) @ kernel
+
+
+@jax.custom_vjp
+def gathered_linear(table: jax.Array, index: jax.Array, kernel: jax.Array) -> jax.Array:
+    """[V, K] = table[index] (flattened per row, [V, P * C]) @ kernel [P * C, K], for
+    table [U, C] and int index [V, P]; the same function as the expression."""
+    return _gathered(table, index, kernel)
+
+
+@jax.custom_vjp
+def _gathered_dkernel(table, index, dz):
+    """[P * C, K]: the kernel-gradient of `gathered_linear` for output cotangent dz."""
+    v, p = index.shape
+    b = _PIXEL_BLOCKS if p % _PIXEL_BLOCKS == 0 else 1
+    rows = table[index.reshape(v, b, p // b).transpose(1, 0, 2)].reshape(b, v, -1)
+    return jnp.einsum("bvd,vk->bdk", rows, dz).reshape(-1, dz.shape[-1])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _gathered_dtable(dz, index, kernel, num_rows):
+    """[U, C]: the table-gradient of `gathered_linear` for output cotangent dz."""
+    v, p = index.shape
+    d = (dz @ kernel.T).reshape(v * p, -1)
+    return jnp.zeros((num_rows, d.shape[-1]), d.dtype).at[index.reshape(-1)].add(d)
+
+
+def _gathered_fwd(table, index, kernel):
+    return _gathered(table, index, kernel), (table, index, kernel)
+
+
+def _gathered_bwd(res, g):
+    table, index, kernel = res
+    return (_gathered_dtable(g, index, kernel, table.shape[0]), None,
+            _gathered_dkernel(table, index, g))
+
+
+def _gathered_dkernel_fwd(table, index, dz):
+    return _gathered_dkernel(table, index, dz), (table, index, dz)
+
+
+def _gathered_dkernel_bwd(res, u):
+    table, index, dz = res
+    return (_gathered_dtable(dz, index, u, table.shape[0]), None,
+            gathered_linear(table, index, u))
+
+
+def _gathered_dtable_fwd(dz, index, kernel, num_rows):
+    return _gathered_dtable(dz, index, kernel, num_rows), (dz, index, kernel)
+
+
+def _gathered_dtable_bwd(num_rows, res, t):
+    dz, index, kernel = res
+    return gathered_linear(t, index, kernel), None, _gathered_dkernel(t, index, dz)
+
+
+gathered_linear.defvjp(_gathered_fwd, _gathered_bwd)
+_gathered_dkernel.defvjp(_gathered_dkernel_fwd, _gathered_dkernel_bwd)
+_gathered_dtable.defvjp(_gathered_dtable_fwd, _gathered_dtable_bwd)
+
+
 class Conv(nn.Module):
     """A 2-D convolution layer with `strided_conv2d`; the same parameters as `nn.Conv`.
 
@@ -309,11 +384,14 @@ class PanoramaTrunk(nn.Module):
     Exactly the 'same'-padded convolutions of the one-hot view images (61 channels),
     evaluated once per distinct 5x5 / 7x7 patch of `envs.houses.patches` and gathered
     back to the pixels. Parameters are those of the dense layers: conv kernels
-    [5, 5, 61, 16] and [3, 3, 16, 32] (HWIO, Glorot) and biases.
+    [5, 5, 61, 16] and [3, 3, 16, 32] (HWIO, Glorot) and biases. With `per_patch`
+    it returns each distinct 7x7 patch's features [U7, widths[1]] instead (the rows
+    that `pixel` gathers), for `gathered_linear`.
     """
 
     num_classes: int = 61
     widths: tuple[int, int] = (16, 32)
+    per_patch: bool = False
 
     @nn.compact
     def __call__(self, pixel: jax.Array, sub: jax.Array, classes5: jax.Array) -> jax.Array:
@@ -332,7 +410,7 @@ class PanoramaTrunk(nn.Module):
         inside = (classes5[:, 12] != self.num_classes)[:, None]  # the 5x5 patch's centre
         h1 = nn.relu(pre1 + b1) * inside  # zero outside the image: conv2's padding
         h2 = nn.relu(h1[sub].reshape(sub.shape[0], 9 * w1) @ k2.reshape(9 * w1, w2) + b2)
-        return h2[pixel].reshape(pixel.shape[0], -1)
+        return h2 if self.per_patch else h2[pixel].reshape(pixel.shape[0], -1)
 
 
 class PanoramaNet(nn.Module):
@@ -354,14 +432,18 @@ class PanoramaNet(nn.Module):
     @nn.compact
     def __call__(self, code) -> jax.Array:
         """Maps a house's `PatchCode` (one house, jnp leaves) to [S] or [S, outputs]."""
-        feats = PanoramaTrunk(self.num_classes)(code.pixel, code.sub, code.classes5)
-        views, d = feats.shape
+        patch = PanoramaTrunk(self.num_classes, per_patch=True)(code.pixel, code.sub,
+                                                                 code.classes5)
+        views, d = code.pixel.shape[0], code.pixel[0].size * patch.shape[-1]
         cells = views // 4
         kernel = self.param("mlp_kernel", GLOROT, (4 * d + self.num_held, self.hidden),
                             jnp.float32)
         bias = self.param("mlp_bias", nn.initializers.zeros, (self.hidden,), jnp.float32)
         per_view = kernel[:4 * d].reshape(4, d, self.hidden).transpose(1, 0, 2)
-        z = (feats @ per_view.reshape(d, 4 * self.hidden)).reshape(cells, 4, 4, self.hidden)
+        # The view features [V, d] are never formed: see gathered_linear.
+        z = gathered_linear(patch, code.pixel.reshape(views, -1),
+                            per_view.reshape(d, 4 * self.hidden))
+        z = z.reshape(cells, 4, 4, self.hidden)
         # Pose (cell, heading o) sees view (o + j) % 4 in panorama slot j.
         pose = sum(jnp.roll(z[:, :, j], -j, axis=1) for j in range(4))  # [F, 4, hidden]
         held = kernel[4 * d:]  # [num_held, hidden]
