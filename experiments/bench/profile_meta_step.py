@@ -1,6 +1,6 @@
-"""Where a SpriteWorld meta-step's time goes, on the `cpu` config's CNN.
+"""Where a SpriteWorld meta-step's time goes, on a config's CNN (`cpu` by default).
 
-    .venv/bin/python experiments/bench/profile_meta_step.py
+    .venv/bin/python experiments/bench/profile_meta_step.py [--config paper]
 
 Times, per task (4 tasks unrolled in one jitted gradient, as training runs them):
   * the whole second-order MandRIL meta-gradient (1 inner step, exact visitations);
@@ -8,17 +8,20 @@ Times, per task (4 tasks unrolled in one jitted gradient, as training runs them)
     stand-in loss (same shapes, no value iteration);
   * the planner part alone: the real MaxEnt loss with a tiny linear reward net;
 and then each convolution layer's forward pass beside the same work as one matmul
-(im2col), and plain matmuls at growing sizes: what fraction of the machine's matmul
-rate the convolutions reach.
+(im2col), its input- and kernel-gradients as `nets.strided_conv2d` runs them, and plain
+matmuls at growing sizes: what fraction of the machine's matmul rate the convolutions
+reach.
 """
 
 from __future__ import annotations
+
+import argparse
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jmandril import config, maml
+from jmandril import config, maml, nets
 from jmandril.bench import median_seconds
 from jmandril.envs.spriteworld import methods
 from jmandril.envs.spriteworld import task as task_lib
@@ -27,8 +30,7 @@ B = 4  # tasks per compiled call, as the cpu config's task_chunk
 DN = ("NHWC", "HWIO", "NHWC")
 
 
-def meta_gradients() -> None:
-    cfg = config.load("cpu")
+def meta_gradients(cfg) -> None:
     mdp = task_lib.spriteworld_mdp()
     S = mdp.num_states
     key = jax.random.key(0)
@@ -73,9 +75,9 @@ def meta_gradients() -> None:
     print(f"{'CNN forward alone':30s} {ms:7.2f} ms per image")
 
 
-def layers() -> None:
+def layers(cfg) -> None:
     key = jax.random.key(0)
-    w1, w2, w3, w4 = config.load("cpu").spriteworld.widths
+    w1, w2, w3, w4 = cfg.spriteworld.widths
     shapes = [((1, 80, 80, 3), (8, 8, 3, w1), 2, 3), ((1, 40, 40, w1), (4, 4, w1, w2), 2, 1),
               ((1, 20, 20, w2), (3, 3, w2, w3), 1, 1), ((1, 20, 20, w3), (3, 3, w3, w4), 1, 1)]
     for xs, ws, stride, pad in shapes:
@@ -93,8 +95,13 @@ def layers() -> None:
         mm = jax.jit(jnp.matmul)
         mm(a, b)
         tm = median_seconds(lambda a=a, b=b, mm=mm: mm(a, b), repeats=21)
+        ours = jax.jit(lambda x, w, s=stride, p=pad, y=y: jax.vjp(
+            lambda x, w: nets.strided_conv2d(x, w, s, p), x, w)[1](y))
+        ours(x, w)
+        tb = median_seconds(lambda x=x, w=w, ours=ours: ours(x, w), repeats=21)
         print(f"conv {str(ws):18s} {t * 1e3:6.3f} ms, {flops / t / 1e9:5.1f} GFLOP/s | "
-              f"as one matmul {a.shape[0]}x{a.shape[1]}x{ws[3]}: {flops / tm / 1e9:5.1f} GFLOP/s")
+              f"as one matmul {a.shape[0]}x{a.shape[1]}x{ws[3]}: {flops / tm / 1e9:5.1f} GFLOP/s"
+              f" | both gradients {tb * 1e3:6.3f} ms, {2 * flops / tb / 1e9:5.1f} GFLOP/s")
     for m, k, n in [(1600, 192, 64), (12800, 192, 64), (400, 1024, 64), (3200, 1024, 64),
                     (2048, 2048, 2048)]:
         a, b = jax.random.normal(key, (m, k)), jax.random.normal(key, (k, n))
@@ -105,6 +112,10 @@ def layers() -> None:
 
 
 if __name__ == "__main__":
-    print(f"backend {jax.default_backend()}, {jax.devices()[0].device_kind}")
-    meta_gradients()
-    layers()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="cpu", help="a SpriteWorld config (cpu, paper)")
+    cfg = config.load(parser.parse_args().config)
+    print(f"backend {jax.default_backend()}, {jax.devices()[0].device_kind}, "
+          f"widths {list(cfg.spriteworld.widths)}")
+    meta_gradients(cfg)
+    layers(cfg)
