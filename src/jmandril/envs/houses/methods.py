@@ -466,7 +466,11 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 2), split)
     hs = cfg.houses
     curves = []
-    for i in range(data.num_envs):
+    # Cloning and IRL run one environment at a time (minutes per step size on a CPU):
+    # a bar per call, on a terminal only (disable=None), gone when it is done.
+    envs = tqdm(range(data.num_envs), desc=f"  {method} lr={lr:g} {num_demos} demo(s)",
+                unit="env", leave=False, disable=None, dynamic_ncols=True)
+    for i in envs:
         row, k = _row(data, i), jax.random.fold_in(key, i)
         if method in ("mandril", "pretrain"):
             curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps)
