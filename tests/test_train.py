@@ -872,6 +872,48 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
         [(s.name, s.overrides) for s in specs]
 
 
+def test_a_rate_picked_at_the_grid_edge_extends_the_grid_on_validation_only(tmp_path):
+    # EVD is lowest near lr = 0.1, below the grid [1, 3]: validation tries 1/3, then
+    # 1/9 (two extensions, the limit) and picks 1/9; the test split is scored there only.
+    from jmandril import family
+
+    seen = []
+
+    def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
+              split_index=0, test_only=False):
+        seen.append((lr, split_index))
+        evd = 1.0 + abs(np.log10(lr) + 1.0)
+        return {"evd_test_hard": np.tile([9.0, evd], (2, 1))}
+
+    scoring = family.Scoring(
+        val_split="val", test_splits=("test",), metrics=("evd_test_hard",),
+        picks={"hard": "evd_test_hard"}, metric_kind={"evd_test_hard": "hard"},
+        higher_is_better=False, baselines=("toy",), load=lambda *a: 2,
+        max_demos=lambda d: 5, rates=lambda m, c: [1.0, 3.0], adapt=adapt,
+        references=lambda *a: {}, groups=lambda d: {}, score_grid=lambda m, c: [0, 1],
+        extend_edges=2)
+    fam = family.Family(name="toy", methods=(), val_key="v", default_data="",
+                        read_manifest=lambda d: {"seed": 0}, load_train_strata=None,
+                        load_val=None, init_params=None, slot_loss=None, validate=None,
+                        scoring=scoring)
+    entry = evaluate.Entry("toy", "toy", config.Config())
+    out = evaluate.evaluate_entries(fam, [entry], data_dir="", demos=[1], progress=False,
+                                    cache=str(tmp_path))
+    per = out["methods"]["toy"]
+    third = 1.0 / evaluate.EDGE_FACTOR
+    assert per["rates_validated"]["1"] == [third / evaluate.EDGE_FACTOR, third, 1.0, 3.0]
+    assert per["chosen_lr"]["1"] == third / evaluate.EDGE_FACTOR
+    assert per["rates_tried"] == [1.0, 3.0]  # the grid fixed in advance
+    assert [lr for lr, split in seen if split >= 0] == [third / evaluate.EDGE_FACTOR]
+    # The rule is part of the cached cell's key: without it the cell is not reused.
+    assert json.loads((tmp_path / "toy.json").read_text())["key"]["edge_rule"] == {
+        "extend": 2, "factor": evaluate.EDGE_FACTOR}
+    # With the rule off, the grid alone: 1 is picked.
+    plain = dataclasses.replace(fam, scoring=dataclasses.replace(scoring, extend_edges=0))
+    assert evaluate.evaluate_entries(plain, [entry], data_dir="", demos=[1], progress=False)[
+        "methods"]["toy"]["chosen_lr"]["1"] == 1.0
+
+
 def test_an_evaluation_interrupted_within_a_method_resumes_where_it_stopped(tmp_path):
     # Each validation step size and each test split is kept as it finishes: a run killed
     # after the first step size recomputes nothing of it, and ends with the same cell as

@@ -225,6 +225,8 @@ def evaluate_entries(
         rates = sc.rates(e.method, e.cfg)
         per = {"run": e.run, "method": e.method, "config": e.cfg.to_json(), "splits": {},
                "rates_tried": rates, "meta_val": {}}
+        if sc.extend_edges:  # part of the protocol, so of the cache key
+            per["edge_rule"] = {"extend": sc.extend_edges, "factor": EDGE_FACTOR}
         part = None if cache is None else Path(cache) / f"{e.name.replace('/', '_')}.json"
         if part is not None and part.is_file():
             # An interrupted evaluation resumes method by method: a finished one's
@@ -244,13 +246,12 @@ def evaluate_entries(
                 # Only the picking metrics are needed on validation, at the family's
                 # step counts (None: every step).
                 grid = sc.score_grid(e.method, e.cfg)
-                curves = {lr: _piece(part, f"val-{n}-{lr!r}", per, s, demos, eval_limit,
-                                     functools.partial(
-                                         sc.adapt, e.method, e.cfg, e.params, val,
-                                         num_demos=n, lr=lr, seed=s, split_index=-1,
-                                         test_only=True,
-                                         **({} if grid is None else {"score_steps": grid})))
-                          for lr in rates}
+                validate_at = functools.partial(_validate, sc, e, val, n, grid, part, per, s,
+                                                demos, eval_limit)
+                curves = {lr: validate_at(lr) for lr in rates}
+                if sc.extend_edges:
+                    curves = _extend_at_edges(curves, validate_at, sc, sign, kinds[0])
+                    per.setdefault("rates_validated", {})[str(n)] = list(curves)
                 eligible = _eligible(curves)
                 picked = {}
                 for kind in kinds:
@@ -290,6 +291,14 @@ def evaluate_entries(
     return results
 
 
+def _validate(sc, e: Entry, val, n: int, grid, part, per: dict, seed: int, demos: list[int],
+              eval_limit: int, lr: float) -> dict:
+    """One step size's validation curves (kept as a piece: see `_piece`)."""
+    return _piece(part, f"val-{n}-{lr!r}", per, seed, demos, eval_limit, functools.partial(
+        sc.adapt, e.method, e.cfg, e.params, val, num_demos=n, lr=lr, seed=seed,
+        split_index=-1, test_only=True, **({} if grid is None else {"score_steps": grid})))
+
+
 def _piece(part: Path | None, name: str, per: dict, seed: int, demos: list[int],
            eval_limit: int, compute, arrays: bool = True):
     """`compute()`, kept beside the method's part as PART.NAME.json until the method is
@@ -318,9 +327,36 @@ def _piece(part: Path | None, name: str, per: dict, seed: int, demos: list[int],
 
 
 def _cache_key(per: dict, seed: int, demos: list[int], eval_limit: int) -> dict:
-    return json.loads(json.dumps({"run": per["run"], "method": per["method"],
-                                  "config": per["config"], "seed": seed, "demos": list(demos),
-                                  "eval_limit": eval_limit}))
+    key = {"run": per["run"], "method": per["method"], "config": per["config"], "seed": seed,
+           "demos": list(demos), "eval_limit": eval_limit}
+    if "edge_rule" in per:
+        key["edge_rule"] = per["edge_rule"]
+    return json.loads(json.dumps(key))
+
+
+EDGE_FACTOR = 3.0  # how far beyond a grid's edge `Scoring.extend_edges` tries the next rate
+
+
+def _extend_at_edges(curves: dict, validate_at, sc, sign: float, kind: str) -> dict:
+    """Validation curves {step size: curves} widened where the pick lies at an edge.
+
+    While the step size picked (by `kind`'s metric) is the smallest or the largest
+    tried, the one EDGE_FACTOR below or above it is validated too, at most
+    `sc.extend_edges` times per side. Validation alone decides: a grid fixed in advance
+    whose edge a method's best rate sits on does not cap that method. The result keeps
+    ascending order where the grid was ascending (ties go to the smaller rate).
+    """
+    ascending = list(curves) == sorted(curves)
+    widened = {"low": 0, "high": 0}
+    while True:
+        lr, _ = pick_rate_and_step({r: sign * curves[r][sc.picks[kind]]
+                                    for r in _eligible(curves)})
+        side = "low" if lr == min(curves) else "high" if lr == max(curves) else None
+        if side is None or widened[side] >= sc.extend_edges:
+            return dict(sorted(curves.items())) if ascending else curves
+        widened[side] += 1
+        nxt = lr / EDGE_FACTOR if side == "low" else lr * EDGE_FACTOR
+        curves[nxt] = validate_at(nxt)
 
 
 def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_index: int,

@@ -53,6 +53,9 @@ class Scoring:
         (None: every step). An adaptation may also return "diverged" [N, K] bool (a
         task hit a non-finite step and kept its last finite parameters).
       default_demos: the demo counts evaluated by default (empty: the most there are).
+      extend_edges: where a method's picked step size is the smallest or largest of
+        its grid, validation also tries the next one a factor 3 beyond, up to this many
+        times per side (0: the grid alone); see `evaluate._extend_at_edges`.
     """
 
     val_split: str
@@ -71,6 +74,7 @@ class Scoring:
     full_curves: bool | tuple[str, ...] = False
     score_grid: Callable[[str, Config], list[int] | None] = lambda method, cfg: None
     default_demos: tuple[int, ...] = ()
+    extend_edges: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -511,7 +511,7 @@ SCORING = family.Scoring(
     metric_kind={"success": "hard"}, higher_is_better=True,
     baselines=("scratch", "bc", "dagger"), load=load_eval,
     max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
-    references=references, groups=groups, full_curves=IRL_METHODS)
+    references=references, groups=groups, full_curves=IRL_METHODS, extend_edges=2)
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
     dataset_lib.load_houses(data_dir)
