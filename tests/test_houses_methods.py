@@ -324,8 +324,14 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     assert set(steps) == set(M.METHODS)
     assert 0 <= steps["mandril"] <= 1 and 0 <= steps["scratch"] <= 1
     assert 0 <= steps["bc"] <= 1 and 0 <= steps["dagger"] <= 1 + 5
-    assert results["chosen_lr"]["0"]["bc"] in (0.001, 0.003, 0.01)
     seed0 = json.loads((out / "seed0" / "eval" / "results.json").read_text())
+    # The rates picked among: the grid, widened on validation where a pick sits at an
+    # edge (protocol.md's amendment; BC goes below 1e-3 on this tiny data set).
+    for m in M.METHODS:
+        tried = seed0["methods"][m]["rates_validated"]["5"]
+        assert results["chosen_lr"]["0"][m] in tried
+        assert set(seed0["methods"][m]["rates_tried"]) <= set(tried)
+        assert set(seed0["methods"][m]["meta_val"]["5"]) == {f"{r:g}" for r in tried}
     for m, k in steps.items():
         cell = seed0["methods"][m]["splits"]["test"]["5"]
         if m in M.IRL_METHODS:  # BC and DAgger are scored at their picked step only
