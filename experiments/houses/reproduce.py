@@ -100,6 +100,8 @@ def main(argv=None) -> int:
     paired = report.houses_paired(per_seed, list(M.METHODS))
     headline = report.houses_json(per_seed, tab, paired, curves)
     chosen = _picked(per_seed, "chosen_steps")
+    rates = {seed: {m: f"{lr:.3g}" for m, lr in by.items()}
+             for seed, by in _picked(per_seed, "chosen_lr").items()}
     seconds = time.perf_counter() - t0
     write_json(out / "results.json", {
         "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
@@ -117,7 +119,7 @@ def main(argv=None) -> int:
     write_text(out / "results.md", md)
     print(md)
     for seed, steps in chosen.items():
-        print(f"seed {seed}: adaptation steps chosen on validation {steps}")
+        print(f"seed {seed}: chosen on validation, steps {steps}, rates {rates[seed]}")
     print("TOTAL success (%) after 0/1/2/3/5/10/20 adaptation steps:")
     for m, by_split in curves.items():
         print(f"  {report.HOUSES_NAMES[m]:>16}: " + "; ".join(
@@ -133,7 +135,8 @@ def main(argv=None) -> int:
         write_json(args.json, headline)
         print(f"wrote {args.json}")
     if args.page:
-        _write_page(Path(args.page), per_seed, md, curves, chosen, paired, out, command,
+        _write_page(Path(args.page), per_seed, md, curves, (chosen, rates), paired, out,
+                    command,
                     every_env=args.eval_envs == 0, planned=list(cfg.seeds or (cfg.seed,)))
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
@@ -152,9 +155,11 @@ def _diff(v: dict) -> str:
     return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
 
 
-def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: dict, paired: dict,
-                out: Path, command: str, every_env: bool, planned: list[int]) -> None:
-    """The results page: its command, when and where, the table, the curves, the plots."""
+def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict, dict],
+                paired: dict, out: Path, command: str, every_env: bool,
+                planned: list[int]) -> None:
+    """The results page: its command, when and where, the table, the curves, the plots.
+    chosen: ({seed: {method: steps}}, {seed: {method: rate}})."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = per_seed[0].get("measured", {})
     envs = {s: len(per_seed[0]["reference_tasks"][s]["expert"]) for s in report.HOUSES_SPLITS}
@@ -187,7 +192,8 @@ Regenerate this page: `{command}`.
 UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
 seeds (a two-level bootstrap), Table 5's layout; each method at the rate and step count
-picked on the validation houses (steps per seed: {chosen}).
+picked on the validation houses, among the grids of [protocol.md](../protocol.md), widened
+where a pick sat at an edge (steps per seed: {chosen[0]}; rates per seed: {chosen[1]}).
 
 {md.rstrip()}
 {paper}
