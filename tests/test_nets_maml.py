@@ -66,7 +66,24 @@ def test_gathered_linear_matches_the_expression_to_second_order(pixels):
 
         for a, b in zip(hvp(ours), hvp(theirs), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # Under vmap (a GPU's task layout), per task as in a loop.
+    tables = jnp.stack([table, 2.0 * table])
+    batched = jax.vmap(jax.grad(ours, (0, 1)), in_axes=(0, None))(tables, kernel)
+    for t in range(2):
+        for a, b in zip(batched, jax.grad(theirs, (0, 1))(tables[t], kernel), strict=True):
+            np.testing.assert_allclose(a[t], b, rtol=1e-5, atol=1e-6)
+    indices = jnp.stack([index, index[::-1]])  # each task its own house
 
+    def per_task(linear):
+        return lambda t, i, k: jnp.sum(jnp.tanh(linear(t, i, k)) ** 2)
+
+    got = jax.vmap(jax.grad(per_task(nets.gathered_linear), (0, 2)))(tables, indices,
+                                                                      jnp.stack([kernel] * 2))
+    plain = per_task(lambda t, i, k: t[i].reshape(i.shape[0], -1) @ k)
+    for t in range(2):
+        want = jax.grad(plain, (0, 2))(tables[t], indices[t], kernel)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a[t], b, rtol=1e-5, atol=1e-6)
 
 
 def test_reward_cnn_maps_an_image_to_400_rewards_and_matches_flax_conv():
