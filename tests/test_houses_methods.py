@@ -348,6 +348,9 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     assert (out / "results.csv").read_text() == first
     assert (tmp_path / "keep" / "seed0.json").is_file()  # kept, for a later part
     assert "[1, 2] still to run" in page.read_text()  # the config's seeds are 0, 1, 2
+    measured = seed0["measured"]  # when, where and with which code
+    assert f"Measured {measured['date']} on {measured['machine']}" in page.read_text()
+    assert f"jmandril {seed0['code_version']}" in page.read_text()
     headline = tmp_path / "docs" / "houses.json"
     assert mod.main(argv + ["--json", str(headline)]) == 0
     assert json.loads(headline.read_text()) == results["headline"]

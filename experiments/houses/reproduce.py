@@ -161,7 +161,11 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict,
     """The results page: its command, when and where, the table, the curves, the plots.
     chosen: ({seed: {method: steps}}, {seed: {method: rate}})."""
     page.parent.mkdir(parents=True, exist_ok=True)
-    measured = per_seed[0].get("measured", {})
+    measured = report.measured_text({
+        "seeds": [r["seed"] for r in per_seed], "measured": per_seed[0].get("measured", {}),
+        "code_version": per_seed[0].get("code_version"),
+        "measured_per_seed": [r.get("measured", {}) for r in per_seed],
+        "code_versions": [r.get("code_version") for r in per_seed]})
     envs = {s: len(per_seed[0]["reference_tasks"][s]["expert"]) for s in report.HOUSES_SPLITS}
     rows = ["| after steps | " + " | ".join(map(str, (0, 1, 2, 3, 5, 10, 20))) + " |",
             "|---" * 8 + "|"]
@@ -187,7 +191,7 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict,
 
 Regenerate this page: `{command}`.
 
-{partial}Measured {measured.get('date', '?')} on {measured.get('machine', '?')}; seeds
+{partial}Measured {measured}; seeds
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
 UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x

@@ -813,7 +813,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         f"# SpriteWorld results\n\nRegenerate this page: `{command}`"
         + ("." if command.startswith("make reproduce") else
            f" (after `make reproduce`, which writes `{src}`)."),
-        f"Measured {_measured_text(results)}; data seed {results.get('data_seed', '?')}. "
+        f"Measured {measured_text(results)}; data seed {results.get('data_seed', '?')}. "
         f"The headline in machine-readable form: `{stem}.json` beside this page (every "
         f"cell, paired difference and reference); every method's config and per-task "
         f"scores: `{stem}_full.json`; `{stem}.csv`.",
@@ -855,7 +855,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
     return [page] + written
 
 
-def _measured_text(results: dict) -> str:
+def measured_text(results: dict) -> str:
     """Date, machine, CPU and code version: one phrase, or one per seed where the seeds
     were completed in parts on other machines or code versions."""
     def one(m: dict, version) -> str:
