@@ -72,6 +72,10 @@ def test_gathered_linear_matches_the_expression_to_second_order(pixels):
     for t in range(2):
         for a, b in zip(batched, jax.grad(theirs, (0, 1))(tables[t], kernel), strict=True):
             np.testing.assert_allclose(a[t], b, rtol=1e-5, atol=1e-6)
+    with pytest.raises(AssertionError):  # a kernel that does not fit the gathered rows
+        nets.gathered_linear(table, index, kernel[1:])
+    with pytest.raises(AssertionError):  # float indices
+        nets.gathered_linear(table, index.astype(jnp.float32), kernel)
     indices = jnp.stack([index, index[::-1]])  # each task its own house
 
     def per_task(linear):

@@ -114,7 +114,14 @@ def layers(cfg) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="cpu", help="a SpriteWorld config (cpu, paper)")
-    cfg = config.load(parser.parse_args().config)
+    name = parser.parse_args().config
+    try:
+        cfg = config.load(name)
+    except config.ConfigError as err:
+        raise SystemExit(f"profile_meta_step: error: {err}") from None
+    if cfg.env != "spriteworld":
+        raise SystemExit(f"profile_meta_step: error: {name} is a {cfg.env} config; give a "
+                         "SpriteWorld one (cpu, paper).")
     print(f"backend {jax.default_backend()}, {jax.devices()[0].device_kind}, "
           f"widths {list(cfg.spriteworld.widths)}")
     meta_gradients(cfg)

@@ -117,10 +117,10 @@ def strided_conv2d(x: jax.Array, w: jax.Array, stride: int, pad: int) -> jax.Arr
 # z = rows @ kernel, rows [V, P * C] the rows of table [U, C] that index [V, P] names,
 # flattened per view. Autodiff's kernel gradient contracts only the V ~ 280 views into
 # a [P * C, K] ~ [24576, 128] output, a shape XLA:CPU runs at a quarter of its matmul
-# speed (77 ms against the forward's 12). Split into blocks of pixels, gathered
-# straight into that layout, it is a batched matmul that runs fast (~2x the whole
-# step). As for the convolutions, the three bilinear maps are each other's
-# transposes, so every derivative of any order stays on them.
+# speed (experiments/bench/xla_cpu_shapes.py). Split into blocks of pixels, gathered
+# straight into that layout, it is a batched matmul that runs fast (the net's gradient
+# 1.8x faster: docs/benchmarks.md). As for the convolutions, the three bilinear maps
+# are each other's transposes, so every derivative of any order stays on them.
 
 _PIXEL_BLOCKS = 8
 
@@ -133,6 +133,9 @@ def _gathered(table, index, kernel):
 def gathered_linear(table: jax.Array, index: jax.Array, kernel: jax.Array) -> jax.Array:
     """[V, K] = table[index] (flattened per row, [V, P * C]) @ kernel [P * C, K], for
     table [U, C] and int index [V, P]; the same function as the expression."""
+    chex.assert_rank([table, index, kernel], [2, 2, 2])
+    chex.assert_type(index, int)
+    chex.assert_shape(kernel, (index.shape[1] * table.shape[1], None))
     return _gathered(table, index, kernel)
 
 

@@ -468,7 +468,8 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
     curves = []
     # Cloning and IRL run one environment at a time (minutes per step size on a CPU):
     # a bar per call, on a terminal only (disable=None), gone when it is done.
-    envs = tqdm(range(data.num_envs), desc=f"  {method} lr={lr:g} {num_demos} demo(s)",
+    rate = "" if lr is None else f" lr={lr:g}"
+    envs = tqdm(range(data.num_envs), desc=f"  {method}{rate} {num_demos} demo(s)",
                 unit="env", leave=False, disable=None, dynamic_ncols=True)
     for i in envs:
         row, k = _row(data, i), jax.random.fold_in(key, i)
