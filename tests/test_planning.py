@@ -1,3 +1,5 @@
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -263,13 +265,19 @@ def _batched_case(name, tiny_stochastic):
         jax.random.normal(key, (5, 3)))
 
 
+@pytest.mark.parametrize("chunked", [False, True], ids=["whole batch", "padded chunks"])
 @pytest.mark.parametrize(
     "name", ["masked grid, state rewards", "clipped grid, state-action rewards", "stochastic"]
 )
-def test_soft_visitations_batched_equals_vmap_in_values_and_derivatives(name, tiny_stochastic):
+def test_soft_visitations_batched_equals_vmap_in_values_and_derivatives(
+    name, chunked, tiny_stochastic
+):
     m, rewards = _batched_case(name, tiny_stochastic)
     batch, num_states = rewards.shape[0], m.num_states
-    values, visits = planning.soft_visitations_batched(m, rewards)
+    # A chunk one task short of the batch: two chunks, the last one padded.
+    chunk = batch - 1 if chunked else None
+    batched = functools.partial(planning.soft_visitations_batched, chunk=chunk)
+    values, visits = batched(m, rewards)
     chex.assert_shape([values, visits], (batch, m.horizon + 1, num_states))
     ref_values, ref_visits = _vmapped_values_and_visitations(m, rewards)
     np.testing.assert_allclose(values, ref_values, atol=1e-12)
@@ -283,7 +291,7 @@ def test_soft_visitations_batched_equals_vmap_in_values_and_derivatives(name, ti
         return jnp.sum(v[:, 0] * m.init) + jnp.sum(jnp.sin(d) * weights)
 
     def fast(r):
-        return scalar(planning.soft_visitations_batched, r)
+        return scalar(batched, r)
 
     def slow(r):
         return scalar(_vmapped_values_and_visitations, r)
@@ -318,6 +326,8 @@ def test_soft_visitations_batched_rejects_wrong_shapes():
         planning.soft_visitations_batched(m, jnp.ones((2, 8)))
     with pytest.raises(AssertionError):
         planning.soft_visitations_batched(m, jnp.ones((2, 9, 7)))
+    with pytest.raises(ValueError, match="chunk must be a positive int"):
+        planning.soft_visitations_batched(m, jnp.ones((2, 9)), chunk=0)
 
 
 def test_vmap_over_a_batch_of_stochastic_mdps(tiny_stochastic):

@@ -260,7 +260,18 @@ def _push_forward_batch_last(mdp: TabularMDP, state_action: jax.Array) -> jax.Ar
     return jnp.einsum("sab,sap->pb", state_action, mdp.transition)
 
 
-def soft_visitations_batched(mdp: TabularMDP, rewards: jax.Array) -> tuple[jax.Array, jax.Array]:
+# Chunking: one [S, A, B] array per step is 12.8 kB per task at S = 400, A = 8 in float32,
+# so a batch of 1000 streams 13 MB through memory on every step of both scans. Taking the
+# batch in chunks keeps each step's arrays in cache (128 tasks: 1.6 MB, against a 16 MB
+# L3 and 0.5 MB of L2 per core here; 128 was the fastest of 64, 128, 256 and the whole
+# batch on XLA:CPU at 1000 tasks, docs/benchmarks.md). A GPU wants the whole batch at
+# once, so the default chunks on the CPU backend only.
+CPU_CHUNK = 128
+
+
+def soft_visitations_batched(
+    mdp: TabularMDP, rewards: jax.Array, *, chunk: int | None = None
+) -> tuple[jax.Array, jax.Array]:
     """Soft value iteration and state visitations for many rewards on one MDP.
 
     Equal (to rounding) to `jax.vmap` of `soft_value_iteration` followed by
@@ -269,6 +280,8 @@ def soft_visitations_batched(mdp: TabularMDP, rewards: jax.Array) -> tuple[jax.A
     Args:
       mdp: the MDP shared by every task (not batched).
       rewards: [B, S] or [B, S, A] float.
+      chunk: tasks solved together (a `lax.map` over chunks of the batch, padded);
+        by default `CPU_CHUNK` on the CPU backend and the whole batch elsewhere.
 
     Returns:
       values: [B, T+1, S], with values[:, T] = 0.
@@ -282,6 +295,27 @@ def soft_visitations_batched(mdp: TabularMDP, rewards: jax.Array) -> tuple[jax.A
         chex.assert_shape(rewards, (None, num_states, num_actions))
         r = rewards.transpose(1, 2, 0)  # [S, A, B]
     batch = rewards.shape[0]
+    if chunk is None:
+        chunk = CPU_CHUNK if jax.default_backend() == "cpu" else batch
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}.")
+    if chunk >= batch:
+        values, visitations = _soft_visitations_batch_last(mdp, r)
+        return values.transpose(2, 0, 1), visitations.transpose(2, 0, 1)
+    pad = (-batch) % chunk
+    r = jnp.pad(r, ((0, 0), (0, 0), (0, pad)))  # zero rewards: finite, sliced off below
+    chunks = r.reshape(*r.shape[:2], -1, chunk).transpose(2, 0, 1, 3)  # [N, S, A', c]
+    values, visitations = jax.lax.map(lambda x: _soft_visitations_batch_last(mdp, x), chunks)
+
+    def _tasks_first(x):  # [N, T+1, S, c] -> [B, T+1, S]
+        return x.transpose(0, 3, 1, 2).reshape(-1, *x.shape[1:3])[:batch]
+
+    return _tasks_first(values), _tasks_first(visitations)
+
+
+def _soft_visitations_batch_last(mdp: TabularMDP, r: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`soft_visitations_batched` on rewards r [S, 1 or A, B]: values, visitations [T+1, S, B]."""
+    num_states, batch = mdp.num_states, r.shape[-1]
     mask = None if mdp.action_mask is None else mdp.action_mask[:, :, None]
 
     def _q(v_next):
@@ -309,8 +343,7 @@ def soft_visitations_batched(mdp: TabularMDP, rewards: jax.Array) -> tuple[jax.A
 
     d0 = jnp.broadcast_to(mdp.init.astype(r.dtype)[:, None], (num_states, batch))
     _, rows = jax.lax.scan(_push, d0, (values[1:], tops, log_norms))
-    visitations = jnp.concatenate([d0[None], rows])
-    return values.transpose(2, 0, 1), visitations.transpose(2, 0, 1)
+    return values, jnp.concatenate([d0[None], rows])
 
 
 __all__ = [
