@@ -7,7 +7,9 @@ environment: a BC / DAgger Adam step and the greedy policy's success, an IRL SGD
 the reward's success (ms, median of 10 after a warm-up call), then the whole evaluation
 they add up to under the config's grids (validation environments x rates, scored after
 every step; every test environment, BC and DAgger scored at their picked step, the IRL
-methods after every step for the curves).
+methods after every step for the curves). Each figure is a range: the grid alone, and
+the grid with the rates the edge rule may add (`M.SCORING.extend_edges`, one side: a
+pick at the low edge widens the grid downward only).
 """
 
 from __future__ import annotations
@@ -59,19 +61,26 @@ def main() -> None:
     for name, ms in t.items():
         print(f"{name:>15}: {ms:7.1f} ms")
     splits = dataset.read_manifest(args.data)["splits"]
-    envs = cfg.val_tasks * len(cfg.houses.bc_lrs), sum(splits[s]["num_envs"]
-                                                        for s in M.TEST_SPLITS)
+    test_envs = sum(splits[s]["num_envs"] for s in M.TEST_SPLITS)
+    extra = M.SCORING.extend_edges
+
+    def minutes(val_runs, test_runs, steps, step_ms, score_ms, test_score):
+        ms = steps * (val_runs * (step_ms + score_ms) + test_runs * (step_ms + test_score))
+        return ms / 6e4
+
     per_env = {"BC": cfg.houses.bc_steps,
                "DAgger": cfg.houses.bc_steps + k * cfg.houses.dagger_steps}
+    grid = len(cfg.houses.bc_lrs)
     for name, steps in per_env.items():  # validation scores every step, a test run once
-        s = steps * (envs[0] * (t["bc_step"] + t["policy_success"])
-                     + envs[1] * t["bc_step"]) / 1e3
-        print(f"{name:>15}: {steps} steps x {envs[0]} validation + {envs[1]} test runs "
-              f"~ {s / 60:.0f} min")
-    irl_runs = cfg.val_tasks * len(cfg.adapt_lrs) + envs[1]
-    s = irl_runs * cfg.adapt_steps * (t["irl_step"] + t["reward_success"]) / 1e3
-    print(f"{'an IRL method':>15}: {cfg.adapt_steps} steps x {irl_runs} runs ~ {s / 60:.0f} min")
-
+        lo, hi = (minutes(cfg.val_tasks * r, test_envs, steps, t["bc_step"],
+                          t["policy_success"], 0.0) for r in (grid, grid + extra))
+        print(f"{name:>15}: {steps} steps x {cfg.val_tasks} validation environments x "
+              f"{grid}-{grid + extra} rates + {test_envs} test runs ~ {lo:.0f}-{hi:.0f} min")
+    grid = len(cfg.adapt_lrs)
+    lo, hi = (minutes(cfg.val_tasks * r, test_envs, cfg.adapt_steps, t["irl_step"],
+                      t["reward_success"], t["reward_success"]) for r in (grid, grid + extra))
+    print(f"{'an IRL method':>15}: {cfg.adapt_steps} steps x ({cfg.val_tasks} x {grid}-"
+          f"{grid + extra} rates + {test_envs}) runs ~ {lo:.0f}-{hi:.0f} min")
 
 if __name__ == "__main__":
     main()
