@@ -51,7 +51,8 @@ def _solve(mdp: TabularMDP, reward: jax.Array) -> jax.Array:
 
 
 def bench_planner(
-    *, tasks: int = 1000, repeats: int = 20, imitation_occupancy: str | None = None
+    *, tasks: int = 1000, repeats: int = 20, imitation_occupancy: str | None = None,
+    chunk: int | None = None,
 ) -> dict:
     """Times soft value iteration + state visitations, single and batched.
 
@@ -64,12 +65,13 @@ def bench_planner(
       repeats: timed repetitions (median reported).
       imitation_occupancy: optional .npy of imitation's D [T+1, S] on the reference
         MDP (`imitation_solver.py --save-occupancy`), to report the max difference.
+      chunk: the batched planner's chunk (default: its own, by backend).
     """
     mdp, reward_np = imitation_reference_mdp()
     reward = jnp.asarray(reward_np, jnp.float32)
     single = jax.jit(_solve)
     vmapped = jax.jit(jax.vmap(_solve, in_axes=(None, 0)))
-    batched = jax.jit(lambda m, r: planning.soft_visitations_batched(m, r)[1])
+    batched = jax.jit(lambda m, r: planning.soft_visitations_batched(m, r, chunk=chunk)[1])
     rewards = jax.random.normal(jax.random.key(0), (tasks, mdp.num_states))
     t_single = median_seconds(lambda: single(mdp, reward), repeats=repeats * 5)
     t_batched = median_seconds(lambda: batched(mdp, rewards), repeats=repeats)
@@ -84,7 +86,8 @@ def bench_planner(
         "horizon": mdp.horizon,
         "dtype": "float32",
         "tasks_batched": tasks,
-        "chunk_batched": planning.CPU_CHUNK if jax.default_backend() == "cpu" else tasks,
+        "chunk_batched": min(tasks, chunk or (
+            planning.CPU_CHUNK if jax.default_backend() == "cpu" else tasks)),
         "median_ms_per_task_single": 1e3 * t_single,
         "median_ms_per_task_batched": 1e3 * t_batched / tasks,
         "median_ms_per_task_vmap": 1e3 * t_vmap / tasks,

@@ -17,7 +17,8 @@ def _bench_planner(args: argparse.Namespace) -> None:
     from jmandril import bench
 
     result = bench.bench_planner(
-        tasks=args.tasks, repeats=args.repeats, imitation_occupancy=args.imitation_occupancy
+        tasks=args.tasks, repeats=args.repeats, imitation_occupancy=args.imitation_occupancy,
+        chunk=args.chunk,
     )
     bench.print_result(result, args.json)
 
@@ -346,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--tasks", type=_at_least(1), default=1000, help="number of tasks sharing the dynamics"
     )
     planner.add_argument("--repeats", type=_at_least(1), default=20, help="timed repeats (median)")
+    planner.add_argument("--chunk", type=_at_least(1), default=None,
+                         help="tasks solved together by the batched planner (default: "
+                              "planning.CPU_CHUNK on a CPU, the whole batch elsewhere)")
     planner.add_argument(
         "--imitation-occupancy",
         default=None,
