@@ -442,3 +442,22 @@ def test_houses_ci_paired_differences_and_the_json_come_from_the_same_numbers():
     md = report.houses_markdown(tab)
     v = tab["dagger"]["unseen"]["TOTAL"]
     assert f"{v['mean']:.1f} [{v['ci_low']:.1f}, {v['ci_high']:.1f}]" in md
+
+
+def test_one_seed_success_intervals_stay_within_0_and_100():
+    # One seed takes the normal interval over environments, which can pass 100 where the
+    # successes sit near it (the expert's): the table clips it to what a rate can be.
+    rng = np.random.default_rng(0)
+    one = [_fake_houses_results(0, rng)]
+    one[0]["reference_tasks"]["test"]["expert"] = [1.0, 1.0, 1.0, 1.0, 1.0, 0.5]
+    one[0]["reference_tasks"]["test"]["zero_reward"] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.5]
+    tab = report.houses_table(one, list(M.METHODS) + ["expert", "zero_reward"])
+    expert, zero = tab["expert"]["test"]["TOTAL"], tab["zero_reward"]["test"]["TOTAL"]
+    mean, half = evaluate.mean_ci(100 * np.array([1.0] * 5 + [0.5]))
+    assert mean + half > 100 and mean - half > 0  # unclipped, the top would pass 100
+    assert expert["ci_high"] == 100.0 and 0 < expert["ci_low"] < expert["mean"]
+    assert zero["ci_low"] == 0.0 and zero["mean"] < zero["ci_high"] < 100
+    for name in M.METHODS:
+        for group in report.GROUPS:
+            c = tab[name]["test"][group]
+            assert 0 <= c["ci_low"] <= c["mean"] <= c["ci_high"] <= 100

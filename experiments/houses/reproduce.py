@@ -187,6 +187,8 @@ def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict,
     missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
     partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
                f"{planned} are in; {missing} still to run.**\n\n" if missing else "")
+    how = ("a two-level bootstrap over seeds and environments" if len(per_seed) > 1 else
+           "one seed: the normal interval over environments, clipped to [0, 100]")
     text = f"""# Houses results
 
 Regenerate this page: `{command}`.
@@ -195,7 +197,7 @@ Regenerate this page: `{command}`.
 {', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
 UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
-seeds (a two-level bootstrap), Table 5's layout; each method at the rate and step count
+seeds ({how}), Table 5's layout; each method at the rate and step count
 picked on the validation houses, among the grids of [protocol.md](../protocol.md), widened
 where a pick sat at an edge (steps per seed: {chosen[0]}; rates per seed: {chosen[1]}).
 

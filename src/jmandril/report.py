@@ -940,8 +940,9 @@ def _houses_matrix(per_seed: list[dict], name: str, split: str, group: str):
 
 def houses_table(per_seed: list[dict], names: list[str]) -> dict:
     """Mean success in % per split and group over environments x seeds, with a 95% CI
-    from the two-level bootstrap (`evaluate.interval`: resampling seeds and environments)
-    and each seed's mean.
+    from the two-level bootstrap (`evaluate.interval`: resampling seeds and environments;
+    with one seed its normal interval over environments, clipped to [0, 100] as a
+    success rate cannot leave it) and each seed's mean.
 
     Args:
       per_seed: each seed's Houses results (the same environments at every seed).
@@ -960,6 +961,7 @@ def houses_table(per_seed: list[dict], names: list[str]) -> dict:
                 if x is None:  # a group may be empty in a small evaluation
                     continue
                 mean, low, high = evaluate.interval(100.0 * x)
+                low, high = max(low, 0.0), min(high, 100.0)
                 out[name][split][group] = {
                     "mean": mean, "ci_low": low, "ci_high": high,
                     "per_seed": (100.0 * x.mean(1)).tolist(), "envs": int(x.shape[1])}
