@@ -356,6 +356,8 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     assert json.loads(headline.read_text()) == results["headline"]
     text = page.read_text()
     assert "Regenerate this page: `" in text and "--page" in text
+    lr, steps = results["chosen_lr"]["0"]["dagger"], results["chosen_steps"]["0"]["dagger"]
+    assert f"| DAgger | {lr:.3g}, {steps} steps |" in text  # the picks, a row per method
     assert results["table"]["mandril"]["test"]["TOTAL"]["mean"] is not None
     assert "| MandRIL (ours) |" in text and "TOTAL success against adaptation steps" in text
     assert "MandRIL minus each method" in text

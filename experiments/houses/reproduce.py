@@ -155,6 +155,17 @@ def _diff(v: dict) -> str:
     return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
 
 
+def _picks_table(steps: dict, rates: dict) -> str:
+    """A markdown table: a row per method, a column per seed, "rate, steps" in each."""
+    seeds = list(steps)
+    rows = [f"| method | {' | '.join(f'seed {s}' for s in seeds)} |",
+            "|---" * (len(seeds) + 1) + "|"]
+    for m in M.METHODS:
+        rows.append(f"| {report.HOUSES_NAMES[m]} | " + " | ".join(
+            f"{rates[s][m]}, {steps[s][m]} steps" for s in seeds) + " |")
+    return "\n".join(rows)
+
+
 def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict, dict],
                 paired: dict, out: Path, command: str, every_env: bool,
                 planned: list[int]) -> None:
@@ -199,7 +210,7 @@ UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
 learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
 seeds ({how}), Table 5's layout; each method at the rate and step count
 picked on the validation houses, among the grids of [protocol.md](../protocol.md), widened
-where a pick sat at an edge (steps per seed: {chosen[0]}; rates per seed: {chosen[1]}).
+where a pick sat at an edge (the picks are the last table).
 
 {md.rstrip()}
 {paper}
@@ -214,6 +225,10 @@ TOTAL success against adaptation steps (mean over seeds and environments):
 
 ![Houses success rates](houses_success.png)
 ![Houses success against adaptation steps](houses_adaptation.png)
+
+Each method's step size and step count, picked on the validation houses, per seed:
+
+{_picks_table(*chosen)}
 """
     write_text(page, text)
 
