@@ -360,4 +360,5 @@ __all__ = [
     "sample_trajectory",
     "sample_trajectories",
     "soft_visitations_batched",
+    "CPU_CHUNK",
 ]
