@@ -326,8 +326,11 @@ def test_soft_visitations_batched_rejects_wrong_shapes():
         planning.soft_visitations_batched(m, jnp.ones((2, 8)))
     with pytest.raises(AssertionError):
         planning.soft_visitations_batched(m, jnp.ones((2, 9, 7)))
-    with pytest.raises(ValueError, match="chunk must be a positive int"):
-        planning.soft_visitations_batched(m, jnp.ones((2, 9)), chunk=0)
+    for bad in (0, -3, 2.0, True):
+        with pytest.raises(ValueError, match="chunk must be a positive int"):
+            planning.soft_visitations_batched(m, jnp.ones((2, 9)), chunk=bad)
+    assert planning.batch_chunk(5, 2) == 2 and planning.batch_chunk(5, 64) == 5
+    assert planning.batch_chunk(5, np.int64(3)) == 3
 
 
 def test_vmap_over_a_batch_of_stochastic_mdps(tiny_stochastic):

@@ -82,5 +82,6 @@ def main() -> None:
     print(f"{'an IRL method':>15}: {cfg.adapt_steps} steps x ({cfg.val_tasks} x {grid}-"
           f"{grid + extra} rates + {test_envs}) runs ~ {lo:.0f}-{hi:.0f} min")
 
+
 if __name__ == "__main__":
     main()

@@ -86,8 +86,7 @@ def bench_planner(
         "horizon": mdp.horizon,
         "dtype": "float32",
         "tasks_batched": tasks,
-        "chunk_batched": min(tasks, chunk or (
-            planning.CPU_CHUNK if jax.default_backend() == "cpu" else tasks)),
+        "chunk_batched": planning.batch_chunk(tasks, chunk),
         "median_ms_per_task_single": 1e3 * t_single,
         "median_ms_per_task_batched": 1e3 * t_batched / tasks,
         "median_ms_per_task_vmap": 1e3 * t_vmap / tasks,

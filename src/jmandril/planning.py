@@ -269,6 +269,17 @@ def _push_forward_batch_last(mdp: TabularMDP, state_action: jax.Array) -> jax.Ar
 CPU_CHUNK = 128
 
 
+def batch_chunk(batch: int, chunk: int | None = None) -> int:
+    """The chunk `soft_visitations_batched` takes a batch of `batch` tasks in: `chunk`
+    (a positive int) if given, else `CPU_CHUNK` on the CPU backend and the whole batch
+    elsewhere; never more than the batch."""
+    if chunk is None:
+        chunk = CPU_CHUNK if jax.default_backend() == "cpu" else batch
+    if isinstance(chunk, bool) or not hasattr(chunk, "__index__") or chunk < 1:
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}.")  # ints, numpy's too
+    return min(chunk.__index__(), batch)
+
+
 def soft_visitations_batched(
     mdp: TabularMDP, rewards: jax.Array, *, chunk: int | None = None
 ) -> tuple[jax.Array, jax.Array]:
@@ -295,11 +306,8 @@ def soft_visitations_batched(
         chex.assert_shape(rewards, (None, num_states, num_actions))
         r = rewards.transpose(1, 2, 0)  # [S, A, B]
     batch = rewards.shape[0]
-    if chunk is None:
-        chunk = CPU_CHUNK if jax.default_backend() == "cpu" else batch
-    if not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be a positive int, got {chunk!r}.")
-    if chunk >= batch:
+    chunk = batch_chunk(batch, chunk)
+    if chunk == batch:
         values, visitations = _soft_visitations_batch_last(mdp, r)
         return values.transpose(2, 0, 1), visitations.transpose(2, 0, 1)
     pad = (-batch) % chunk
@@ -360,5 +368,6 @@ __all__ = [
     "sample_trajectory",
     "sample_trajectories",
     "soft_visitations_batched",
+    "batch_chunk",
     "CPU_CHUNK",
 ]
