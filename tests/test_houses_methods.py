@@ -295,6 +295,25 @@ def test_houses_config_errors_are_clear():
         M.load_eval("data/houses-cpu", "test", _cfg(), -1)
 
 
+def test_the_reproduce_command_refuses_a_bad_only_before_any_work(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "houses" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("houses_reproduce_only", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    where = ["--out", str(tmp_path / "out"), "--data", str(tmp_path / "data")]
+    cases = {("--only", "bc"): "--only keeps its part of each seed in --keep DIR",
+             ("--only", "bc,bcx", "--keep", str(tmp_path / "k")):
+                 "--only takes methods among mandril, pretrain, scratch, bc, dagger, got "
+                 "'bc,bcx'."}
+    for argv, message in cases.items():
+        with pytest.raises(SystemExit, match=message):
+            mod.main([*argv, *where])
+    assert list(tmp_path.iterdir()) == []  # no data generated, nothing written
+
+
 @pytest.mark.slow
 def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, capsys):
     import importlib.util
@@ -351,6 +370,13 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     measured = seed0["measured"]  # when, where and with which code
     assert f"Measured {measured['date']} on {measured['machine']}" in page.read_text()
     assert f"jmandril {seed0['code_version']}" in page.read_text()
+    # A baseline evaluated alone, elsewhere, and kept for the seed: the same numbers.
+    keep2 = tmp_path / "keep2"
+    assert mod.main([*argv[:2], "--out", str(tmp_path / "elsewhere"), *argv[4:],
+                     "--only", "bc", "--keep", str(keep2)]) == 0
+    alone = json.loads((keep2 / "seed0-parts" / "bc.json").read_text())["per"]
+    assert alone["splits"] == seed0["methods"]["bc"]["splits"]
+    assert sorted(p.name for p in keep2.iterdir()) == ["seed0-parts"]  # no seed is whole
     headline = tmp_path / "docs" / "houses.json"
     assert mod.main(argv + ["--json", str(headline)]) == 0
     assert json.loads(headline.read_text()) == results["headline"]

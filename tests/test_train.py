@@ -952,6 +952,77 @@ def test_an_evaluation_interrupted_within_a_method_resumes_where_it_stopped(tmp_
     np.testing.assert_array_equal(back["x"], value["x"])
 
 
+def test_an_evaluation_completes_entry_by_entry_on_different_machines(tmp_path):
+    # Machine 1 evaluates one baseline and keeps it; machine 2 (a fresh cache, the same
+    # kept parts) evaluates both: the kept one is read back, not recomputed.
+    grid = [0, 5, 50]
+    test = np.tile(np.linspace(9, 1, 51), (2, 1))
+    fam = _toy_family({0.1: (np.tile([9.0, 6.0, 4.0], (2, 1)), test, np.zeros((2, 51)))},
+                      grid)
+    calls, plain = [], fam.scoring.adapt
+
+    def adapt(method, *args, **kw):
+        calls.append(method)
+        return plain(method, *args, **kw)
+
+    fam = dataclasses.replace(fam, scoring=dataclasses.replace(
+        fam.scoring, adapt=adapt, baselines=("a", "b")))
+    a, b = (evaluate.Entry(n, n, config.Config()) for n in ("a", "b"))
+    far = tmp_path / "kept"
+    kw = dict(data_dir="", demos=[1], progress=False, kept_parts=str(far))
+    first = evaluate.evaluate_entries(fam, [a], cache=str(tmp_path / "m1"), **kw)
+    assert calls == ["a", "a"] and sorted(p.name for p in far.iterdir()) == ["a.json"]
+    calls.clear()
+    both = evaluate.evaluate_entries(fam, [a, b], cache=str(tmp_path / "m2"), **kw)
+    assert calls == ["b", "b"]  # a's validation and test come from the kept part
+    assert both["methods"]["a"] == json.loads(json.dumps(first["methods"]["a"]))
+    assert both["methods"]["a"]["code_version"] == evaluate._code_version()
+    assert sorted(p.name for p in far.iterdir()) == ["a.json", "b.json"]
+    # A part made with another key (here another seed) is not reused; a damaged one is
+    # refused in one line.
+    calls.clear()
+    evaluate.evaluate_entries(fam, [a], seed=3, cache=str(tmp_path / "m3"), **kw)
+    assert calls == ["a", "a"]
+    (far / "b.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"b.json is not readable JSON; remove it"):
+        evaluate.evaluate_entries(fam, [b], cache=str(tmp_path / "m4"), **kw)
+
+
+def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
+        tmp_path, monkeypatch):
+    trained, calls = [], []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        trained.append(Path(out).name)
+        return {f"best_{methods.VAL_KEY}": 7.0}
+
+    def fake_evaluate(runs, *, seed, only=None, kept_parts=None, **kw):
+        calls.append((seed, only, kept_parts))
+        Path(kept_parts).mkdir(parents=True, exist_ok=True)
+        (Path(kept_parts) / "x.json").write_text("{}")
+        return {**_fake_results(seed, shift=1.0), "runs": runs}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(evaluate, "evaluate_runs", fake_evaluate)
+    keep = tmp_path / "keep"
+    specs = [evaluate.RunSpec("mandril_expert", "mandril")]
+    kw = dict(data_dir="d", specs=specs, demos=[1, 2], keep=str(keep), progress=False)
+    # The baselines alone need no training; nothing is whole, so nothing is returned.
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], only=["scratch"],
+                             **kw)
+    assert got == [] and trained == []
+    assert calls == [(0, ["scratch"], str(keep / "seed0-parts"))]
+    assert not (keep / "seed0.json").exists()
+    # Elsewhere, the whole seed: its parts are read, and dropped once seed0.json is in.
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "b"), seeds=[0], **kw)
+    assert [r["seed"] for r in got] == [0] and trained == ["mandril_expert"]
+    assert calls[1] == (0, None, str(keep / "seed0-parts"))
+    assert (keep / "seed0.json").is_file() and not (keep / "seed0-parts").exists()
+    with pytest.raises(ValueError, match=r"only: no run or baseline named \['bcx'\]; "
+                                         r"choose from mandril_expert, scratch"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[1], only=["bcx"], **kw)
+
+
 def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     trained, evaluated = [], []
 

@@ -57,6 +57,11 @@ def main(argv=None) -> int:
                    help="keep each evaluated seed's results in DIR and reuse those found "
                         "there (e.g. docs/results/houses-seeds), so that the seeds can be "
                         "completed in parts on different machines")
+    p.add_argument("--only", default=None, metavar="METHODS",
+                   help="with --keep: evaluate only these comma-separated methods (e.g. "
+                        "bc,dagger, which need no training) at each seed not yet kept, and "
+                        "keep them in KEEP/seedN-parts; a later run without --only reuses "
+                        "them. Writes no page")
     p.add_argument("--small", action="store_true",
                    help="a smoke run: the small preset (data/houses-small, runs/houses-small) "
                         "and 20 meta-steps")
@@ -73,6 +78,12 @@ def main(argv=None) -> int:
                 check_output(path, "file", flag)
         if args.keep:
             check_output(args.keep, "dir", "--keep")
+        elif args.only is not None:
+            raise ValueError("--only keeps its part of each seed in --keep DIR; give --keep.")
+        only = None if args.only is None else [m for m in args.only.split(",") if m]
+        if only is not None and (not only or set(only) - set(M.METHODS)):
+            raise ValueError(f"--only takes methods among {', '.join(M.METHODS)}, got "
+                             f"{args.only!r}.")
     except (ValueError, PermissionError) as err:
         raise SystemExit(f"houses reproduce: error: {err}") from None
     cfg = config_lib.load(args.config, **overrides)
@@ -87,9 +98,15 @@ def main(argv=None) -> int:
     try:
         per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=str(out),
                                       seeds=seeds, eval_limit=args.eval_envs,
-                                      overrides=overrides, keep=args.keep or None)
+                                      overrides=overrides, keep=args.keep or None,
+                                      only=only)
     except (ValueError, PermissionError) as err:  # a kept file of another protocol, ...
         raise SystemExit(f"houses reproduce: error: {err}") from None
+    if args.only is not None:
+        print(f"{args.only} evaluated at the seeds not yet kept, and kept in "
+              f"{args.keep}/seedN-parts; run without --only to complete the seeds "
+              f"(houses reproduce took {time.perf_counter() - t0:.0f} s)")
+        return 0
     seeds = [r["seed"] for r in per_seed]  # with --keep: every seed that is in
     shown = list(M.METHODS) + ["expert", "zero_reward"]
     tab = report.houses_table(per_seed, shown)

@@ -15,6 +15,7 @@ import functools
 import json
 import os
 import platform
+import shutil
 import subprocess
 import time
 from collections import Counter
@@ -177,7 +178,7 @@ def load_entries(run_dirs: list[str], *, baselines: bool = True,
 def evaluate_entries(
     fam: family_lib.Family, entries: list[Entry], *, data_dir: str, demos: list[int],
     seed: int | None = None, eval_limit: int = 0, progress: bool = True,
-    cache: str | None = None,
+    cache: str | None = None, kept_parts: str | None = None,
 ) -> dict:
     """Adapts every entry on each test split's tasks for each number of demos, at the
     step size and step count picked on the validation split, per kind of metric.
@@ -188,6 +189,9 @@ def evaluate_entries(
       cache: a directory where each entry's finished results are kept and reused (by
         run, config, seed and demos), so an interrupted evaluation resumes. A change to
         jmandril's scoring is not detected: remove the directory after one.
+      kept_parts: a second such directory, of finished entries only (NAME.json, with
+        the same key), read where `cache` holds none and written as each entry
+        finishes: an evaluation then completes entry by entry on different machines.
 
     Returns:
       The results (JSON data): per method and split and demo count, each metric's
@@ -227,15 +231,20 @@ def evaluate_entries(
                "rates_tried": rates, "meta_val": {}}
         if sc.extend_edges:  # part of the protocol, so of the cache key
             per["edge_rule"] = {"extend": sc.extend_edges, "factor": EDGE_FACTOR}
-        part = None if cache is None else Path(cache) / f"{e.name.replace('/', '_')}.json"
-        if part is not None and part.is_file():
-            # An interrupted evaluation resumes method by method: a finished one's
-            # cell is reused when it was made from the same run, config, seed and demos.
-            kept = json.loads(part.read_text())
-            if kept.get("key") == _cache_key(per, s, demos, eval_limit):
-                results["methods"][e.name] = kept["per"]
-                bar.update(len(demos))
-                continue
+        stem = f"{e.name.replace('/', '_')}.json"
+        part = None if cache is None else Path(cache) / stem
+        far = None if kept_parts is None else Path(kept_parts) / stem
+        # An interrupted evaluation resumes method by method: a finished one's cell is
+        # reused when it was made from the same run, config, seed and demos.
+        done = _finished_part(part, per, s, demos, eval_limit)
+        if done is None:
+            done = _finished_part(far, per, s, demos, eval_limit)
+        if done is not None:
+            results["methods"][e.name] = done
+            if far is not None and not far.is_file():
+                write_json(far, {"key": _cache_key(per, s, demos, eval_limit), "per": done})
+            bar.update(len(demos))
+            continue
         for kind in kinds:
             per["chosen_steps" + _suffix(kind)], per["chosen_lr" + _suffix(kind)] = {}, {}
         for n in demos:
@@ -281,14 +290,33 @@ def evaluate_entries(
                           "  ".join(f"{sp}: {per['splits'][sp][str(n)][first][0]:6.2f}"
                                     for sp in tests))
             bar.update()
+        per["code_version"] = _code_version()  # a kept part may come from other code
         results["methods"][e.name] = per
+        for path in (far, part):
+            if path is not None:
+                write_json(path, {"key": _cache_key(per, s, demos, eval_limit), "per": per})
         if part is not None:
-            write_json(part, {"key": _cache_key(per, s, demos, eval_limit), "per": per})
             for piece in part.parent.glob(f"{part.stem}.*.json"):  # the method's pieces
                 piece.unlink()
     bar.close()
     results["seconds"] = time.perf_counter() - t0
     return results
+
+
+def _finished_part(path: Path | None, per: dict, seed: int, demos: list[int],
+                   eval_limit: int) -> dict | None:
+    """A finished entry's results kept at `path`, if made with the same key."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        kept = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise ValueError(f"{path} is not readable JSON; remove it to evaluate that entry "
+                         "again.") from None
+    if not isinstance(kept, dict) or kept.get("key") != _cache_key(per, seed, demos,
+                                                                     eval_limit):
+        return None
+    return kept["per"]
 
 
 def _validate(sc, e: Entry, val, n: int, grid, part, per: dict, seed: int, demos: list[int],
@@ -536,7 +564,8 @@ def evaluate_runs(
     baselines: bool = True, baseline_config: Config | None = None,
     adapt_lrs: list[float] | None = None, scratch_lrs: list[float] | None = None,
     seed: int | None = None, eval_limit: int = 0, progress: bool = True,
-    names: list[str] | None = None,
+    names: list[str] | None = None, only: list[str] | None = None,
+    kept_parts: str | None = None,
 ) -> dict:
     """Evaluates runs of one environment beside its baselines; writes OUT/results.json
     and OUT/results.csv, and returns the results.
@@ -545,6 +574,10 @@ def evaluate_runs(
       demos: demo counts (default: the family's `default_demos`, else the most each
         task offers: for Houses its 5).
       adapt_lrs, scratch_lrs: step-size grids that replace the configs' (None: keep).
+      only: evaluate these entries (by name) alone, a part of the evaluation, and
+        write no results files; each finished entry is kept in OUT/parts (and in
+        `kept_parts`), where a later call that evaluates them all finds it.
+      kept_parts: see `evaluate_entries`.
     """
     for name, rates in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs)):
         if rates is not None and (not rates or config_lib.bad_step_sizes(rates)):
@@ -558,6 +591,12 @@ def evaluate_runs(
              if v is not None}
     if grids:
         entries = [dataclasses.replace(e, cfg=e.cfg.replace(**grids)) for e in entries]
+    if only is not None:
+        unknown = sorted(set(only) - {e.name for e in entries})
+        if unknown or not only:
+            raise ValueError(f"nothing to evaluate by the name(s) {unknown or only}; the "
+                             f"entries are {', '.join(e.name for e in entries)}.")
+        entries = [e for e in entries if e.name in only]
     fam = family_lib.get(env)
     try:
         fam.read_manifest(data_dir)
@@ -571,8 +610,10 @@ def evaluate_runs(
             fam.scoring.load(data_dir, fam.scoring.val_split, entries[0].cfg, 0))]
     results = evaluate_entries(fam, entries, data_dir=data_dir, demos=demos, seed=seed,
                                eval_limit=eval_limit, progress=progress,
-                               cache=str(out / "parts"))
+                               cache=str(out / "parts"), kept_parts=kept_parts)
     results["runs"] = [str(r) for r in run_dirs]
+    if only is not None:  # a part: results files are for whole evaluations
+        return results
     write_json(out / "results.json", results)
     write_text(out / "results.csv", to_csv(results))
     return results
@@ -735,6 +776,7 @@ def reproduce(
     methods: list[str] | None = None, specs: list[RunSpec] | None = None,
     demos: list[int] | None = None, eval_limit: int = 0, overrides: dict | None = None,
     progress: bool = True, train_only: bool = False, keep: str | None = None,
+    only: list[str] | None = None,
 ) -> list[dict]:
     """Trains every run (`specs`, else one per method of the config's family) at each
     seed (default: the config's `seeds`) with `train_runs`, and evaluates each seed's
@@ -748,6 +790,11 @@ def reproduce(
     there instead of retraining the first seed's rates. The seeds returned are then
     every one of the config's seeds that is in, kept or computed, so that the pooled
     results grow as the parts come in.
+
+    Within a seed, each finished method's results are kept too, in KEEP/seedN-parts/
+    until the seed is whole. `only` (names of runs or baselines) trains and evaluates
+    those alone, a part of each seed not yet kept: the baselines, which need no
+    training, can then run on one machine and the rest on another.
     """
     base = config_lib.load(config, **(overrides or {}))
     fam = family_lib.get(base.env)
@@ -773,18 +820,33 @@ def reproduce(
                    out=out, config_name=config, progress=progress, tuned=tuned)
         return []
     names = [spec.name for spec in specs]
-    per_seed = []
+    if only is not None:
+        known = names + list(fam.scoring.baselines)
+        unknown = sorted(set(only) - set(known))
+        if unknown or not only:
+            raise ValueError(f"only: no run or baseline named {unknown or only}; choose "
+                             f"from {', '.join(known)}.")
+    done = {}  # seed -> its whole results
     for seed in seeds:  # each seed evaluated once trained, so that parts finish early
         if kept.get(seed) is not None:
             if progress:
                 print(f"seed {seed}: its results are kept in {keep_dir}; reusing them",
                       flush=True)
-            per_seed.append(kept[seed])
+            done[seed] = kept[seed]
             continue
-        runs = train_runs(base, specs, [seed], data_dir=data_dir, out=out,
+        parts = None if keep_dir is None else str(keep_dir / f"seed{seed}-parts")
+        todo = specs if only is None else [spec for spec in specs if spec.name in only]
+        runs = train_runs(base, todo, [seed], data_dir=data_dir, out=out,
                           config_name=config, progress=progress, tuned=tuned)
         root = Path(out) / f"seed{seed}"
         saved = root / "eval" / "results.json"
+        if only is not None:  # a part of this seed, kept until the rest comes in
+            evaluate_runs(runs[seed], names=[spec.name for spec in todo], data_dir=data_dir,
+                          out=str(root / "eval"), demos=demos,
+                          baseline_config=base.replace(seed=seed), seed=seed,
+                          eval_limit=eval_limit, progress=progress, only=list(only),
+                          kept_parts=parts)
+            continue
         if saved.is_file():
             results = json.loads(saved.read_text())
             if results.get("runs") != runs[seed] or results.get("demos") != (
@@ -795,7 +857,8 @@ def reproduce(
             results = evaluate_runs(runs[seed], names=names, data_dir=data_dir,
                                     out=str(root / "eval"), demos=demos,
                                     baseline_config=base.replace(seed=seed), seed=seed,
-                                    eval_limit=eval_limit, progress=progress)
+                                    eval_limit=eval_limit, progress=progress,
+                                    kept_parts=parts)
         if keep_dir:
             results.setdefault("measured", {}).setdefault("cpu", _cpu_model())  # evaluated here
             # Unsorted keys: the methods', splits' and demo counts' order is the tables'.
@@ -804,9 +867,11 @@ def reproduce(
             tuning = Path(out) / "tuning.json"
             if seed == first and tuning.is_file():
                 write_json(keep_dir / "tuning.json", json.loads(tuning.read_text()))
-        per_seed.append(results)
+            if Path(parts).is_dir():  # whole now: seedN.json holds every part
+                shutil.rmtree(parts)
+        done[seed] = results
+    per_seed = list(done.values())
     if keep_dir:  # pool every seed that is in, in the config's order, not only these
-        done = dict(zip(seeds, per_seed, strict=True))
         for s in base.train_seeds:
             if s not in done:
                 found = _kept(keep_dir / f"seed{s}.json", protocol)
