@@ -945,7 +945,7 @@ def test_an_evaluation_interrupted_within_a_method_resumes_where_it_stopped(tmp_
     assert [p.name for p in tmp_path.iterdir()] == ["toy.json"]
     # A kept piece comes back with its dtypes: float32 scores resume as float32.
     value = {"x": np.float32([1 / 3, 2.5]), "d": np.array([True, False])}
-    args = (tmp_path / "m.json", "p", {"run": None, "method": "m", "config": {}}, 0, [1], 0)
+    args = ([tmp_path / "m.json"], "p", {"run": None, "method": "m", "config": {}}, 0, [1], 0)
     evaluate._piece(*args, lambda: value)
     back = evaluate._piece(*args, lambda: 1 / 0)  # not recomputed
     assert {k: v.dtype for k, v in back.items()} == {"x": np.float32, "d": np.bool_}
@@ -986,6 +986,27 @@ def test_an_evaluation_completes_entry_by_entry_on_different_machines(tmp_path):
     (far / "b.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"b.json is not readable JSON; remove it"):
         evaluate.evaluate_entries(fam, [b], cache=str(tmp_path / "m4"), **kw)
+    # Within a method too: b killed after its validation on one machine resumes from
+    # there on another, and the pieces go once b is whole.
+    (far / "b.json").unlink()
+    calls.clear()
+
+    def killed_adapt(method, *args, split_index, **kw):
+        calls.append(method)
+        if split_index >= 0:
+            raise KeyboardInterrupt  # killed when the test split began
+        return plain(method, *args, split_index=split_index, **kw)
+
+    killed = dataclasses.replace(fam, scoring=dataclasses.replace(fam.scoring,
+                                                                  adapt=killed_adapt))
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate_entries(killed, [b], cache=str(tmp_path / "m5"), **kw)
+    assert sorted(p.name for p in far.iterdir()) == ["a.json", "b.val-1-0.1.json"]
+    calls.clear()
+    again = evaluate.evaluate_entries(fam, [b], cache=str(tmp_path / "m6"), **kw)
+    assert calls == ["b"]  # the test split alone
+    assert again["methods"]["b"]["splits"] == both["methods"]["b"]["splits"]
+    assert sorted(p.name for p in far.iterdir()) == ["a.json", "b.json"]
 
 
 def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(

@@ -245,6 +245,7 @@ def evaluate_entries(
                 write_json(far, {"key": _cache_key(per, s, demos, eval_limit), "per": done})
             bar.update(len(demos))
             continue
+        homes = [path for path in (part, far) if path is not None]  # where pieces are kept
         for kind in kinds:
             per["chosen_steps" + _suffix(kind)], per["chosen_lr" + _suffix(kind)] = {}, {}
         for n in demos:
@@ -255,8 +256,8 @@ def evaluate_entries(
                 # Only the picking metrics are needed on validation, at the family's
                 # step counts (None: every step).
                 grid = sc.score_grid(e.method, e.cfg)
-                validate_at = functools.partial(_validate, sc, e, val, n, grid, part, per, s,
-                                                demos, eval_limit)
+                validate_at = functools.partial(_validate, sc, e, val, n, grid, homes, per,
+                                                s, demos, eval_limit)
                 curves = {lr: validate_at(lr) for lr in rates}
                 if sc.extend_edges:
                     curves = _extend_at_edges(curves, validate_at, sc, sign, kinds[0])
@@ -279,7 +280,7 @@ def evaluate_entries(
                 per["chosen_steps" + _suffix(kind)][str(n)] = step
             for j, (split, data) in enumerate(tests.items()):
                 per["splits"].setdefault(split, {})[str(n)] = _piece(
-                    part, f"{split}-{n}", per, s, demos, eval_limit,
+                    homes, f"{split}-{n}", per, s, demos, eval_limit,
                     functools.partial(_score_split, sc, e, data, n, picked, s, j, rates),
                     arrays=False)
             if progress:
@@ -295,8 +296,8 @@ def evaluate_entries(
         for path in (far, part):
             if path is not None:
                 write_json(path, {"key": _cache_key(per, s, demos, eval_limit), "per": per})
-        if part is not None:
-            for piece in part.parent.glob(f"{part.stem}.*.json"):  # the method's pieces
+        for home in homes:
+            for piece in home.parent.glob(f"{home.stem}.*.json"):  # the method's pieces
                 piece.unlink()
     bar.close()
     results["seconds"] = time.perf_counter() - t0
@@ -319,38 +320,51 @@ def _finished_part(path: Path | None, per: dict, seed: int, demos: list[int],
     return kept["per"]
 
 
-def _validate(sc, e: Entry, val, n: int, grid, part, per: dict, seed: int, demos: list[int],
-              eval_limit: int, lr: float) -> dict:
+def _validate(sc, e: Entry, val, n: int, grid, homes, per: dict, seed: int,
+              demos: list[int], eval_limit: int, lr: float) -> dict:
     """One step size's validation curves (kept as a piece: see `_piece`)."""
-    return _piece(part, f"val-{n}-{lr!r}", per, seed, demos, eval_limit, functools.partial(
+    return _piece(homes, f"val-{n}-{lr!r}", per, seed, demos, eval_limit, functools.partial(
         sc.adapt, e.method, e.cfg, e.params, val, num_demos=n, lr=lr, seed=seed,
         split_index=-1, test_only=True, **({} if grid is None else {"score_steps": grid})))
 
 
-def _piece(part: Path | None, name: str, per: dict, seed: int, demos: list[int],
+def _piece(homes: list[Path], name: str, per: dict, seed: int, demos: list[int],
            eval_limit: int, compute, arrays: bool = True):
-    """`compute()`, kept beside the method's part as PART.NAME.json until the method is
-    done, so that an evaluation interrupted within a method (a validation step size, a
-    test split) resumes there. arrays: the value is {key: array} (dtypes kept exactly);
+    """`compute()`, kept beside the method's part (each of `homes`, the local cache and
+    the kept parts) as PART.NAME.json until the method is done, so that an evaluation
+    interrupted within a method (a validation step size, a test split) resumes there,
+    on this machine or another. arrays: the value is {key: array} (dtypes kept exactly);
     otherwise it is JSON already (a split's cell)."""
-    if part is None:
-        return compute()
-    path = part.with_name(f"{part.stem}.{name}.json")
     key = _cache_key(per, seed, demos, eval_limit)
-    if path.is_file():
-        kept = json.loads(path.read_text())
-        if kept.get("key") == key:
+    paths = [home.with_name(f"{home.stem}.{name}.json") for home in homes]
+    for path in paths:
+        if not path.is_file():
+            continue
+        try:
+            kept = json.loads(path.read_text())
+        except (OSError, ValueError):
+            raise ValueError(f"{path} is not readable JSON; remove it to compute that piece "
+                             "again.") from None
+        if isinstance(kept, dict) and kept.get("key") == key:
             if not arrays:
-                return kept["value"]
-            return {k: np.asarray(v, dtype=kept["dtypes"][k]) for k, v in kept["value"].items()}
+                value = kept["value"]
+            else:
+                value = {k: np.asarray(v, dtype=kept["dtypes"][k])
+                         for k, v in kept["value"].items()}
+            for other in paths:  # found elsewhere: kept here too
+                if not other.is_file():
+                    write_json(other, kept)
+            return value
     value = compute()
     if arrays:
         value = {k: np.asarray(v) for k, v in value.items()}
-        write_json(path, {"key": key, "value": {k: v.tolist() for k, v in value.items()},
-                          "dtypes": {k: v.dtype.str for k, v in value.items()}})
+        kept = {"key": key, "value": {k: v.tolist() for k, v in value.items()},
+                "dtypes": {k: v.dtype.str for k, v in value.items()}}
     else:
         value = json.loads(json.dumps(value))
-        write_json(path, {"key": key, "value": value})
+        kept = {"key": key, "value": value}
+    for path in paths:
+        write_json(path, kept)
     return value
 
 
