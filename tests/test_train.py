@@ -983,6 +983,11 @@ def test_an_evaluation_completes_entry_by_entry_on_different_machines(tmp_path):
     calls.clear()
     evaluate.evaluate_entries(fam, [a], seed=3, cache=str(tmp_path / "m3"), **kw)
     assert calls == ["a", "a"]
+    # A run entered for its kept part alone, where none matches: one line.
+    gone = evaluate.Entry("m", "mandril", config.Config(), run="elsewhere/m")
+    with pytest.raises(ValueError, match=r"does not hold m's evaluation as this one would "
+                                         r"make it .*; remove it to train and evaluate m"):
+        evaluate.evaluate_entries(fam, [gone], cache=str(tmp_path / "m7"), **kw)
     (far / "b.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"b.json is not readable JSON; remove it"):
         evaluate.evaluate_entries(fam, [b], cache=str(tmp_path / "m4"), **kw)
@@ -1017,8 +1022,13 @@ def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
         trained.append(Path(out).name)
         return {f"best_{methods.VAL_KEY}": 7.0}
 
-    def fake_evaluate(runs, *, seed, only=None, kept_parts=None, **kw):
+    def fake_evaluate(runs, *, seed, only=None, kept_parts=None, unloaded=None, **kw):
         calls.append((seed, only, kept_parts))
+        if seed == 1:
+            cfg1 = config.load("cpu").replace(seed=1)
+            assert runs == ["elsewhere/m"] and list(unloaded) == ["elsewhere/m"]
+            assert unloaded["elsewhere/m"][0] == "mandril"
+            assert unloaded["elsewhere/m"][1].to_json() == cfg1.to_json()
         Path(kept_parts).mkdir(parents=True, exist_ok=True)
         (Path(kept_parts) / "x.json").write_text("{}")
         return {**_fake_results(seed, shift=1.0), "runs": runs}
@@ -1042,6 +1052,21 @@ def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
     with pytest.raises(ValueError, match=r"only: no run or baseline named \['bcx'\]; "
                                          r"choose from mandril_expert, scratch"):
         evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[1], only=["bcx"], **kw)
+    # A run whose evaluation is kept whole is not trained again: it is entered by its
+    # kept run and config, and the evaluation reads its part.
+    cfg = config.load("cpu").replace(seed=1)
+    (keep / "seed1-parts").mkdir()
+    (keep / "seed1-parts" / "mandril_expert.json").write_text(json.dumps(
+        {"key": {}, "per": {"run": "elsewhere/m", "method": "mandril",
+                            "config": cfg.to_json()}}))
+    trained.clear()
+    evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    assert trained == [] and calls[-1][0] == 1
+    (keep / "seed1.json").unlink()
+    (keep / "seed1-parts").mkdir()
+    (keep / "seed1-parts" / "mandril_expert.json").write_text("{}")
+    with pytest.raises(ValueError, match="mandril_expert.json is not a kept evaluation"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "e"), seeds=[1], **kw)
 
 
 def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):

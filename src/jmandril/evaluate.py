@@ -145,16 +145,20 @@ def _best_mean_ci(curve: np.ndarray, higher: bool) -> tuple[float, float]:
 
 def load_entries(run_dirs: list[str], *, baselines: bool = True,
                  baseline_config: Config | None = None, names: list[str] | None = None,
+                 unloaded: dict[str, tuple[str, Config]] | None = None,
                  ) -> tuple[str, list[Entry]]:
     """The runs' best checkpoints (named `names`, else by method), and the family's
     baselines (with `baseline_config`, else the first run's config); returns the runs'
-    env and the entries."""
+    env and the entries. `unloaded` {run: (method, config)}: runs whose evaluation is
+    kept already (`evaluate_entries`' kept_parts), entered without their checkpoint."""
     from jmandril import train as train_lib
 
     twice = sorted(run for run, k in Counter(map(str, run_dirs)).items() if k > 1)
     if twice:
         raise ValueError(f"run directories given more than once: {twice}.")
-    loaded = [(run, *train_lib.load_params(run, "best")) for run in run_dirs]
+    unloaded = unloaded or {}
+    loaded = [(run, *unloaded[str(run)], None) if str(run) in unloaded
+              else (run, *train_lib.load_params(run, "best")) for run in run_dirs]
     envs = sorted({cfg.env for _, _, cfg, _ in loaded})
     if len(envs) > 1:
         raise ValueError(f"the runs are of several environments ({', '.join(envs)}); "
@@ -245,6 +249,10 @@ def evaluate_entries(
                 write_json(far, {"key": _cache_key(per, s, demos, eval_limit), "per": done})
             bar.update(len(demos))
             continue
+        if e.run is not None and e.params is None:  # entered for its kept part alone
+            raise ValueError(f"{far or part} does not hold {e.name}'s evaluation as this one "
+                             f"would make it (run, config, seed or demos differ); remove it "
+                             f"to train and evaluate {e.name} again.")
         homes = [path for path in (part, far) if path is not None]  # where pieces are kept
         for kind in kinds:
             per["chosen_steps" + _suffix(kind)], per["chosen_lr" + _suffix(kind)] = {}, {}
@@ -579,7 +587,7 @@ def evaluate_runs(
     adapt_lrs: list[float] | None = None, scratch_lrs: list[float] | None = None,
     seed: int | None = None, eval_limit: int = 0, progress: bool = True,
     names: list[str] | None = None, only: list[str] | None = None,
-    kept_parts: str | None = None,
+    kept_parts: str | None = None, unloaded: dict[str, tuple[str, Config]] | None = None,
 ) -> dict:
     """Evaluates runs of one environment beside its baselines; writes OUT/results.json
     and OUT/results.csv, and returns the results.
@@ -591,7 +599,7 @@ def evaluate_runs(
       only: evaluate these entries (by name) alone, a part of the evaluation, and
         write no results files; each finished entry is kept in OUT/parts (and in
         `kept_parts`), where a later call that evaluates them all finds it.
-      kept_parts: see `evaluate_entries`.
+      kept_parts: see `evaluate_entries`; unloaded: see `load_entries`.
     """
     for name, rates in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs)):
         if rates is not None and (not rates or config_lib.bad_step_sizes(rates)):
@@ -600,7 +608,7 @@ def evaluate_runs(
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; give a directory for the results.")
     env, entries = load_entries(run_dirs, baselines=baselines, baseline_config=baseline_config,
-                                names=names)
+                                names=names, unloaded=unloaded)
     grids = {k: tuple(v) for k, v in (("adapt_lrs", adapt_lrs), ("scratch_lrs", scratch_lrs))
              if v is not None}
     if grids:
@@ -735,6 +743,25 @@ def check_tuning(tuning: dict, specs: list[RunSpec], first: int, source: str) ->
     return tuning
 
 
+def _kept_runs(parts: str, specs: list[RunSpec]) -> dict[str, tuple[str, str, Config]]:
+    """{spec name: (run, method, config)} of the specs whose evaluation is kept whole in
+    `parts` (NAME.json); `evaluate_entries` checks that each still matches."""
+    out = {}
+    for spec in specs:
+        path = Path(parts) / f"{spec.name}.json"
+        if not path.is_file():
+            continue
+        try:
+            per = json.loads(path.read_text())["per"]
+            run, method, raw = per["run"], per["method"], per["config"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ValueError(f"{path} is not a kept evaluation (unreadable, or no run and "
+                             "config); remove it to evaluate that method again.") from None
+        if run is not None:
+            out[spec.name] = (run, method, config_lib.from_dict(raw, source=str(path)))
+    return out
+
+
 def _protocol(config: str, base: Config, specs: list[RunSpec], demos: list[int] | None,
               eval_limit: int) -> dict:
     """What a kept seed's results were made with; a later run reuses them only if equal."""
@@ -850,29 +877,36 @@ def reproduce(
             continue
         parts = None if keep_dir is None else str(keep_dir / f"seed{seed}-parts")
         todo = specs if only is None else [spec for spec in specs if spec.name in only]
-        runs = train_runs(base, todo, [seed], data_dir=data_dir, out=out,
-                          config_name=config, progress=progress, tuned=tuned)
+        # A run whose evaluation is kept whole needs no training (nor its checkpoint).
+        unloaded = _kept_runs(parts, todo) if parts else {}
+        runs = train_runs(base, [spec for spec in todo if spec.name not in unloaded], [seed],
+                          data_dir=data_dir, out=out, config_name=config, progress=progress,
+                          tuned=tuned)[seed]
+        trained = iter(runs)
+        runs = [unloaded[spec.name][0] if spec.name in unloaded else next(trained)
+                for spec in todo]
+        unloaded = {run: (method, cfg) for run, method, cfg in unloaded.values()}
         root = Path(out) / f"seed{seed}"
         saved = root / "eval" / "results.json"
         if only is not None:  # a part of this seed, kept until the rest comes in
-            evaluate_runs(runs[seed], names=[spec.name for spec in todo], data_dir=data_dir,
+            evaluate_runs(runs, names=[spec.name for spec in todo], data_dir=data_dir,
                           out=str(root / "eval"), demos=demos,
                           baseline_config=base.replace(seed=seed), seed=seed,
                           eval_limit=eval_limit, progress=progress, only=list(only),
-                          kept_parts=parts)
+                          kept_parts=parts, unloaded=unloaded)
             continue
         if saved.is_file():
             results = json.loads(saved.read_text())
-            if results.get("runs") != runs[seed] or results.get("demos") != (
+            if results.get("runs") != runs or results.get("demos") != (
                     demos or results["demos"]):
                 raise ValueError(f"{saved} holds another evaluation (runs or demos differ); "
                                  "remove it or choose another --out.")
         else:
-            results = evaluate_runs(runs[seed], names=names, data_dir=data_dir,
+            results = evaluate_runs(runs, names=names, data_dir=data_dir,
                                     out=str(root / "eval"), demos=demos,
                                     baseline_config=base.replace(seed=seed), seed=seed,
                                     eval_limit=eval_limit, progress=progress,
-                                    kept_parts=parts)
+                                    kept_parts=parts, unloaded=unloaded)
         if keep_dir:
             results.setdefault("measured", {}).setdefault("cpu", _cpu_model())  # evaluated here
             # Unsorted keys: the methods', splits' and demo counts' order is the tables'.
