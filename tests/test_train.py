@@ -1343,6 +1343,8 @@ def test_bad_command_line_values_get_one_line_and_exit_status_2(data_dir, tmp_pa
         ("data", "spriteworld", "--out", str(tmp_path / "d"), "--demos", "0"):
             "--demos: must be an int >= 1",
         ("bench", "meta-step", "--tasks", "0"): "--tasks: must be an int >= 1",
+        ("bench", "meta-step", "--widths", "64,64,32"):
+            "--widths: takes four comma-separated ints >= 1, got '64,64,32'",
         ("bench", "planner", "--chunk", "0"): "--chunk: must be an int >= 1",
         ("train", "--method", "mandril"): "required: --out",
         ("train", "--method", "bc", "--out", str(tmp_path / "r")): "invalid choice",

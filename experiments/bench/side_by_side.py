@@ -6,7 +6,9 @@ rounds on one machine, and prints the ratios (the only figures that survive nois
 
 Each round runs the peer in its own process, then jmandril in its own process (so
 neither warms the other's caches), and reports peer_time / jmandril_time per round
-and the median over rounds. Use --cases to pick planner, meta-step-1, meta-step-3.
+and the median over rounds. Use --cases to pick planner, meta-step-1, meta-step-3
+(the paper CNN), cpu-meta-step-1, cpu-meta-step-3 (the cpu config's CNN, 64-64-32-32;
+the peer's widths replaced by torch_peer_widths.py).
 """
 
 from __future__ import annotations
@@ -48,9 +50,18 @@ def _planner_round(peer_python: str, tmp: str) -> dict:
     }
 
 
-def _meta_step_round(peer_python: str, inner_steps: int, tasks: int) -> dict:
+CPU_WIDTHS = "64,64,32,32"  # the cpu config's CNN (configs/cpu.json)
+
+
+def _meta_step_round(peer_python: str, inner_steps: int, tasks: int,
+                     widths: str | None = None) -> dict:
     args = ["--tasks", str(tasks), "--inner-steps", str(inner_steps), "--json"]
-    peer = _run_json([peer_python, str(PEERS / "torch_mandril_step.py")] + args)
+    if widths is None:
+        peer = _run_json([peer_python, str(PEERS / "torch_mandril_step.py")] + args)
+    else:  # the same peer, its CNN's widths replaced (torch_peer_widths.py)
+        shim = pathlib.Path(__file__).with_name("torch_peer_widths.py")
+        peer = _run_json([peer_python, str(shim), "--widths", widths] + args)
+        args = args + ["--widths", widths]
     ours = _run_json(JMANDRIL + ["bench", "meta-step"] + args)
     peer_s = peer.get("median_s", peer.get("median_seconds"))
     return {"torch_s": peer_s, "jmandril_s": ours["median_s"],
@@ -74,11 +85,14 @@ def main(argv: list[str] | None = None) -> None:
             for i in range(args.rounds):
                 if case == "planner":
                     r = _planner_round(args.peer_python, tmp)
-                elif case.startswith("meta-step-"):
+                elif case in ("meta-step-1", "meta-step-3", "cpu-meta-step-1",
+                              "cpu-meta-step-3"):
                     r = _meta_step_round(args.peer_python, int(case.rsplit("-", 1)[1]),
-                                         args.tasks)
+                                         args.tasks,
+                                         CPU_WIDTHS if case.startswith("cpu-") else None)
                 else:
-                    sys.exit(f"unknown case {case!r}: use planner, meta-step-1, meta-step-3")
+                    sys.exit(f"unknown case {case!r}: use planner, meta-step-1, meta-step-3, "
+                             "cpu-meta-step-1, cpu-meta-step-3")
                 print(json.dumps({"case": case, "round": i, **r}), flush=True)
                 rounds.append(r)
             summary[case] = {k: statistics.median(r[k] for r in rounds) for k in rounds[0]}

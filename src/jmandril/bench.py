@@ -118,7 +118,8 @@ def bench_meta_step(
     task_map: str = "unroll", widths=(256, 128, 64, 64), first_order: bool = False,
     chunk: int | None = 4,
 ) -> dict:
-    """Times one full MandRIL meta-gradient with the paper CNN on RGB 80x80 input.
+    """Times one full MandRIL meta-gradient with the Table 2 CNN (hidden `widths`; the
+    paper's by default) on RGB 80x80 input.
 
     The same computation as shared/peers/torch_mandril_step.py: random images and
     demo states, beta = 1e-3, the second-order gradient of the mean outer loss.
@@ -155,7 +156,7 @@ def bench_meta_step(
         "impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
         "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
         "demos": demos, "task_map": task_map, "chunk": chunk, "first_order": first_order,
-        "compile_s": compile_s,
+        "widths": list(widths), "compile_s": compile_s,
         "median_s": median_seconds(lambda: grad(params, batch), repeats=repeats, warmup=0),
     }
 

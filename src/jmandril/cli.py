@@ -123,7 +123,8 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
         for k in args.inner_steps:
             result = bench.bench_meta_step_devices(
                 counts, tasks=args.tasks, inner_steps=k, demos=args.demos,
-                repeats=args.repeats, task_map=args.task_map, chunk=args.chunk)
+                repeats=args.repeats, task_map=args.task_map, chunk=args.chunk,
+                widths=args.widths)
             bench.print_result(result, args.json)
         return
     from jmandril import bench
@@ -131,7 +132,7 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
     for k in args.inner_steps:
         result = bench.bench_meta_step(tasks=args.tasks, inner_steps=k, demos=args.demos,
                                        repeats=args.repeats, task_map=args.task_map,
-                                       chunk=args.chunk or None)
+                                       chunk=args.chunk or None, widths=args.widths)
         bench.print_result(result, args.json)
 
 
@@ -335,6 +336,20 @@ def _at_least(low: int):
     return parse
 
 
+def _widths(text: str) -> tuple[int, ...]:
+    """An argparse type: the reward CNN's four hidden widths, e.g. 64,64,32,32."""
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        widths = ()
+    if len(widths) != 4 or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"takes four comma-separated ints >= 1, got {text!r}")
+    return widths
+
+
+_widths.__name__ = "widths"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="jmandril", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -430,6 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     meta.add_argument("--inner-steps", type=_at_least(1), nargs="+", default=[1],
                       help="inner SGD steps (one benchmark per value)")
     meta.add_argument("--demos", type=_at_least(1), default=1, help="demos per task")
+    meta.add_argument("--widths", type=_widths, default=(256, 128, 64, 64),
+                      help="the CNN's four hidden widths (the cpu config's: 64,64,32,32)")
     meta.add_argument("--repeats", type=_at_least(1), default=5, help="timed repeats (median)")
     meta.add_argument("--task-map", default="unroll", choices=["unroll", "vmap", "map"],
                       help="how tasks are batched (`parallel.map_tasks`)")
