@@ -1134,6 +1134,19 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="holds no pick of 'lstm'"):
         evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
     assert trained == []
+    # Damaged files are refused in one line too: the tuning, a seed's saved evaluation.
+    (keep / "tuning.json").write_text("{not json")
+    with pytest.raises(ValueError, match="tuning.json is not readable JSON; remove it to "
+                                         "tune again"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    (keep / "tuning.json").write_text(json.dumps({**tuning, "lstm": {
+        **tuning["lstm"], "picked": 1.5e-3}}))
+    saved = tmp_path / "f" / "seed1" / "eval" / "results.json"
+    saved.parent.mkdir(parents=True)
+    saved.write_text("[1, 2")
+    with pytest.raises(ValueError, match="results.json is not readable JSON; remove it to "
+                                         "evaluate that seed again"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "f"), seeds=[1], **kw)
 
 
 def test_a_partial_page_says_which_seeds_are_still_out(tmp_path):

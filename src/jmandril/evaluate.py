@@ -312,16 +312,28 @@ def evaluate_entries(
     return results
 
 
+def _read_kept(path: Path, what: str, remedy: str, *fields: str):
+    """The JSON kept at `path`, and the values of `fields` inside it (each a key path
+    "a/b"); one-line ValueError naming `what` it should be and the `remedy`."""
+    try:
+        kept = json.loads(path.read_text())
+        values = []
+        for field in fields:
+            value = kept
+            for k in field.split("/"):
+                value = value[k]
+            values.append(value)
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ValueError(f"{path} is not {what}; remove it to {remedy}.") from None
+    return (kept, *values) if fields else kept
+
+
 def _finished_part(path: Path | None, per: dict, seed: int, demos: list[int],
                    eval_limit: int) -> dict | None:
     """A finished entry's results kept at `path`, if made with the same key."""
     if path is None or not path.is_file():
         return None
-    try:
-        kept = json.loads(path.read_text())
-    except (OSError, ValueError):
-        raise ValueError(f"{path} is not readable JSON; remove it to evaluate that entry "
-                         "again.") from None
+    kept = _read_kept(path, "readable JSON", "evaluate that entry again")
     if not isinstance(kept, dict) or kept.get("key") != _cache_key(per, seed, demos,
                                                                      eval_limit):
         return None
@@ -348,11 +360,7 @@ def _piece(homes: list[Path], name: str, per: dict, seed: int, demos: list[int],
     for path in paths:
         if not path.is_file():
             continue
-        try:
-            kept = json.loads(path.read_text())
-        except (OSError, ValueError):
-            raise ValueError(f"{path} is not readable JSON; remove it to compute that piece "
-                             "again.") from None
+        kept = _read_kept(path, "readable JSON", "compute that piece again")
         if isinstance(kept, dict) and kept.get("key") == key:
             if not arrays:
                 value = kept["value"]
@@ -751,12 +759,9 @@ def _kept_runs(parts: str, specs: list[RunSpec]) -> dict[str, tuple[str, str, Co
         path = Path(parts) / f"{spec.name}.json"
         if not path.is_file():
             continue
-        try:
-            per = json.loads(path.read_text())["per"]
-            run, method, raw = per["run"], per["method"], per["config"]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise ValueError(f"{path} is not a kept evaluation (unreadable, or no run and "
-                             "config); remove it to evaluate that method again.") from None
+        _, run, method, raw = _read_kept(
+            path, "a kept evaluation (unreadable, or no run and config)",
+            "evaluate that method again", "per/run", "per/method", "per/config")
         if run is not None:
             out[spec.name] = (run, method, config_lib.from_dict(raw, source=str(path)))
     return out
@@ -791,12 +796,8 @@ def _kept(path: Path, protocol: dict) -> dict | None:
     """A seed's results kept at `path` by an earlier run, if they match `protocol`."""
     if not path.is_file():
         return None
-    try:
-        kept = json.loads(path.read_text())
-        stored = kept["protocol"]
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ValueError(f"{path} is not a kept seed's results (unreadable or no "
-                         "protocol); remove it to recompute that seed.") from None
+    kept, stored = _read_kept(path, "a kept seed's results (unreadable or no protocol)",
+                              "recompute that seed", "protocol")
     stored = json.loads(json.dumps(stored))  # the same normal form as the new protocol
     new = json.loads(json.dumps(protocol))
     differ = sorted(k for k in new if k != "config" and stored.get(k) != new[k])
@@ -851,10 +852,7 @@ def reproduce(
     if keep_dir and (keep_dir / "tuning.json").is_file() and first not in [
             s for s in seeds if kept.get(s) is None]:
         path = keep_dir / "tuning.json"
-        try:
-            tuned = json.loads(path.read_text())
-        except (OSError, ValueError):
-            raise ValueError(f"{path} is not readable JSON; remove it to tune again.") from None
+        tuned = _read_kept(path, "readable JSON", "tune again")
         tuned = check_tuning(tuned, specs, first, str(path))
     if train_only:
         train_runs(base, specs, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
@@ -896,9 +894,9 @@ def reproduce(
                           kept_parts=parts, unloaded=unloaded)
             continue
         if saved.is_file():
-            results = json.loads(saved.read_text())
-            if results.get("runs") != runs or results.get("demos") != (
-                    demos or results["demos"]):
+            results = _read_kept(saved, "readable JSON", "evaluate that seed again")
+            if not isinstance(results, dict) or results.get("runs") != runs or (
+                    demos and results.get("demos") != demos):
                 raise ValueError(f"{saved} holds another evaluation (runs or demos differ); "
                                  "remove it or choose another --out.")
         else:
