@@ -1,6 +1,9 @@
 """The benchmarks' plumbing: what they time is what they say (no figure is checked)."""
 
 import importlib.util
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,16 +13,17 @@ from jmandril import bench
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _shim():
-    path = ROOT / "experiments" / "bench" / "torch_peer_widths.py"
-    spec = importlib.util.spec_from_file_location("torch_peer_widths", path)
+def _module(name: str):
+    """experiments/bench/NAME.py, imported."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / "bench" /
+                                                  f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
 def test_the_peer_shim_changes_the_cnn_widths_and_nothing_else():
-    mod = _shim()
+    mod = _module("torch_peer_widths")
     if not mod.PEER.is_file():
         pytest.skip(f"the PyTorch peer is not at {mod.PEER}")
     text = mod.PEER.read_text()
@@ -43,3 +47,29 @@ def test_the_meta_step_benchmark_times_the_cnn_it_is_given():
     result = bench.bench_meta_step(tasks=2, widths=(8, 8, 4, 4), repeats=1, chunk=2)
     assert result["widths"] == [8, 8, 4, 4] and result["tasks"] == 2
     assert result["median_s"] > 0 and result["compile_s"] > 0
+
+
+def test_side_by_side_reads_each_process_peak_memory_apart(tmp_path):
+    # A child's peak starts at its launcher's resident memory (Linux carries it over
+    # exec), so the launcher here is as light as side_by_side itself, not this pytest.
+    grow = ("import json, os; b = bytearray({n} << 20); b[::4096] = b'x' * len(b[::4096]); "
+            "print('noise'); print(json.dumps({{'mb': {n}, 'cache': "
+            "os.environ.get('JMANDRIL_COMPILE_CACHE')}}))")
+    launcher = tmp_path / "launch.py"
+    launcher.write_text(
+        "import json, sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'experiments' / 'bench')!r})\n"
+        "import side_by_side as m\n"
+        "env = {'JMANDRIL_COMPILE_CACHE': 'c'}\n"
+        "runs = [m._run_json([sys.executable, '-c', sys.argv[1].format(n=n)], env)\n"
+        "        for n in (300, 60)]\n"
+        "print(json.dumps(runs))\n")
+    out = subprocess.run([sys.executable, str(launcher), grow], capture_output=True,
+                         text=True, check=True, timeout=60).stdout
+    big, small = json.loads(out)
+    assert big["mb"] == 300 and big["cache"] == "c"  # its last line, in the env given
+    assert 0.3 < big["peak_rss_gb"] < 0.4  # each process's own peak, not a sum
+    assert 0.06 < small["peak_rss_gb"] < 0.15
+    mod = _module("side_by_side")
+    with pytest.raises(subprocess.CalledProcessError, match="non-zero exit status 3"):
+        mod._run_json([sys.executable, "-c", "raise SystemExit(3)"])

@@ -6,15 +6,19 @@ rounds on one machine, and prints the ratios (the only figures that survive nois
 
 Each round runs the peer in its own process, then jmandril in its own process (so
 neither warms the other's caches), and reports peer_time / jmandril_time per round
-and the median over rounds. Use --cases to pick planner, meta-step-1, meta-step-3
-(the paper CNN), cpu-meta-step-1, cpu-meta-step-3 (the cpu config's CNN, 64-64-32-32;
-the peer's widths replaced by torch_peer_widths.py).
+and the median over rounds. The meta-step cases also report each process's peak
+resident memory: jmandril's rounds load the step from a persistent compilation cache
+(what every run after a user's first does), filled by one compiling run before the
+rounds, whose memory is reported too (cold_rss_*: a first run's). Use --cases to pick
+planner, meta-step-1, meta-step-3 (the paper CNN), cpu-meta-step-1, cpu-meta-step-3 (the
+cpu config's CNN, 64-64-32-32; the peer's widths replaced by torch_peer_widths.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import statistics
 import subprocess
@@ -26,9 +30,20 @@ PEERS = ROOT.parent / "shared" / "peers"
 JMANDRIL = [sys.executable, "-m", "jmandril.cli"]
 
 
-def _run_json(cmd: list[str]) -> dict:
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+def _run_json(cmd: list[str], env: dict | None = None) -> dict:
+    """The last JSON line `cmd` prints, with "peak_rss_gb": its process's peak resident
+    memory (from wait4, as /usr/bin/time -v reads it)."""
+    with tempfile.TemporaryFile("w+") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.PIPE, text=True,
+                                env=None if env is None else {**os.environ, **env})
+        err = proc.stderr.read()
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode:
+            raise subprocess.CalledProcessError(proc.returncode, cmd, stderr=err)
+        out.seek(0)
+        result = json.loads(out.read().strip().splitlines()[-1])
+    return {**result, "peak_rss_gb": usage.ru_maxrss / 1e6}  # ru_maxrss is in KiB
 
 
 def _planner_round(peer_python: str, tmp: str) -> dict:
@@ -53,19 +68,28 @@ def _planner_round(peer_python: str, tmp: str) -> dict:
 CPU_WIDTHS = "64,64,32,32"  # the cpu config's CNN (configs/cpu.json)
 
 
+def _meta_step_args(inner_steps: int, tasks: int, widths: str | None) -> list[str]:
+    args = ["bench", "meta-step", "--tasks", str(tasks), "--inner-steps", str(inner_steps),
+            "--json"]
+    return args + ([] if widths is None else ["--widths", widths])
+
+
 def _meta_step_round(peer_python: str, inner_steps: int, tasks: int,
-                     widths: str | None = None) -> dict:
+                     widths: str | None, cache: str) -> dict:
     args = ["--tasks", str(tasks), "--inner-steps", str(inner_steps), "--json"]
     if widths is None:
         peer = _run_json([peer_python, str(PEERS / "torch_mandril_step.py")] + args)
     else:  # the same peer, its CNN's widths replaced (torch_peer_widths.py)
         shim = pathlib.Path(__file__).with_name("torch_peer_widths.py")
         peer = _run_json([peer_python, str(shim), "--widths", widths] + args)
-        args = args + ["--widths", widths]
-    ours = _run_json(JMANDRIL + ["bench", "meta-step"] + args)
+    ours = _run_json(JMANDRIL + _meta_step_args(inner_steps, tasks, widths),
+                     {"JMANDRIL_COMPILE_CACHE": cache})
     peer_s = peer.get("median_s", peer.get("median_seconds"))
     return {"torch_s": peer_s, "jmandril_s": ours["median_s"],
-            "time_ratio_jmandril_over_torch": ours["median_s"] / peer_s}
+            "time_ratio_jmandril_over_torch": ours["median_s"] / peer_s,
+            "torch_rss_gb": peer["peak_rss_gb"], "jmandril_rss_gb": ours["peak_rss_gb"],
+            "rss_ratio_jmandril_over_torch": ours["peak_rss_gb"] / peer["peak_rss_gb"],
+            "jmandril_compile_s": ours["compile_s"]}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -87,9 +111,19 @@ def main(argv: list[str] | None = None) -> None:
                     r = _planner_round(args.peer_python, tmp)
                 elif case in ("meta-step-1", "meta-step-3", "cpu-meta-step-1",
                               "cpu-meta-step-3"):
-                    r = _meta_step_round(args.peer_python, int(case.rsplit("-", 1)[1]),
-                                         args.tasks,
-                                         CPU_WIDTHS if case.startswith("cpu-") else None)
+                    step = (int(case.rsplit("-", 1)[1]), args.tasks,
+                            CPU_WIDTHS if case.startswith("cpu-") else None)
+                    cache = f"{tmp}/xla-{case}"
+                    if i == 0:  # compiles into a fresh cache: the first run's memory
+                        cold = _run_json(JMANDRIL + _meta_step_args(*step),
+                                         {"JMANDRIL_COMPILE_CACHE": cache})
+                        print(json.dumps({"case": case, "compiling_run": {
+                            "jmandril_rss_gb": cold["peak_rss_gb"],
+                            "jmandril_compile_s": cold["compile_s"]}}), flush=True)
+                    r = _meta_step_round(args.peer_python, *step, cache)
+                    r["jmandril_cold_rss_gb"] = cold["peak_rss_gb"]
+                    r["cold_rss_ratio_jmandril_over_torch"] = (cold["peak_rss_gb"]
+                                                              / r["torch_rss_gb"])
                 else:
                     sys.exit(f"unknown case {case!r}: use planner, meta-step-1, meta-step-3, "
                              "cpu-meta-step-1, cpu-meta-step-3")

@@ -24,7 +24,7 @@ from jmandril import config as config_lib
 from jmandril import evaluate, report
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
-from jmandril.io import atomic_path, check_output, write_json, write_text
+from jmandril.io import atomic_path, check_output, enable_compile_cache, write_json, write_text
 
 PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV / TOTAL
     "dagger": (1.0, 12.8, 7.5, 7.4, 15.5, 11.8),
@@ -66,6 +66,7 @@ def main(argv=None) -> int:
                    help="a smoke run: the small preset (data/houses-small, runs/houses-small) "
                         "and 20 meta-steps")
     args = p.parse_args(argv)
+    enable_compile_cache()  # a resumed or repeated run loads what this one compiles
     t0 = time.perf_counter()
     overrides = config_lib.parse_overrides(args.set)
     if args.small:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from jmandril import config, evaluate, report, train
 from jmandril.envs.spriteworld import dataset
+from jmandril.io import enable_compile_cache
 
 
 def main(argv=None) -> int:
@@ -20,6 +21,7 @@ def main(argv=None) -> int:
     parser.add_argument("--demos", default="1,5", help="comma-separated demo counts")
     parser.add_argument("--seed", type=int, default=0, help="the data set's seed")
     args = parser.parse_args(argv)
+    enable_compile_cache()  # a resumed or repeated run loads what this one compiles
     try:
         _run(args)
     except (ValueError, PermissionError) as err:  # a bad data set, config or run: one line

@@ -24,7 +24,7 @@ from pathlib import Path
 from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import headline_names, is_conditional, run_specs
-from jmandril.io import check_output, write_json, write_text
+from jmandril.io import check_output, enable_compile_cache, write_json, write_text
 
 
 def main(argv=None) -> int:
@@ -46,6 +46,7 @@ def main(argv=None) -> int:
                         help="also write the results page (and its JSON) there, from "
                              "every seed in (e.g. docs/results/spriteworld.md)")
     args = parser.parse_args(argv)
+    enable_compile_cache()  # a resumed or repeated run loads what this one compiles
     try:
         return _run(args)
     except (ValueError, PermissionError) as err:  # DataError is a ValueError

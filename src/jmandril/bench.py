@@ -157,6 +157,8 @@ def bench_meta_step(
         "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
         "demos": demos, "task_map": task_map, "chunk": chunk, "first_order": first_order,
         "widths": list(widths), "compile_s": compile_s,
+        # With a persistent compilation cache that holds the program, compile_s is a load.
+        "compile_cache": jax.config.jax_compilation_cache_dir,
         "median_s": median_seconds(lambda: grad(params, batch), repeats=repeats, warmup=0),
     }
 
@@ -210,7 +212,8 @@ def bench_meta_step_devices(
         row["scaling_efficiency"] = base / (row["median_s"] * row["devices"])
     return {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
             "device": str(jax.devices()[0]), "tasks": tasks, "inner_steps": inner_steps,
-            "demos": demos, "task_map": task_map, "chunk": chunk, "by_devices": rows}
+            "demos": demos, "task_map": task_map, "chunk": chunk, "by_devices": rows,
+            "compile_cache": jax.config.jax_compilation_cache_dir}
 
 
 def _random_split(key: jax.Array, shape: tuple[int, ...], demos: int):

@@ -579,7 +579,9 @@ def main(argv: list[str] | None = None) -> int:
     if os.environ.get("JMANDRIL_DEBUG") != "1":
         sys.unraisablehook = _quiet_closed_loops(sys.__unraisablehook__)
     try:
-        from jmandril.io import check_output
+        from jmandril.io import check_output, enable_compile_cache
+
+        enable_compile_cache()  # before any compile: later runs load what this one compiles
 
         # Output paths are checked before any work: nothing runs toward an unwritable one.
         if getattr(args, "out", None):

@@ -249,3 +249,37 @@ def check_members(path: Path, arrays: dict[str, np.ndarray], layout: dict[str, M
         if (want.low is not None and lo < want.low) or (want.high is not None and hi > want.high):
             raise DataError(f"{path}: {name} holds values in [{lo}, {hi}], outside "
                             f"[{want.low}, {want.high}]; {hint}.")
+
+
+COMPILE_CACHE_ENV = "JMANDRIL_COMPILE_CACHE"
+
+
+def enable_compile_cache() -> str | None:
+    """Turns on JAX's persistent compilation cache for this process; returns its folder.
+
+    A later run of the same programs (a resumed training, the next seed's evaluation,
+    a benchmark run again) loads them instead of compiling: on XLA:CPU that saves the
+    compile's seconds to minutes and the ~150 MB of peak memory LLVM takes for a
+    meta-step. The folder: $JMANDRIL_COMPILE_CACHE, else $JAX_COMPILATION_CACHE_DIR
+    (JAX's own setting, left as it is), else $XDG_CACHE_HOME/jmandril/xla (by default
+    ~/.cache/jmandril/xla). JMANDRIL_COMPILE_CACHE=0 turns it off (None). A cached
+    program is keyed by its HLO, the compile options, the backend and the jax version,
+    so a stale entry is never used. Call it before the first compile.
+    """
+    import jax
+
+    wanted = os.environ.get(COMPILE_CACHE_ENV, "")
+    if wanted.lower() in ("0", "off", "false", "no"):
+        return None
+    if not wanted and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = wanted or os.path.join(home, "jmandril", "xla")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return None  # an unwritable cache only costs the compile, as without one
+    if not os.access(folder, os.W_OK):
+        return None
+    jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
