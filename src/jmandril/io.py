@@ -259,10 +259,12 @@ def enable_compile_cache() -> str | None:
 
     A later run of the same programs (a resumed training, the next seed's evaluation,
     a benchmark run again) loads them instead of compiling: on XLA:CPU that saves the
-    compile's seconds to minutes and the ~150 MB of peak memory LLVM takes for a
-    meta-step. The folder: $JMANDRIL_COMPILE_CACHE, else $JAX_COMPILATION_CACHE_DIR
-    (JAX's own setting, left as it is), else $XDG_CACHE_HOME/jmandril/xla (by default
-    ~/.cache/jmandril/xla). JMANDRIL_COMPILE_CACHE=0 turns it off (None). A cached
+    compile's seconds to minutes and about 0.1 GB of peak memory (the cpu CNN's
+    meta-step, docs/benchmarks.md). The folder: $JMANDRIL_COMPILE_CACHE, else
+    $JAX_COMPILATION_CACHE_DIR (JAX's own setting, left as it is), else
+    $XDG_CACHE_HOME/jmandril/xla (by default ~/.cache/jmandril/xla).
+    JMANDRIL_COMPILE_CACHE=0 sets none (None; JAX's own variable, if set, still
+    applies). A cached
     program is keyed by its HLO, the compile options, the backend and the jax version,
     so a stale entry is never used. Call it before the first compile.
     """
