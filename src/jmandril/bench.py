@@ -113,6 +113,36 @@ def print_result(result: dict, as_json: bool) -> None:
             print(f"{k:>32}: {v:.4g}" if isinstance(v, float) else f"{k:>32}: {v}")
 
 
+def _meta_step_inputs(tasks: int, demos: int, widths: tuple[int, ...]):
+    """The SpriteWorld MDP, the Table 2 CNN, its parameters and a `MetaTask` batch
+    [tasks] of random RGB 80x80 images and demo states, as in
+    shared/peers/torch_mandril_step.py.
+
+    Built by one compiled program: op by op, the set-up compiles dozens of small
+    programs, which cost the process more resident memory than the meta-step itself.
+    """
+    from jmandril import maml, nets
+    from jmandril.envs.spriteworld import task as task_lib
+
+    mdp = task_lib.spriteworld_mdp()
+    net = nets.RewardCNN(widths)
+
+    @jax.jit
+    def build(key):
+        k0, k1, k2, k3 = jax.random.split(key, 4)
+        params = net.init(k0, jnp.zeros((80, 80, 3)))
+        images = jax.random.uniform(k1, (tasks, 80, 80, 3))
+        shape = (tasks, demos, mdp.horizon + 1)
+        s_tr = jax.random.randint(k2, shape, 0, mdp.num_states)
+        s_te = jax.random.randint(k3, shape, 0, mdp.num_states)
+        batch = jax.vmap(lambda im, a, b: maml.MetaTask(
+            maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
+        return params, batch
+
+    params, batch = build(jax.random.key(0))
+    return mdp, net, params, batch
+
+
 def bench_meta_step(
     *, tasks: int = 16, inner_steps: int = 1, demos: int = 1, repeats: int = 5,
     task_map: str = "unroll", widths=(256, 128, 64, 64), first_order: bool = False,
@@ -124,18 +154,9 @@ def bench_meta_step(
     The same computation as shared/peers/torch_mandril_step.py: random images and
     demo states, beta = 1e-3, the second-order gradient of the mean outer loss.
     """
-    from jmandril import maml, nets, parallel
-    from jmandril.envs.spriteworld import task as task_lib
+    from jmandril import maml, parallel
 
-    mdp = task_lib.spriteworld_mdp()
-    net = nets.RewardCNN(tuple(widths))
-    params = net.init(jax.random.key(0), jnp.zeros((80, 80, 3)))
-    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
-    images = jax.random.uniform(k1, (tasks, 80, 80, 3))
-    s_tr = jax.random.randint(k2, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
-    s_te = jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, mdp.num_states)
-    batch = jax.vmap(lambda im, a, b: maml.MetaTask(
-        maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
+    mdp, net, params, batch = _meta_step_inputs(tasks, demos, tuple(widths))
 
     def slot_loss(params, key, task, slot):
         return maml.meta_loss(params, mdp, net.apply, task, inner_steps=inner_steps,
@@ -173,18 +194,9 @@ def bench_meta_step_devices(
     On a CPU the "devices" are forced host devices sharing the same cores, so the
     ideal speed-up is 1.0: this measures the overhead of sharding, not a gain.
     """
-    from jmandril import maml, nets, parallel
-    from jmandril.envs.spriteworld import task as task_lib
+    from jmandril import maml, parallel
 
-    mdp = task_lib.spriteworld_mdp()
-    net = nets.RewardCNN(tuple(widths))
-    params0 = net.init(jax.random.key(0), jnp.zeros((80, 80, 3)))
-    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
-    images = np.asarray(jax.random.uniform(k1, (tasks, 80, 80, 3)))
-    s_tr = np.asarray(jax.random.randint(k2, (tasks, demos, mdp.horizon + 1), 0, 400))
-    s_te = np.asarray(jax.random.randint(k3, (tasks, demos, mdp.horizon + 1), 0, 400))
-    batch = jax.vmap(lambda im, a, b: maml.MetaTask(
-        maml.demo_target(mdp, im, a), maml.demo_target(mdp, im, b)))(images, s_tr, s_te)
+    mdp, net, params0, batch = _meta_step_inputs(tasks, demos, tuple(widths))
     batch = jax.tree_util.tree_map(np.asarray, batch)
 
     def slot_loss(params, key, task, slot):
