@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, maml, planning, report, train
+from jmandril import config, evaluate, irl, maml, planning, plotting, report, train
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
 
@@ -1227,6 +1227,35 @@ def test_the_bars_are_read_off_the_results():
         float("nan")
     assert any(line.startswith("[missed] every test-environment cell is finite")
                for line in report.bars(pooled))
+
+
+def test_figures_name_their_seeds_dates_and_machines_and_show_the_headline_prior(
+        tmp_path, monkeypatch):
+    two = {"seeds": [0, 1], "measured_per_seed": [
+        {"date": "2026-12-18", "machine": "2-core CPU", "cpu": "EPYC"},
+        {"date": "2026-12-21", "machine": "2-core CPU", "cpu": "EPYC"}]}
+    assert report.footer(two) == ("jmandril; training seeds 0, 1; measured 2026-12-18, "
+                                  "2026-12-21 on 2-core CPU, CPU EPYC")
+    assert report.footer([{"seed": 2, "measured": {}}]) == (
+        "jmandril; training seed 2; measured (date not recorded) on (machine not recorded)")
+    # The prior line is the headline run's ("mandril"), whatever order the runs come in.
+    per_seed = [_fake_results(s, shift=2.0) for s in (0, 1)]
+    pooled = evaluate.pool_seeds(per_seed, rename={"mandril_expert": "mandril"})
+    variant = json.loads(json.dumps(pooled["methods"]["mandril"]))
+    for cells in variant["splits"].values():
+        for cell in cells.values():
+            cell["prior_evd_test_hard"] = [99.0, 0.0]
+    pooled["methods"] = {"mandril_demos": variant, **pooled["methods"]}
+    split = next(iter(pooled["methods"]["mandril"]["splits"]))
+    assert report._prior(pooled, split, "test") == pytest.approx(10.0)
+    # The footer reaches the picture: save_png is given it.
+    seen = {}
+    real = plotting.save_png
+    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
+        seen.setdefault("footer", footer), real(fig, out, dpi, footer)))
+    report.plot(pooled, str(tmp_path / "evd.png"))
+    assert seen["footer"] == report.footer(pooled) and "training seeds 0, 1" in seen["footer"]
+    assert (tmp_path / "evd.png").stat().st_size > 0
 
 
 @pytest.mark.slow

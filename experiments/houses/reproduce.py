@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     shown = list(M.METHODS) + ["expert", "zero_reward"]
     tab = report.houses_table(per_seed, shown)
     md = report.houses_markdown(tab)
-    report.plot_houses({m: tab[m] for m in M.METHODS}, out / "houses_success.png")
+    report.plot_houses({m: tab[m] for m in M.METHODS}, out / "houses_success.png",
+                       foot=report.footer(per_seed))
     report.plot_houses_curves(per_seed, out / "houses_adaptation.png")
     curves = report.houses_curves(per_seed)
     paired = report.houses_paired(per_seed, list(M.METHODS))

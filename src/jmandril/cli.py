@@ -220,7 +220,8 @@ def _evaluate(args: argparse.Namespace) -> None:
         from jmandril.io import write_text
 
         write_text(out / "results.md", report.houses_markdown(tab))
-        report.plot_houses({m: tab[m] for m in results["methods"]}, out / "houses_success.png")
+        report.plot_houses({m: tab[m] for m in results["methods"]}, out / "houses_success.png",
+                           foot=report.footer(results))
         print(report.houses_markdown(tab))
         print(f"wrote {out}/results.json, results.csv, results.md, houses_success.png")
         return

@@ -30,8 +30,27 @@ def colour(method: str) -> str:
     return METHOD_COLOURS.get(method.split(":")[0], "#17becf")
 
 
-def save_png(fig, out: str | os.PathLike, dpi: int = 110) -> None:
-    """Writes the figure to `out` atomically and closes it."""
+def measured_footer(seeds, measured: list[dict]) -> str:
+    """One line for a figure's foot: its seeds, and the dates and machines they were
+    measured on (`measured` dicts with "date", "machine", "cpu", one per seed or one)."""
+    def unique(key):
+        return list(dict.fromkeys(m[key] for m in measured if m.get(key)))
+
+    where = "; ".join(unique("machine")) or "(machine not recorded)"
+    if unique("cpu"):
+        where += f", CPU {'; '.join(unique('cpu'))}"
+    seeds = list(seeds)
+    return (f"jmandril; training seed{'s' if len(seeds) != 1 else ''} "
+            f"{', '.join(str(s) for s in seeds)}; measured "
+            f"{', '.join(unique('date')) or '(date not recorded)'} on {where}")
+
+
+def save_png(fig, out: str | os.PathLike, dpi: int = 110, footer: str | None = None) -> None:
+    """Writes the figure to `out` atomically and closes it; `footer` (e.g.
+    `measured_footer`) is printed in small type under the panels."""
+    if footer:
+        # Below the axes in figure coordinates; bbox_inches="tight" keeps it in the file.
+        fig.text(0.0, 0.0, footer, fontsize=7, color="0.35", ha="left", va="top")
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
     pyplot().close(fig)

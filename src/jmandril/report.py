@@ -601,8 +601,10 @@ def picks(results: dict) -> str:
 
 def _prior(results: dict, split: str, env: str, kind: str = "hard") -> float | None:
     """MandRIL's EVD before adaptation (step 0), averaged over the demo counts (of the
-    first MandRIL run, where there are several); None where it was not recorded."""
-    found = [per for name, per in results["methods"].items()
+    run named "mandril", the headline one, else the first MandRIL run); None where it
+    was not recorded."""
+    found = [per for name, per in sorted(results["methods"].items(),
+                                         key=lambda item: item[0] != "mandril")
              if per.get("method", name) == "mandril"]
     if not found:
         return None
@@ -614,6 +616,17 @@ def _prior(results: dict, split: str, env: str, kind: str = "hard") -> float | N
         elif f"curve_evd_{env}_{kind}" in cell:  # older results kept the prior in the curve
             values.append(cell[f"curve_evd_{env}_{kind}"][0])
     return float(np.mean(values)) if values else None
+
+
+def footer(results: dict | list[dict]) -> str:
+    """A figure's foot (`plotting.measured_footer`) for pooled or one-seed results, or
+    a list of per-seed results."""
+    if isinstance(results, list):
+        return plotting.measured_footer([r.get("seed", "?") for r in results],
+                                        [r.get("measured", {}) for r in results])
+    seeds = results.get("seeds", [results["seed"]] if "seed" in results else [])
+    return plotting.measured_footer(
+        seeds, results.get("measured_per_seed") or [results.get("measured", {})])
 
 
 def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") -> None:
@@ -628,13 +641,17 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
                              sharey=True)
     gaps = False
     for ax, split in zip(axes, TEST_SPLITS, strict=True):
+        drawn = []  # methods with a line already: a second run of one is dashed
         for name, per in results["methods"].items():
             cells = per["splits"][split]
             mean = np.array([cells[str(n)][metric][0] for n in demos])
             ci = np.array([cells[str(n)][metric][1] for n in demos])
             gaps |= bool(np.isnan(mean).any())
-            colour = plotting.colour(per.get("method", name))
-            ax.plot(demos, mean, "-o", label=LABELS.get(name, name), ms=4, color=colour)
+            method = per.get("method", name)
+            colour = plotting.colour(method)
+            style = "--s" if method in drawn else "-o"
+            drawn.append(method)
+            ax.plot(demos, mean, style, label=LABELS.get(name, name), ms=4, color=colour)
             ax.fill_between(demos, mean - ci, mean + ci, color=colour, alpha=0.2)
         refs = results["references"][split]
         for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
@@ -657,7 +674,7 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
     # Outside the panels, so that it never covers the data.
     axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
-    plotting.save_png(fig, out)
+    plotting.save_png(fig, out, footer=footer(results))
 
 
 def _conditional_reward_fn(run_dir: str):
@@ -1057,8 +1074,10 @@ def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
     return out
 
 
-def plot_houses(tab: dict, path, names: dict[str, str] | None = None) -> None:
-    """Bar chart of `houses_table` (mean, 95% CI as error bars), a panel a split."""
+def plot_houses(tab: dict, path, names: dict[str, str] | None = None,
+                foot: str | None = None) -> None:
+    """Bar chart of `houses_table` (mean, 95% CI as error bars), a panel a split;
+    `foot` (`footer`) under it."""
     plt = plotting.pyplot()
     names = HOUSES_NAMES if names is None else names
     fig, axes = plt.subplots(1, len(HOUSES_SPLITS), figsize=(5.5 * len(HOUSES_SPLITS), 3.6),
@@ -1078,10 +1097,11 @@ def plot_houses(tab: dict, path, names: dict[str, str] | None = None) -> None:
         ax.set_title(HOUSES_SPLITS[split])
         ax.set_ylim(0, 105)
     axes[0].set_ylabel("success rate (%)")
-    fig.suptitle("Success rate, mean over seeds (error bars: std over seeds)", fontsize=9)
+    fig.suptitle("Success rate, mean over environments and seeds (error bars: the 95% CI "
+                 "of the results page)", fontsize=9)
     axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
-    plotting.save_png(fig, path, dpi=120)
+    plotting.save_png(fig, path, dpi=120, footer=foot)
 
 
 def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None = None) -> None:
@@ -1105,4 +1125,4 @@ def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None 
     axes[0].set_ylabel("success rate (%), TOTAL")
     axes[-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
-    plotting.save_png(fig, path, dpi=120)
+    plotting.save_png(fig, path, dpi=120, footer=footer(per_seed))
