@@ -1238,6 +1238,8 @@ def test_figures_name_their_seeds_dates_and_machines_and_show_the_headline_prior
                                   "2026-12-21 on 2-core CPU, CPU EPYC")
     assert report.footer([{"seed": 2, "measured": {}}]) == (
         "jmandril; training seed 2; measured (date not recorded) on (machine not recorded)")
+    assert report.footer({"measured": {"date": "2026-12-21"}}).startswith(
+        "jmandril; measured 2026-12-21 on")  # no seeds recorded: none named
     # The prior line is the headline run's ("mandril"), whatever order the runs come in.
     per_seed = [_fake_results(s, shift=2.0) for s in (0, 1)]
     pooled = evaluate.pool_seeds(per_seed, rename={"mandril_expert": "mandril"})

@@ -39,10 +39,11 @@ def measured_footer(seeds, measured: list[dict]) -> str:
     where = "; ".join(unique("machine")) or "(machine not recorded)"
     if unique("cpu"):
         where += f", CPU {'; '.join(unique('cpu'))}"
-    seeds = list(seeds)
-    return (f"jmandril; training seed{'s' if len(seeds) != 1 else ''} "
-            f"{', '.join(str(s) for s in seeds)}; measured "
-            f"{', '.join(unique('date')) or '(date not recorded)'} on {where}")
+    seeds = [str(s) for s in seeds]
+    which = (f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)}; " if seeds
+             else "")
+    return (f"jmandril; {which}measured {', '.join(unique('date')) or '(date not recorded)'}"
+            f" on {where}")
 
 
 def save_png(fig, out: str | os.PathLike, dpi: int = 110, footer: str | None = None) -> None:
