@@ -1,4 +1,5 @@
 import dataclasses
+import datetime
 import json
 import shutil
 from pathlib import Path
@@ -577,7 +578,8 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert {p.name for p in written} >= {"sw.md", "sw.json", "sw.csv"}
 
 
-def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path):
+def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path,
+                                                                         monkeypatch):
     cfg = _cfg(meta_steps=1, adapt_steps=1, scratch_steps=1)
     for method in ("mandril", "democond"):
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
@@ -593,9 +595,16 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
     assert float(irl.evd_of_reward(mdp, -split.cost[1, 1], reward)) == pytest.approx(
         float(scored), rel=1e-5, abs=1e-5)
     out = tmp_path / "rewards.png"
+    seen = {}
+    real = plotting.save_png
+    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
+        seen.setdefault("footer", footer), real(fig, out, dpi, footer)))
     report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1, demos=2,
                         conditional=[str(tmp_path / "democond")])
     assert out.stat().st_size > 0
+    # Drawn now, from the run's seed: the footer names both.
+    assert seen["footer"].startswith(f"jmandril; training seed {cfg.seed}; measured "
+                                     f"{datetime.date.today().isoformat()} on ")
     with pytest.raises(ValueError, match="not a SpriteWorld conditional"):
         report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1,
                             demos=2, conditional=[str(tmp_path / "mandril")])

@@ -757,7 +757,10 @@ def plot_rewards(
                  fontsize=9)
     # Room for the title above the first row's panel titles, however many rows.
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / fig.get_figheight()))
-    plotting.save_png(fig, out)
+    # The rewards are computed here and now (adaptation included), so the picture is
+    # measured today on this machine, whenever the run was trained.
+    plotting.save_png(fig, out, footer=plotting.measured_footer(
+        [cfg.seed], [evaluate._measured()]))
 
 
 HEADLINE_METHODS = ("mandril", "pretrain", "democond", "lstm", "scratch")
