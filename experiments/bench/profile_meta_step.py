@@ -10,7 +10,9 @@ Times, per task (4 tasks unrolled in one jitted gradient, as training runs them)
 and then each convolution layer's forward pass beside the same work as one matmul
 (im2col), its input- and kernel-gradients as `nets.strided_conv2d` runs them, and plain
 matmuls at growing sizes: what fraction of the machine's matmul rate the convolutions
-reach.
+reach. Last, the host loop's own cost in a 16-task training step (4 compiled calls of 4
+tasks, as `parallel.make_value_and_grad` runs them, each adding its gradient to the
+sum): the same loop with a slot loss that does no work, on the CNN's parameters.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jmandril import config, maml, nets
+from jmandril import config, maml, nets, parallel
 from jmandril.bench import median_seconds
 from jmandril.envs.spriteworld import methods
 from jmandril.envs.spriteworld import task as task_lib
@@ -111,6 +113,22 @@ def layers(cfg) -> None:
         print(f"matmul {m}x{k}x{n}: {2 * m * k * n / t / 1e9:6.1f} GFLOP/s")
 
 
+def host_loop(cfg, batch: int = 16) -> None:
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    mesh = parallel.make_mesh(1, batch)
+    # The slot's loss reads the parameters (so the gradient is a full-size tree) and
+    # nothing else: what is left is dispatch, slicing and summing.
+    def idle(p, key, data, slot):
+        return 0.0 * sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(p)) + data.sum()
+    vg = parallel.make_value_and_grad(idle, mesh, batch_size=batch, chunk=B,
+                                      task_map="unroll")
+    data = jnp.zeros((batch, 1))
+    key = jax.random.key(0)
+    jax.block_until_ready(vg(params, key, data))
+    ms = 1e3 * median_seconds(lambda: vg(params, key, data), repeats=21)
+    print(f"host loop of a {batch}-task step ({batch // B} calls), no work: {ms:6.2f} ms")
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="cpu", help="a SpriteWorld config (cpu, paper)")
@@ -126,3 +144,4 @@ if __name__ == "__main__":
           f"widths {list(cfg.spriteworld.widths)}")
     meta_gradients(cfg)
     layers(cfg)
+    host_loop(cfg)
