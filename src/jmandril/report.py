@@ -1124,6 +1124,7 @@ def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None 
                     color=plotting.colour(name))
         ax.set_title(HOUSES_SPLITS[split])
         ax.set_xlabel("adaptation steps on the 5 demos")
+        ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True, steps=[1, 2, 5, 10]))
         ax.set_ylim(0, 105)
     axes[0].set_ylabel("success rate (%), TOTAL")
     axes[-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
