@@ -62,6 +62,7 @@ def _planner_round(peer_python: str, tmp: str) -> dict:
         "speedup_vmap": peer_ms / ours["median_ms_per_task_vmap"],
         "max_abs_diff_vs_imitation": max(ours["max_abs_diff_vs_imitation"],
                                          ours["max_abs_diff_batched_vs_imitation"]),
+        "max_abs_diff_vs_imitation_float64": ours["max_abs_diff_vs_imitation_float64"],
     }
 
 

@@ -102,6 +102,14 @@ def bench_planner(
         out["max_abs_diff_vs_imitation"] = float(np.abs(ref - ours).max())
         ours_b = np.asarray(batched(mdp, reward[None]), np.float64)[0]
         out["max_abs_diff_batched_vs_imitation"] = float(np.abs(ref - ours_b).max())
+        # Exactness, apart from float32 rounding: both planners again in float64.
+        with jax.enable_x64(True):
+            mdp64, reward64 = imitation_reference_mdp(jnp.float64)
+            reward64 = jnp.asarray(reward64, jnp.float64)
+            diff = [np.abs(ref - np.asarray(_solve(mdp64, reward64))).max(),
+                    np.abs(ref - np.asarray(planning.soft_visitations_batched(
+                        mdp64, reward64[None], chunk=chunk)[1][0])).max()]
+        out["max_abs_diff_vs_imitation_float64"] = float(max(diff))
     return out
 
 
