@@ -6,6 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from jmandril import bench
@@ -73,3 +76,19 @@ def test_side_by_side_reads_each_process_peak_memory_apart(tmp_path):
     mod = _module("side_by_side")
     with pytest.raises(subprocess.CalledProcessError, match="non-zero exit status 3"):
         mod._run_json([sys.executable, "-c", "raise SystemExit(3)"])
+
+
+def test_the_planner_bench_compares_with_a_reference_in_float32_and_float64(tmp_path):
+    # jmandril's own float64 visitations as the reference: the float64 difference is
+    # rounding only, the float32 one float32's.
+    with jax.enable_x64(True):
+        mdp, reward = bench.imitation_reference_mdp(jnp.float64)
+        ref = np.asarray(bench._solve(mdp, jnp.asarray(reward, jnp.float64)))
+    np.save(tmp_path / "D.npy", ref)
+    out = bench.bench_planner(tasks=2, repeats=1, imitation_occupancy=str(tmp_path / "D.npy"))
+    assert out["max_abs_diff_vs_imitation_float64"] < 1e-12
+    assert 0 < out["max_abs_diff_vs_imitation"] < 1e-5
+    assert 0 < out["max_abs_diff_batched_vs_imitation"] < 1e-5
+    np.save(tmp_path / "bad.npy", ref[1:])
+    with pytest.raises(ValueError, match=r"shape \(15, 400\), expected \(16, 400\)"):
+        bench.bench_planner(tasks=2, repeats=1, imitation_occupancy=str(tmp_path / "bad.npy"))
