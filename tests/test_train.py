@@ -578,8 +578,18 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert {p.name for p in written} >= {"sw.md", "sw.json", "sw.csv"}
 
 
+@pytest.fixture
+def footers(monkeypatch):
+    """The footers `plotting.save_png` is given, in order; it still writes the file."""
+    seen = []
+    real = plotting.save_png
+    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
+        seen.append(footer), real(fig, out, dpi, footer)))
+    return seen
+
+
 def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path,
-                                                                         monkeypatch):
+                                                                         footers):
     cfg = _cfg(meta_steps=1, adapt_steps=1, scratch_steps=1)
     for method in ("mandril", "democond"):
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
@@ -595,15 +605,11 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
     assert float(irl.evd_of_reward(mdp, -split.cost[1, 1], reward)) == pytest.approx(
         float(scored), rel=1e-5, abs=1e-5)
     out = tmp_path / "rewards.png"
-    seen = {}
-    real = plotting.save_png
-    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
-        seen.setdefault("footer", footer), real(fig, out, dpi, footer)))
     report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1, demos=2,
                         conditional=[str(tmp_path / "democond")])
     assert out.stat().st_size > 0
     # Drawn now, from the run's seed: the footer names both.
-    assert seen["footer"].startswith(f"jmandril; training seed {cfg.seed}; measured "
+    assert footers[-1].startswith(f"jmandril; training seed {cfg.seed}; measured "
                                      f"{datetime.date.today().isoformat()} on ")
     with pytest.raises(ValueError, match="not a SpriteWorld conditional"):
         report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1,
@@ -1239,7 +1245,7 @@ def test_the_bars_are_read_off_the_results():
 
 
 def test_figures_name_their_seeds_dates_and_machines_and_show_the_headline_prior(
-        tmp_path, monkeypatch):
+        tmp_path, footers):
     two = {"seeds": [0, 1], "measured_per_seed": [
         {"date": "2026-12-18", "machine": "2-core CPU", "cpu": "EPYC"},
         {"date": "2026-12-21", "machine": "2-core CPU", "cpu": "EPYC"}]}
@@ -1260,12 +1266,8 @@ def test_figures_name_their_seeds_dates_and_machines_and_show_the_headline_prior
     split = next(iter(pooled["methods"]["mandril"]["splits"]))
     assert report._prior(pooled, split, "test") == pytest.approx(10.0)
     # The footer reaches the picture: save_png is given it.
-    seen = {}
-    real = plotting.save_png
-    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
-        seen.setdefault("footer", footer), real(fig, out, dpi, footer)))
     report.plot(pooled, str(tmp_path / "evd.png"))
-    assert seen["footer"] == report.footer(pooled) and "training seeds 0, 1" in seen["footer"]
+    assert footers == [report.footer(pooled)] and "training seeds 0, 1" in footers[0]
     assert (tmp_path / "evd.png").stat().st_size > 0
 
 

@@ -120,7 +120,7 @@ def _cpu_model() -> str:
     return f"{name} ({', '.join(simd)})" if simd else name
 
 
-def _measured() -> dict:
+def measured() -> dict:
     """When and where results were measured, for the pages that print them."""
     import jax
 
@@ -217,7 +217,7 @@ def evaluate_entries(
     results = {"env": fam.name, "methods": {}, "references": {}, "reference_tasks": {},
                "groups": {}, "demos": list(demos), "data": str(data_dir),
                "data_seed": manifest["seed"], "code_version": _code_version(),
-               "measured": _measured(), "seed": seed}
+               "measured": measured(), "seed": seed}
     for split, data in tests.items():
         ref = sc.references(data_dir, split, data)
         results["references"][split] = {k: mean_ci(v) for k, v in ref.items()}

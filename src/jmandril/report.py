@@ -760,7 +760,7 @@ def plot_rewards(
     # The rewards are computed here and now (adaptation included), so the picture is
     # measured today on this machine, whenever the run was trained.
     plotting.save_png(fig, out, footer=plotting.measured_footer(
-        [cfg.seed], [evaluate._measured()]))
+        [cfg.seed], [evaluate.measured()]))
 
 
 HEADLINE_METHODS = ("mandril", "pretrain", "democond", "lstm", "scratch")
