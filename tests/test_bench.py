@@ -92,3 +92,6 @@ def test_the_planner_bench_compares_with_a_reference_in_float32_and_float64(tmp_
     np.save(tmp_path / "bad.npy", ref[1:])
     with pytest.raises(ValueError, match=r"shape \(15, 400\), expected \(16, 400\)"):
         bench.bench_planner(tasks=2, repeats=1, imitation_occupancy=str(tmp_path / "bad.npy"))
+    (tmp_path / "text.npy").write_text("not an array")
+    with pytest.raises(ValueError, match=r"text.npy: not a .npy array"):
+        bench.bench_planner(tasks=2, repeats=1, imitation_occupancy=str(tmp_path / "text.npy"))

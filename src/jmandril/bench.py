@@ -95,7 +95,11 @@ def bench_planner(
         ),
     }
     if imitation_occupancy:
-        ref = np.load(imitation_occupancy)
+        try:
+            ref = np.load(imitation_occupancy, allow_pickle=False)
+        except ValueError:  # a text file, a pickle: numpy's message speaks of pickling
+            raise ValueError(f"{imitation_occupancy}: not a .npy array (write it with "
+                             "imitation_solver.py --save-occupancy).") from None
         ours = np.asarray(single(mdp, reward), np.float64)
         if ref.shape != ours.shape:
             raise ValueError(f"{imitation_occupancy}: shape {ref.shape}, expected {ours.shape}.")
