@@ -23,7 +23,12 @@ from pathlib import Path
 
 from jmandril import config, evaluate, report
 from jmandril.envs.spriteworld import dataset
-from jmandril.envs.spriteworld.methods import headline_names, is_conditional, run_specs
+from jmandril.envs.spriteworld.methods import (
+    headline_names,
+    is_conditional,
+    run_specs,
+    tuning_grids,
+)
 from jmandril.io import check_output, enable_compile_cache, write_json, write_text
 
 
@@ -37,6 +42,12 @@ def main(argv=None) -> int:
                         help="comma-separated training seeds (default: the config's seeds)")
     parser.add_argument("--train-only", action="store_true",
                         help="train every run, evaluate nothing")
+    parser.add_argument("--tune-only", action="store_true",
+                        help="run the first seed's tuning (protocol v2 rule 3) alone, keeping "
+                             "its records in KEEP/tuning")
+    parser.add_argument("--only", default="",
+                        help="with --tune-only: comma-separated run names to tune (default: "
+                             "every run with a grid)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config key (use a fresh --out)")
     parser.add_argument("--keep", default="", metavar="DIR",
@@ -75,6 +86,24 @@ def _run(args) -> int:
         demos = [int(n) for n in args.demos.split(",")]
     except ValueError:
         raise ValueError(f"--demos takes comma-separated ints, got {args.demos!r}.") from None
+    if args.tune_only:
+        if not args.keep:
+            raise ValueError("--tune-only keeps its records: give --keep DIR.")
+        grids = tuning_grids(cfg)
+        names = [n for n in args.only.split(",") if n] or list(grids)
+        unknown = sorted(set(names) - set(grids))
+        if unknown:
+            raise ValueError(f"--only: no tuning grid for {unknown}; the config tunes "
+                             f"{', '.join(grids) or 'nothing'}.")
+        specs = [s for s in run_specs(cfg) if s.name in names]
+        specs.sort(key=lambda s: names.index(s.name))
+        picks = evaluate.tune_runs(cfg, specs, grids, data_dir=args.data, out=args.out,
+                                   keep=str(Path(args.keep) / "tuning"),
+                                   config_name=args.config)
+        for name, pick in picks.items():
+            print(f"{name}: {pick['picked']} ({pick['run']})")
+        print(f"done in {time.perf_counter() - t0:.0f} s")
+        return 0
     per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
                                   train_only=args.train_only, keep=args.keep or None)

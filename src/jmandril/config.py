@@ -21,9 +21,10 @@ TRAINED = {"spriteworld": ("mandril", "pretrain", "democond", "lstm"),
            "houses": ("mandril", "pretrain")}
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
 EVAL_ONLY = ("adapt_lrs", "scratch_lrs", "scratch_score_steps", "adapt_steps", "scratch_steps",
-             "scratch_lr")
+             "scratch_lr", "exclude_diverged", "rate_extensions", "step_extensions")
 # Keys that only `reproduce` reads (which runs to make), per section too.
-REPRODUCE_ONLY = ("seeds",)
+REPRODUCE_ONLY = ("seeds", "tune_inner_lrs", "tune_inner_steps", "tune_outer_lrs",
+                  "baseline_outer_lrs", "tune_rung_steps")
 SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs",)}
 # Section keys that only meta-test evaluation reads (the Houses imitation baselines).
 SECTION_EVAL_ONLY = {"houses": ("momentum", "bc_lr", "bc_lrs", "bc_steps", "dagger_steps")}
@@ -63,6 +64,9 @@ class SpriteWorldConfig:
     cond_outer_lrs: outer rates `reproduce` tries for the conditional baselines at
       its first seed, keeping the one with the best meta-val score for every seed
       (empty: outer_lr).
+    val_demos: the demo counts whose mean meta-val EVD is the validation score of every
+      trained method (empty: protocol v1's, `train_demos` for MandRIL and pre-training,
+      the ends of `cond_demos` for the conditional models).
     """
 
     widths: tuple[int, int, int, int] = (256, 128, 64, 64)
@@ -74,6 +78,7 @@ class SpriteWorldConfig:
     cond_embedding: int = 64
     cond_demos: tuple[int, int] = (1, 20)
     cond_outer_lrs: tuple[float, ...] = ()
+    val_demos: tuple[int, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +110,20 @@ class Config:
     scratch_score_steps: the step counts (<= scratch_steps) at which learning from
       scratch is scored on validation, to pick its count; empty: every step.
     seeds: the training seeds `reproduce` runs, fixed before any run (empty: seed).
+    patience: stop training once the best validation score is this many steps old (0:
+      train all meta_steps); the best checkpoint is kept either way.
+    exclude_diverged: protocol v1's rule 3: a step size at which some validation task's
+      adaptation diverged is not picked (false: every step size is eligible, a diverged
+      task counting with its last finite score).
+    rate_extensions, step_extensions: where a pick lies at its step-size grid's edge, the
+      rate a factor 3 beyond is validated too, at most `rate_extensions` times per side
+      (-1: the family's default, `Scoring.extend_edges`); where it lies at the step cap,
+      the cap doubles, at most `step_extensions` times.
+    tune_inner_lrs, tune_inner_steps, tune_outer_lrs: MandRIL's tuning grid (protocol
+      v2, `jmandril.tuning`): beta x inner steps x outer rate, tried at the first seed by
+      successive halving, its first rung `tune_rung_steps` long (empty: not tuned).
+    baseline_outer_lrs: the outer rates tuned the same way for pre-training and the
+      conditional models (empty: not tuned).
     """
 
     description: str = ""
@@ -131,6 +150,15 @@ class Config:
     task_chunk: int = 0
     seed: int = 0
     seeds: tuple[int, ...] = ()
+    patience: int = 0
+    exclude_diverged: bool = True
+    rate_extensions: int = -1
+    step_extensions: int = 0
+    tune_inner_lrs: tuple[float, ...] = ()
+    tune_inner_steps: tuple[int, ...] = ()
+    tune_outer_lrs: tuple[float, ...] = ()
+    baseline_outer_lrs: tuple[float, ...] = ()
+    tune_rung_steps: int = 500
     spriteworld: SpriteWorldConfig = SpriteWorldConfig()
     houses: HousesConfig = HousesConfig()
 
@@ -223,7 +251,8 @@ def _check_values(c: Config) -> list[str]:
     for name in ("clip_norm", "l2"):
         if not 0 <= getattr(c, name) < math.inf:
             out.append(f"{name} must be a finite number >= 0, got {getattr(c, name)}")
-    for name in ("adapt_lrs", "scratch_lrs"):
+    for name in ("adapt_lrs", "scratch_lrs", "tune_inner_lrs", "tune_outer_lrs",
+                 "baseline_outer_lrs"):
         if bad_step_sizes(getattr(c, name)):
             out.append(f"{name} must be distinct finite step sizes > 0, "
                        f"got {list(getattr(c, name))}")
@@ -231,6 +260,18 @@ def _check_values(c: Config) -> list[str]:
     if steps and (steps != sorted(set(steps)) or steps[0] < 0 or steps[-1] > c.scratch_steps):
         out.append(f"scratch_score_steps must be increasing step counts in [0, scratch_steps "
                    f"= {c.scratch_steps}], got {steps}")
+    if any(k < 1 for k in c.tune_inner_steps) or len(set(c.tune_inner_steps)) != len(
+            c.tune_inner_steps):
+        out.append(f"tune_inner_steps must be distinct ints >= 1, got {list(c.tune_inner_steps)}")
+    if c.tune_rung_steps < 1:
+        out.append(f"tune_rung_steps must be >= 1, got {c.tune_rung_steps}")
+    if c.patience < 0:
+        out.append(f"patience must be an int >= 0, got {c.patience}")
+    if c.rate_extensions < -1:
+        out.append(f"rate_extensions must be -1 (the family's) or an int >= 0, got "
+                   f"{c.rate_extensions}")
+    if c.step_extensions < 0:
+        out.append(f"step_extensions must be an int >= 0, got {c.step_extensions}")
     if c.seed < 0:
         out.append(f"seed must be an int >= 0, got {c.seed}")
     if len(set(c.seeds)) != len(c.seeds) or any(s < 0 for s in c.seeds):
@@ -261,6 +302,8 @@ def _check_values(c: Config) -> list[str]:
     if bad_step_sizes(sw.cond_outer_lrs):
         out.append(f"spriteworld.cond_outer_lrs must be distinct finite step sizes > 0, "
                    f"got {list(sw.cond_outer_lrs)}")
+    if any(n < 1 for n in sw.val_demos) or len(set(sw.val_demos)) != len(sw.val_demos):
+        out.append(f"spriteworld.val_demos must be distinct ints >= 1, got {list(sw.val_demos)}")
     for name in ("lstm_hidden", "lstm_embedding", "cond_embedding"):
         if getattr(sw, name) < 1:
             out.append(f"spriteworld.{name} must be >= 1, got {getattr(sw, name)}")

@@ -736,6 +736,38 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
     return runs
 
 
+def tune_runs(base: Config, specs: list[RunSpec], grids: dict[str, dict], *, data_dir: str,
+              out: str, keep: str, config_name: str = "", progress: bool = True) -> dict:
+    """Tunes each spec that has a grid ({spec name: {config key: values}}) at the
+    config's first seed by successive halving (`tuning.successive_halving`, protocol v2
+    rule 3): candidates train into OUT/seedF/tune/NAME/, their records are kept in
+    KEEP/NAME/, and the picks in KEEP/picks.json. Returns {spec name: its result}."""
+    from jmandril import tuning
+
+    fam = family_lib.get(base.env)
+    first = base.train_seeds[0]
+    picks_path = Path(keep) / "picks.json"
+    picks = _read_kept(picks_path, "readable JSON", "tune again") if picks_path.is_file() \
+        else {}
+    for spec in specs:
+        if not grids.get(spec.name):
+            continue
+        cfg = _spec_config(base, spec, first, None)
+        picks[spec.name] = tuning.successive_halving(
+            cfg, spec.name, grids[spec.name], keep=keep, out=str(Path(out) / f"seed{first}" /
+                                                                  "tune"),
+            train_fn=functools.partial(_train_at, spec.method, data_dir=data_dir,
+                                       config_name=config_name, progress=progress),
+            val_key=fam.val_key, code_version=_code_version(), progress=progress)
+        write_json(picks_path, picks)
+    return picks
+
+
+def _train_at(method: str, cfg: Config, run: str, *, data_dir: str, config_name: str,
+              progress: bool) -> dict:
+    return _train_one(method, cfg, Path(run), data_dir, config_name, progress)
+
+
 def check_tuning(tuning: dict, specs: list[RunSpec], first: int, source: str) -> dict:
     """Checks a tuning.json against the specs it is to pick for; returns it."""
     for spec in specs:

@@ -168,7 +168,8 @@ def train(
     The loop around `make_train_step` logs (metrics.jsonl, TensorBoard), validates
     every cfg.eval_every steps (the family's score, lower is better; the best is
     checkpointed as "best"), checkpoints "latest" every cfg.checkpoint_every steps,
-    resumes from it, and stops on a non-finite loss or gradient.
+    resumes from it, and stops on a non-finite loss or gradient, or (cfg.patience) once
+    the best validation score is cfg.patience steps old.
 
     Args:
       stop_after: stop (as if killed) after this many steps; for tests of resume.
@@ -226,6 +227,7 @@ def train(
         state = TrainState(step=jnp.asarray(start, jnp.int32), params=saved["params"],
                            opt_state=saved["opt_state"])
         best_val = float(parallel.to_host(saved["best_evd"]))
+    best_step = best.latest_step() or 0  # for cfg.patience: when the best was set
     if primary:
         _truncate_metrics(out / "metrics.jsonl", start)
 
@@ -240,6 +242,7 @@ def train(
                disable=not (progress and primary), desc=f"training {method}",
                dynamic_ncols=True, mininterval=1.0)
     val = None  # the family's validation score (lower is better), once validated
+    stopped = 0  # the step at which cfg.patience stopped the run (0: it did not)
     t0 = time.perf_counter()
     for step in bar:
         new_state, metrics = train_step(state, jax.random.fold_in(step_keys, step))
@@ -265,10 +268,12 @@ def train(
                 bar.write(f"step {done}: {fam.val_key} is {val} (an adaptation diverged "
                           "on a validation task); not a best-checkpoint candidate.")
             if val < best_val:
-                best_val = val
+                best_val, best_step = val, done
                 best.save(done, args=ocp.args.StandardSave(_saved(state, best_val, mesh)),
                           force=True)
-        if done % cfg.checkpoint_every == 0 or done == end:
+            if cfg.patience and done - best_step >= cfg.patience and done < end:
+                stopped = done  # the budget rule: the best is `patience` steps old
+        if done % cfg.checkpoint_every == 0 or done == end or stopped:
             latest.save(done, args=ocp.args.StandardSave(_saved(state, best_val, mesh)),
                         force=True)
         if primary:
@@ -280,13 +285,19 @@ def train(
         if val is not None:  # nothing to show before the first validation
             post[fam.val_key] = f"{val:.3f}"
         bar.set_postfix(post)
+        if stopped:
+            bar.write(f"step {done}: the best {fam.val_key} ({best_val:.3f}, step "
+                      f"{best_step}) is {cfg.patience} steps old; stopping (patience).")
+            break
     latest.wait_until_finished()
     best.wait_until_finished()
-    summary.update({"finished_step": end, f"best_{fam.val_key}": best_val,
-                    "seconds": time.perf_counter() - t0})
+    summary.update({"finished_step": stopped or end, f"best_{fam.val_key}": best_val,
+                    "best_step": best_step, "seconds": time.perf_counter() - t0})
+    if stopped:
+        summary["stopped_early"] = stopped
     if primary:
         writer.close()
-        if end == cfg.meta_steps:
+        if end == cfg.meta_steps or stopped:
             write_json(out / "summary.json", summary)
     return summary
 

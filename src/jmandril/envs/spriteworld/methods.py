@@ -531,19 +531,26 @@ def _sgd_step(tx, params, state, mdp, fn, target):
     return optax.apply_updates(params, updates), state
 
 
+def val_demo_counts(method: str, cfg: Config, most: int) -> list[int]:
+    """The demo counts (at most `most`) whose mean meta-val EVD is the validation score:
+    spriteworld.val_demos for every method (protocol v2), else v1's: `train_demos` for
+    MandRIL and pre-training, the ends of spriteworld.cond_demos for the conditional
+    models."""
+    sw = cfg.spriteworld
+    counts = sw.val_demos or (sw.cond_demos if is_conditional(method) else (cfg.train_demos,))
+    return sorted({min(n, most) for n in counts})
+
+
 def validate(method: str, cfg: Config, params, val: DeviceSplit) -> float:
-    """Meta-val's mean hard EVD in the test environments: after the meta-trained
-    adaptation (`inner_steps` SGD steps at inner_lr on `train_demos` demos), or, for
-    the conditional models, the mean over the fewest and most demos they train with
-    (spriteworld.cond_demos, at most what meta-val holds)."""
-    if is_conditional(method):
-        counts = sorted({min(n, val.num_demos // 2) for n in cfg.spriteworld.cond_demos})
-        return float(np.mean([adapt_and_score(method, cfg, params, val, num_demos=n, steps=0,
-                                              lr=cfg.inner_lr, test_only=True)
-                              ["evd_test_hard"].mean() for n in counts]))
-    scores = adapt_and_score(method, cfg, params, val, num_demos=cfg.train_demos,
-                             steps=cfg.inner_steps, lr=cfg.inner_lr, test_only=True)
-    return float(scores["evd_test_hard"][:, -1].mean())
+    """Meta-val's mean hard EVD in the test environments after the meta-trained
+    adaptation on each of `val_demo_counts` demos (MandRIL and pre-training:
+    `inner_steps` SGD steps at inner_lr; the conditional models: the demos as input),
+    averaged over the counts."""
+    steps = 0 if is_conditional(method) else cfg.inner_steps
+    return float(np.mean([
+        adapt_and_score(method, cfg, params, val, num_demos=n, steps=steps, lr=cfg.inner_lr,
+                        test_only=True, score_steps=[steps])["evd_test_hard"][:, -1].mean()
+        for n in val_demo_counts(method, cfg, val.num_demos // 2)]))
 
 
 def load_val(data_dir: str, cfg: Config) -> DeviceSplit:
@@ -570,6 +577,20 @@ def run_specs(cfg: Config) -> list[family.RunSpec]:
     specs += [family.RunSpec(m, m, pin, outer_lrs=tuple(cfg.spriteworld.cond_outer_lrs))
               for m in METHODS if is_conditional(m)]
     return specs
+
+
+def tuning_grids(cfg: Config) -> dict[str, dict]:
+    """Protocol v2's tuning grids (rule 3), {run name: {config key: values}}: MandRIL's
+    beta x inner steps x outer rate, the same for both D_tr forms; the outer rate of
+    pre-training and of the conditional models. Empty where the config tunes nothing."""
+    mandril = {"inner_lr": cfg.tune_inner_lrs, "inner_steps": cfg.tune_inner_steps,
+               "outer_lr": cfg.tune_outer_lrs}
+    grids = {f"mandril_{form}": mandril for form in MANDRIL_FORMS} if any(
+        mandril.values()) else {}
+    if cfg.baseline_outer_lrs:
+        grids.update({spec.name: {"outer_lr": cfg.baseline_outer_lrs}
+                      for spec in run_specs(cfg) if spec.method != "mandril"})
+    return grids
 
 
 def prior_tasks(split: dataset_lib.Split) -> list[prior.Task]:
