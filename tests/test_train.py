@@ -1414,3 +1414,59 @@ def test_bad_command_line_values_get_one_line_and_exit_status_2(data_dir, tmp_pa
         assert message in proc.stderr and proc.stderr.count("\n") == 1, (argv, proc.stderr)
         assert "Traceback" not in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
+
+
+def _v2_family(adapt):
+    from jmandril import family
+
+    scoring = family.Scoring(
+        val_split="val", test_splits=("test",), metrics=("evd_test_hard",),
+        picks={"hard": "evd_test_hard"}, metric_kind={"evd_test_hard": "hard"},
+        higher_is_better=False, baselines=("toy",), load=lambda *a: 2,
+        max_demos=lambda d: 5, rates=lambda m, c: list(c.adapt_lrs), adapt=adapt,
+        references=lambda *a: {}, groups=lambda d: {})
+    return family.Family(name="toy", methods=(), val_key="v", default_data="",
+                         read_manifest=lambda d: {"seed": 0}, load_train_strata=None,
+                         load_val=None, init_params=None, slot_loss=None, validate=None,
+                         scoring=scoring)
+
+
+def test_protocol_v2_keeps_a_rate_where_a_task_diverged_and_extends_rates_and_steps():
+    # EVD falls with every step, fastest at lr 0.01 (the top of the grid); at 0.01 one
+    # task of two diverged. v1 drops 0.01 and stops at the grid's 20 steps; v2 keeps it,
+    # validates the next half-decade rate (0.03, slower: 0.01 is then interior) and
+    # doubles the cap twice, the limit, with the pick still at the cap.
+    seen = []
+
+    def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
+              split_index=0, test_only=False):
+        seen.append((lr, cfg.adapt_steps, split_index))
+        t = np.arange(cfg.adapt_steps + 1)
+        speed = {1e-3: 0.01, 3e-3: 0.02, 1e-2: 0.04, 3e-2: 0.03, 1e-1: 0.02}[round(lr, 6)]
+        evd = np.tile(9.0 - speed * t, (2, 1))
+        diverged = np.zeros_like(evd, bool)
+        if lr == 1e-2:
+            diverged[1, 5:] = True
+        cols = t if score_steps is None else list(score_steps)
+        return {"evd_test_hard": evd[:, cols], "diverged": diverged[:, cols]}
+
+    fam = _v2_family(adapt)
+    v1 = config.Config().replace(adapt_lrs=(1e-3, 3e-3, 1e-2), adapt_steps=20)
+    per = evaluate.evaluate_entries(fam, [evaluate.Entry("toy", "toy", v1)], data_dir="",
+                                    demos=[1], progress=False)["methods"]["toy"]
+    assert (per["chosen_lr"]["1"], per["chosen_steps"]["1"]) == (3e-3, 20)
+    assert per["picks"] == [{"demos": 1, "metric": "evd_test_hard", "lr": 3e-3, "steps": 20,
+                             "lrs_tried": [1e-3, 3e-3, 1e-2], "steps_cap": 20,
+                             "at_limit": False}]
+    seen.clear()
+    v2 = v1.replace(exclude_diverged=False, rate_extensions=2, step_extensions=2)
+    per = evaluate.evaluate_entries(fam, [evaluate.Entry("toy", "toy", v2)], data_dir="",
+                                    demos=[1], progress=False)["methods"]["toy"]
+    assert (per["chosen_lr"]["1"], per["chosen_steps"]["1"]) == (1e-2, 80)
+    assert per["rates_validated"]["1"] == [1e-3, 3e-3, 1e-2, 3e-2]
+    assert per["picks"][0]["steps_cap"] == 80 and per["picks"][0]["at_limit"] is True
+    # Validation saw caps 20, 40 and 80; the test split only the pick, at cap 80.
+    assert sorted({cap for _, cap, split in seen if split < 0}) == [20, 40, 80]
+    assert [(lr, cap) for lr, cap, split in seen if split >= 0] == [(1e-2, 80)]
+    # The test cell counts the diverged task with its last finite score (rule 8).
+    assert per["splits"]["test"]["1"]["diverged"] == 1

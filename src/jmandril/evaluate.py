@@ -62,9 +62,12 @@ def pick_rate_and_step(evds: dict[float, np.ndarray]) -> tuple[float, int]:
     return best[1], best[2]
 
 
-def _eligible(curves: dict) -> list:
-    """The step sizes that may be picked: those on which no validation task's
-    adaptation diverged at any step (all of them, where every one diverged somewhere)."""
+def _eligible(curves: dict, exclude: bool = True) -> list:
+    """The step sizes that may be picked: every one, or with `exclude` (protocol v1's
+    rule 3) those on which no validation task's adaptation diverged at any step (all of
+    them, where every one diverged somewhere)."""
+    if not exclude:
+        return list(curves)
     clean = [lr for lr, c in curves.items()
              if "diverged" not in c or not np.asarray(c["diverged"]).any()]
     return clean or list(curves)
@@ -233,8 +236,9 @@ def evaluate_entries(
         rates = sc.rates(e.method, e.cfg)
         per = {"run": e.run, "method": e.method, "config": e.cfg.to_json(), "splits": {},
                "rates_tried": rates, "meta_val": {}}
-        if sc.extend_edges:  # part of the protocol, so of the cache key
-            per["edge_rule"] = {"extend": sc.extend_edges, "factor": EDGE_FACTOR}
+        edges = _edge_rule(sc, e.cfg)
+        if edges["extend"]:  # part of the protocol, so of the cache key
+            per["edge_rule"] = edges
         stem = f"{e.name.replace('/', '_')}.json"
         part = None if cache is None else Path(cache) / stem
         far = None if kept_parts is None else Path(kept_parts) / stem
@@ -257,25 +261,15 @@ def evaluate_entries(
         for kind in kinds:
             per["chosen_steps" + _suffix(kind)], per["chosen_lr" + _suffix(kind)] = {}, {}
         for n in demos:
+            scored = e  # the entry the test splits adapt, with its (possibly doubled) cap
             if not rates:  # the demos are an input, or nothing adapts: nothing to pick
                 picked = {kind: (None, 0) for kind in kinds}
                 per["meta_val"][str(n)] = {}
             else:
-                # Only the picking metrics are needed on validation, at the family's
-                # step counts (None: every step).
-                grid = sc.score_grid(e.method, e.cfg)
-                validate_at = functools.partial(_validate, sc, e, val, n, grid, homes, per,
-                                                s, demos, eval_limit)
-                curves = {lr: validate_at(lr) for lr in rates}
-                if sc.extend_edges:
-                    curves = _extend_at_edges(curves, validate_at, sc, sign, kinds[0])
-                    per.setdefault("rates_validated", {})[str(n)] = list(curves)
-                eligible = _eligible(curves)
-                picked = {}
-                for kind in kinds:
-                    lr, j = pick_rate_and_step(
-                        {lr: sign * curves[lr][sc.picks[kind]] for lr in eligible})
-                    picked[kind] = (lr, j if grid is None else grid[j])
+                picked, curves, cfg_n = _pick_on_validation(
+                    sc, e, val, n, rates, edges, homes, per, s, demos, eval_limit, sign)
+                if cfg_n != e.cfg:  # the step cap doubled (rule 7): the test splits too
+                    scored = dataclasses.replace(e, cfg=cfg_n)
                 per["meta_val"][str(n)] = {
                     f"{lr:g}": {kind: _best_mean_ci(c[sc.picks[kind]], sc.higher_is_better)
                                 for kind in kinds}
@@ -289,7 +283,7 @@ def evaluate_entries(
             for j, (split, data) in enumerate(tests.items()):
                 per["splits"].setdefault(split, {})[str(n)] = _piece(
                     homes, f"{split}-{n}", per, s, demos, eval_limit,
-                    functools.partial(_score_split, sc, e, data, n, picked, s, j, rates),
+                    functools.partial(_score_split, sc, scored, data, n, picked, s, j, rates),
                     arrays=False)
             if progress:
                 lr, step = picked[kinds[0]]
@@ -340,10 +334,71 @@ def _finished_part(path: Path | None, per: dict, seed: int, demos: list[int],
     return kept["per"]
 
 
+def _edge_rule(sc, cfg: Config) -> dict:
+    """How far validation extends a pick at a grid's edge: {"extend": rate extensions
+    per side, "factor": EDGE_FACTOR}, plus, where the config sets its own (protocol v2),
+    "grid": "half-decade" (`tuning.next_rate`) and "steps": the step cap's doublings."""
+    if cfg.rate_extensions < 0 and not cfg.step_extensions:
+        return {"extend": sc.extend_edges, "factor": EDGE_FACTOR}  # v1's, as kept
+    return {"extend": max(cfg.rate_extensions, 0), "factor": EDGE_FACTOR,
+            "grid": "half-decade", "steps": cfg.step_extensions,
+            "exclude_diverged": cfg.exclude_diverged}
+
+
+def _pick_on_validation(sc, e: Entry, val, n: int, rates: list, edges: dict, homes,
+                        per: dict, seed: int, demos: list[int], eval_limit: int,
+                        sign: float) -> tuple[dict, dict, Config]:
+    """Validates `rates` at n demos, extends at the edges (rule 7: in rate, then, while a
+    kind's pick is at the step cap, with the cap doubled) and picks per kind.
+
+    Returns ({kind: (rate, step count)}, the curves picked from, the config whose step
+    cap they were made with); records each pick in per["picks"] and the rates validated
+    in per["rates_validated"]."""
+    kinds = list(sc.picks)
+    exclude = e.cfg.exclude_diverged
+    cfg, doublings, rates = e.cfg, 0, list(rates)
+    while True:
+        # Only the picking metrics are needed on validation, at the family's step
+        # counts (None: every step).
+        grid = sc.score_grid(e.method, cfg)
+        cap = sc.step_cap(e.method, cfg)
+        validate_at = functools.partial(
+            _validate, sc, dataclasses.replace(e, cfg=cfg), val, n, grid, homes, per, seed,
+            demos, eval_limit, suffix=f"-cap{cap}" if doublings else "")
+        curves = {lr: validate_at(lr) for lr in rates}
+        if edges["extend"]:
+            curves = _extend_at_edges(curves, validate_at, sc, sign, kinds, edges["extend"],
+                                      exclude, half_decade="grid" in edges)
+        eligible = _eligible(curves, exclude)
+        picked = {}
+        for kind in kinds:
+            lr, j = pick_rate_and_step(
+                {lr: sign * curves[lr][sc.picks[kind]] for lr in eligible})
+            picked[kind] = (lr, j if grid is None else grid[j])
+        at_cap = any(step == cap for _, step in picked.values())
+        if not at_cap or doublings >= edges.get("steps", 0):
+            break
+        doublings += 1
+        cfg, rates = sc.with_step_cap(e.method, cfg, 2 * cap), list(curves)
+    if edges["extend"]:
+        per.setdefault("rates_validated", {})[str(n)] = list(curves)
+    tried = sorted(curves)
+    for kind in kinds:
+        lr, step = picked[kind]
+        rate_edge = len(tried) > 1 and lr in (tried[0], tried[-1])
+        per.setdefault("picks", []).append({
+            "demos": n, "metric": sc.picks[kind], "lr": lr, "steps": step,
+            "lrs_tried": tried, "steps_cap": cap,
+            "at_limit": bool((rate_edge and edges["extend"] > 0) or (
+                step == cap and doublings >= edges.get("steps", 0) > 0))})
+    return picked, curves, cfg
+
+
 def _validate(sc, e: Entry, val, n: int, grid, homes, per: dict, seed: int,
-              demos: list[int], eval_limit: int, lr: float) -> dict:
+              demos: list[int], eval_limit: int, lr: float, suffix: str = "") -> dict:
     """One step size's validation curves (kept as a piece: see `_piece`)."""
-    return _piece(homes, f"val-{n}-{lr!r}", per, seed, demos, eval_limit, functools.partial(
+    return _piece(homes, f"val-{n}-{lr!r}{suffix}", per, seed, demos, eval_limit,
+                  functools.partial(
         sc.adapt, e.method, e.cfg, e.params, val, num_demos=n, lr=lr, seed=seed,
         split_index=-1, test_only=True, **({} if grid is None else {"score_steps": grid})))
 
@@ -395,25 +450,37 @@ def _cache_key(per: dict, seed: int, demos: list[int], eval_limit: int) -> dict:
 EDGE_FACTOR = 3.0  # how far beyond a grid's edge `Scoring.extend_edges` tries the next rate
 
 
-def _extend_at_edges(curves: dict, validate_at, sc, sign: float, kind: str) -> dict:
-    """Validation curves {step size: curves} widened where the pick lies at an edge.
+def _extend_at_edges(curves: dict, validate_at, sc, sign: float, kinds: list[str],
+                     limit: int, exclude: bool = True, half_decade: bool = False) -> dict:
+    """Validation curves {step size: curves} widened where a pick lies at an edge.
 
-    While the step size picked (by `kind`'s metric) is the smallest or the largest
-    tried, the one EDGE_FACTOR below or above it is validated too, at most
-    `sc.extend_edges` times per side. Validation alone decides: a grid fixed in advance
-    whose edge a method's best rate sits on does not cap that method. The result keeps
-    ascending order where the grid was ascending (ties go to the smaller rate).
+    While the step size picked by one of `kinds`' metrics is the smallest or the
+    largest tried, the next one below or above it is validated too (EDGE_FACTOR away,
+    or with `half_decade` the next point of 1e-4, 3e-4, 1e-3, ...), at most `limit`
+    times per side. Validation alone decides: a grid fixed in advance whose edge a
+    method's best rate sits on does not cap that method. The result keeps ascending
+    order where the grid was ascending (ties go to the smaller rate).
     """
+    from jmandril.tuning import next_rate
+
     ascending = list(curves) == sorted(curves)
     widened = {"low": 0, "high": 0}
     while True:
-        lr, _ = pick_rate_and_step({r: sign * curves[r][sc.picks[kind]]
-                                    for r in _eligible(curves)})
-        side = "low" if lr == min(curves) else "high" if lr == max(curves) else None
-        if side is None or widened[side] >= sc.extend_edges:
+        sides = []
+        for kind in kinds:
+            lr, _ = pick_rate_and_step({r: sign * curves[r][sc.picks[kind]]
+                                        for r in _eligible(curves, exclude)})
+            side = "low" if lr == min(curves) else "high" if lr == max(curves) else None
+            if side is not None and widened[side] < limit:
+                sides.append((side, lr))
+        if not sides:
             return dict(sorted(curves.items())) if ascending else curves
+        side, lr = sides[0]
         widened[side] += 1
-        nxt = lr / EDGE_FACTOR if side == "low" else lr * EDGE_FACTOR
+        if half_decade:
+            nxt = next_rate(lr, side)
+        else:
+            nxt = lr / EDGE_FACTOR if side == "low" else lr * EDGE_FACTOR
         curves[nxt] = validate_at(nxt)
 
 

@@ -55,7 +55,12 @@ class Scoring:
       default_demos: the demo counts evaluated by default (empty: the most there are).
       extend_edges: where a method's picked step size is the smallest or largest of
         its grid, validation also tries the next one a factor 3 beyond, up to this many
-        times per side (0: the grid alone); see `evaluate._extend_at_edges`.
+        times per side (0: the grid alone); see `evaluate._extend_at_edges`. A config's
+        own `rate_extensions` (>= 0) overrides it.
+      step_cap: (method, cfg) -> the most adaptation steps validation scores.
+      with_step_cap: (method, cfg, cap) -> cfg with that cap (and, where validation
+        scores a grid of step counts, the grid carried on to it), for the config's
+        `step_extensions`.
     """
 
     val_split: str
@@ -75,6 +80,9 @@ class Scoring:
     score_grid: Callable[[str, Config], list[int] | None] = lambda method, cfg: None
     default_demos: tuple[int, ...] = ()
     extend_edges: int = 0
+    step_cap: Callable[[str, Config], int] = lambda method, cfg: cfg.adapt_steps
+    with_step_cap: Callable[[str, Config, int], Config] = (
+        lambda method, cfg, cap: cfg.replace(adapt_steps=cap))
 
 
 @dataclasses.dataclass(frozen=True)

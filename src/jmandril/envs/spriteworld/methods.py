@@ -629,6 +629,22 @@ def _score_grid(method: str, cfg: Config) -> list[int] | None:
     return None
 
 
+def _step_cap(method: str, cfg: Config) -> int:
+    return cfg.scratch_steps if method == "scratch" else cfg.adapt_steps
+
+
+def _with_step_cap(method: str, cfg: Config, cap: int) -> Config:
+    """cfg with `cap` adaptation steps; learning from scratch's scored counts go on past
+    its old cap at a third of it apart (300 -> 400, 500, 600)."""
+    if method != "scratch":
+        return cfg.replace(adapt_steps=cap)
+    old = cfg.scratch_steps
+    more = tuple(range(old + old // 3, cap + 1, old // 3)) if old >= 3 else ()
+    counts = cfg.scratch_score_steps and tuple(cfg.scratch_score_steps) + tuple(
+        t for t in more if t > old) + ((cap,) if not more or more[-1] != cap else ())
+    return cfg.replace(scratch_steps=cap, scratch_score_steps=counts)
+
+
 def _rates(method: str, cfg: Config) -> list[float]:
     if is_conditional(method):
         return []
@@ -664,7 +680,7 @@ SCORING = family.Scoring(
     metric_kind={m: m.split("_")[2] for m in METRICS}, higher_is_better=False,
     baselines=("scratch",), load=_load_eval, max_demos=lambda data: data.num_demos // 2,
     rates=_rates, adapt=_adapt, references=_references, groups=lambda data: {},
-    score_grid=_score_grid,
+    score_grid=_score_grid, step_cap=_step_cap, with_step_cap=_with_step_cap,
     default_demos=(1, 2, 3, 5, 10, 20))
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
