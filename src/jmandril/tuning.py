@@ -2,9 +2,9 @@
 
 Every candidate of a run is trained for a short first rung; where the best of them sits
 at an edge of a rate axis, the candidate at the next half-decade point beyond is added
-(`next_rate`; at most `EDGE_LIMIT` times per side and axis); the best third go on to the full budget (rung 2,
-the config's own `meta_steps` and `patience`), and the best of those is the pick. The
-pick's rung-2 run is the first seed's run.
+(`next_rate`; at most `EDGE_LIMIT` times per side and axis); the best third go on to the
+full budget (rung 2, the config's own `meta_steps` and `patience`), and the best of those
+is the pick. The pick's rung-2 run is the first seed's run.
 
 Each finished candidate's record (its config, best validation score and step, time) is
 written, atomically, to KEEP/NAME/rN-CANDIDATE.json as soon as it is trained, and reused
@@ -30,8 +30,8 @@ EDGE_LIMIT = 2  # at most this many extensions per side and axis
 KEEP_FRACTION = 1 / 3  # the share of rung 1 that goes on to rung 2 (rounded up)
 RATE_AXES = ("inner_lr", "outer_lr")  # the axes whose edges extend
 RULE = ("successive halving: every candidate trained for the rung-1 steps, edges of the "
-        "rate axes extended to the next half-decade point (at most 2 per side and axis) while rung 1's "
-        "best lies on one, the best third (rounded up) trained to the full budget; the "
+        "rate axes extended to the next half-decade point (at most 2 per side and axis) "
+        "while rung 1's best lies on one, the best third (rounded up) trained to the full budget; the "
         "lowest best validation score wins; ties go to the candidate listed first")
 
 
