@@ -31,8 +31,9 @@ KEEP_FRACTION = 1 / 3  # the share of rung 1 that goes on to rung 2 (rounded up)
 RATE_AXES = ("inner_lr", "outer_lr")  # the axes whose edges extend
 RULE = ("successive halving: every candidate trained for the rung-1 steps, edges of the "
         "rate axes extended to the next half-decade point (at most 2 per side and axis) "
-        "while rung 1's best lies on one, the best third (rounded up) trained to the full budget; the "
-        "lowest best validation score wins; ties go to the candidate listed first")
+        "while rung 1's best lies on one, the best third (rounded up) trained to the full "
+        "budget; the lowest best validation score wins; ties go to the candidate listed "
+        "first")
 
 
 @dataclasses.dataclass(frozen=True)
