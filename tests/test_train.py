@@ -1470,3 +1470,37 @@ def test_protocol_v2_keeps_a_rate_where_a_task_diverged_and_extends_rates_and_st
     assert [(lr, cap) for lr, cap, split in seen if split >= 0] == [(1e-2, 80)]
     # The test cell counts the diverged task with its last finite score (rule 8).
     assert per["splits"]["test"]["1"]["diverged"] == 1
+
+
+def test_patience_stops_a_run_once_its_best_validation_is_that_many_steps_old(
+        data_dir, tmp_path, monkeypatch):
+    scores = iter([5.0, 4.0, 4.5, 4.2, 4.1, 3.0, 2.0])
+    fam = methods.FAMILY
+    monkeypatch.setattr(train.family_lib, "get", lambda env: dataclasses.replace(
+        fam, validate=lambda *a: next(scores)))
+    cfg = _cfg(meta_steps=7, eval_every=1, checkpoint_every=1, patience=2)
+    out = tmp_path / "run"
+    summary = train.train("pretrain", cfg, data_dir=str(data_dir), out=str(out), progress=False)
+    # Best (4.0) at step 2; steps 3 and 4 bring none: stopped at 4, the best kept.
+    assert (summary["stopped_early"], summary["best_step"], summary["finished_step"]) == (4, 2, 4)
+    assert summary[f"best_{methods.VAL_KEY}"] == 4.0
+    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert json.loads((out / "summary.json").read_text())["stopped_early"] == 4
+    # Finished: resuming trains nothing more (the validation scores would run out).
+    again = train.train("pretrain", cfg, data_dir=str(data_dir), out=str(out), resume=True,
+                        progress=False)
+    assert again["stopped_early"] == 4
+
+
+def test_the_v2_validation_score_is_the_mean_over_its_demo_counts(data_dir):
+    val = methods.load_val(str(data_dir), _cfg())
+    params = methods.init_params("mandril", _cfg(), jax.random.key(0))
+    one = {n: methods.validate("mandril", _cfg(train_demos=n), params, val) for n in (1, 2)}
+    both = methods.validate("mandril", _cfg(val_demos=[1, 2]), params, val)
+    assert both == pytest.approx((one[1] + one[2]) / 2, rel=1e-6)
+    assert one[1] != one[2]  # the counts differ, so the mean is not one of them
+    assert methods.val_demo_counts("lstm", _cfg(), 20) == [1, 20]  # v1: cond_demos' ends
+    assert methods.val_demo_counts("lstm", _cfg(val_demos=[1, 5, 20]), 10) == [1, 5, 10]
+    with pytest.raises(config.ConfigError, match="val_demos must be distinct ints >= 1"):
+        _cfg(val_demos=[0, 5])
