@@ -455,7 +455,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     # above 0) and the prior's soft EVD, not the hard ones.
     soft = report.table(results, "evd_test_soft")
     refs = results["references"]["test_new_positions"]
-    assert f"{refs['true_test_soft'][0]:6.2f}" in soft and refs["true_test_soft"][0] > 0
+    assert f"{refs['true_test_soft'][0]:.2f} [" in soft and refs["true_test_soft"][0] > 0
     prior = cell["prior_evd_test_soft"][0]
     # Each policy's figures are at the step size and count picked on meta-val for that
     # policy, and the prior's are before the first step.
@@ -473,19 +473,20 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     other = results["methods"]["scratch"]["splits"]["test_new_sprites"]["2"]
     diff = np.subtract(other["tasks_evd_test_hard"], cell["tasks_evd_test_hard"])
     mean, ci = diff.mean(), 1.96 * diff.std(ddof=1) / np.sqrt(len(diff))
-    assert f"{mean:+7.2f}+-{ci:.2f}{'*' if abs(mean) > ci else ''}" in \
-        paired.splitlines()[-1].split(" | ")[2]
+    # Intervals print as [low, high] (here a normal one over one seed's tasks).
+    shown = f"{mean:+.2f} [{mean - ci:+.2f}, {mean + ci:+.2f}]{'*' if abs(mean) > ci else ''}"
+    assert shown in paired.splitlines()[-1].split(" | ")[2]
     # The markdown tables (the README's) carry the same figures, the lowest method
     # mean of each column in bold.
     md = report.paired_table(results, markdown=True).splitlines()
-    assert md[-1].startswith("| scratch |") and f"{mean:+.2f}±{ci:.2f}" in md[-1].split(" | ")[2]
+    assert md[-1].startswith("| scratch |") and shown in md[-1].split(" | ")[2]
     md = report.table(results, markdown=True).splitlines()
     assert md[1] == "| method | new positions: 2 | new sprites: 2 |" and len(md) == 3 + 2 + 4
     means = {n: results["methods"][n]["splits"]["test_new_sprites"]["2"]["evd_test_hard"][0]
              for n in ("mandril", "scratch")}
     low = min(means, key=means.get)
     row = next(r for r in md if r.startswith(f"| {report.LABELS[low]} |"))
-    assert f"**{means[low]:.2f}±" in row
+    assert f"**{means[low]:.2f} [" in row
     with pytest.raises(ValueError, match="no method 'lstm'"):
         report.paired_table(results, against="lstm")
     np.testing.assert_array_equal(report.per_task(results, "mandril", "test_new_sprites", 2),
@@ -556,7 +557,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert first == second == results["methods"]["mandril"]["splits"]
     assert report._prior(both, "test_new_sprites", "test") is not None
     self_paired = report.paired_table(both, against=f"mandril:{runs[0]}").splitlines()[-1]
-    assert self_paired.count("+0.00+-0.00") == 2 and "*" not in self_paired
+    assert self_paired.count("+0.00 [+0.00, +0.00]") == 2 and "*" not in self_paired
     # The command line pairs against the first MandRIL run when there are several, and
     # rejects step sizes it cannot read with one line.
     capsys.readouterr()
@@ -724,15 +725,16 @@ def test_pooled_seeds_give_bootstrap_intervals_and_the_page_and_json_agree(tmp_p
     assert {c["method"] for c in head["cells"]} == {"mandril", "scratch", "democond"}
     first = page.split("<!-- evd_test_hard (")[1].split("<!--")[0]  # the test-env table
     rows = {line.split(" | ")[0][2:]: line for line in first.splitlines()
-            if line.startswith("| ") and "±" in line}
+            if line.startswith("| ") and " [" in line}
     for c in head["cells"]:
         if c["metric"] == "evd_test_hard":
-            assert f"{c['mean']:.2f}±" in rows[report.LABELS[c["method"]]]
+            assert f"{c['mean']:.2f} [{c['ci_low']:.2f}, {c['ci_high']:.2f}]" in rows[
+                report.LABELS[c["method"]]]
     paired = report.paired_table(pooled, markdown=True)
     for c in head["paired"]:
         if c["metric"] == "evd_test_hard":
             assert c["ci_low"] <= c["diff_mean"] <= c["ci_high"]
-            assert f"{c['diff_mean']:+.2f}±" in paired
+            assert f"{c['diff_mean']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}]" in paired
     assert head["references"]["zero"]["test_new_sprites"]["evd_test_hard"] == \
         pooled["references"]["test_new_sprites"]["zero_test"][0]
     csv_rows = (tmp_path / "docs" / "sw.csv").read_text().splitlines()
@@ -1129,6 +1131,7 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     kept0 = json.loads((keep / "seed0.json").read_text())
     del kept0["protocol"]["config"]["spriteworld"]["lstm_hidden"]
     del kept0["protocol"]["config"]["l2"]
+    del kept0["protocol"]["config"]["tune_inner_lrs"]  # a list-valued key, default []
     (keep / "seed0.json").write_text(json.dumps(kept0))
     evaluated.clear()
     evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0], **kw)

@@ -902,7 +902,8 @@ def _kept(path: Path, protocol: dict) -> dict | None:
     differ = sorted(k for k in new if k != "config" and stored.get(k) != new[k])
     if isinstance(stored.get("config"), dict):
         differ += _config_differences(stored["config"], new["config"],
-                                      config_lib.Config().to_json(), "config.")
+                                      json.loads(json.dumps(config_lib.Config().to_json())),
+                                      "config.")
     elif stored.get("config") != new["config"]:
         differ.append("config")
     if differ:

@@ -183,8 +183,9 @@ def _ref_key(ref: str, env: str, kind: str) -> str:
     return f"{ref}_{env}" + ("_soft" if kind == "soft" else "")
 
 
-# A table cell: (mean, half-width of the 95% CI or None, NaN tasks, tasks).
-Cell = tuple[float, float | None, int, int]
+# A table cell: (mean, the 95% CI (low, high) or None, NaN tasks, tasks), and for a
+# paired difference whether its CI excludes 0.
+Cell = tuple[float, tuple[float, float] | None, int, int]
 # A row: (name, cells per split, one per demo count, is a method (not a reference)).
 Row = tuple[str, list[list[Cell]], bool]
 
@@ -209,7 +210,7 @@ PICKS_LEGEND = ("  step size @ step count: the adaptation's SGD (scratch: Adam) 
 
 
 NAME_W = 25  # the text tables' first column: the longest row name fits
-CELL_W = 15  # a text cell: "-123.45+-12.34*"
+CELL_W = 24  # a text cell: "-12.34 [-20.11, -3.10]*"
 
 
 def _demos(n) -> str:
@@ -226,9 +227,34 @@ def _head(title: str, demos: list[str]) -> list[str]:
 
 
 def _summary(cell: dict, metric: str) -> Cell:
-    mean, ci = cell[metric]
+    mean, half = cell[metric]
     tasks = np.asarray(cell.get(f"tasks_{metric}", []), np.float64)  # [N] or [seeds, N]
-    return mean, ci, int(np.isnan(tasks).sum()), tasks.size
+    return mean, _low_high(cell, metric), int(np.isnan(tasks).sum()), tasks.size
+
+
+def _low_high(cell: dict, metric: str) -> tuple[float, float]:
+    """A cell's 95% CI (low, high): pooled cells keep the bootstrap's own, `ci_<metric>`
+    (often asymmetric); a single evaluation's normal interval is mean +- its half-width."""
+    if f"ci_{metric}" in cell:
+        low, high = cell[f"ci_{metric}"]
+        return float(low), float(high)
+    mean, half = cell[metric]
+    return mean - half, mean + half
+
+
+def _ref_cell(value) -> Cell:
+    """A reference's [mean, half-width] as a cell."""
+    mean, half = value
+    return mean, (mean - half, mean + half), 0, 0
+
+
+def _interval_text(mean: float, ci, signed: bool = False) -> str:
+    """"4.69 [1.72, 9.94]" (`signed`: "+4.69 [+1.72, +9.94]"); the mean alone where
+    there is no CI."""
+    f = "+.2f" if signed else ".2f"
+    if ci is None:
+        return format(mean, f)
+    return f"{mean:{f}} [{ci[0]:{f}}, {ci[1]:{f}}]"
 
 
 def _nan_text(cell: Cell) -> str | None:
@@ -255,18 +281,18 @@ def _table_rows(results: dict, metric: str) -> tuple[list[Row], list[str]]:
             missing.append(ref)
             continue
         rows.append((f"ref: {REF_LABELS[ref]}",
-                     [[(*results["references"][split][key], 0, 0)] * len(demos)
+                     [[_ref_cell(results["references"][split][key])] * len(demos)
                       for split in TEST_SPLITS], False))
     return rows, missing
 
 
 def table(results: dict, metric: str = "evd_test_hard", *, markdown: bool = False) -> str:
     """A table, plain text or (`markdown`) GitHub markdown with the lowest method mean
-    of each column in bold: mean +- 95% CI of `metric` per method, split and demos,
+    of each column in bold: mean [95% CI] of `metric` per method, split and demos,
     with the reference lines for the same environment and policy."""
     _, kind = _metric_parts(metric)
     rows, missing = _table_rows(results, metric)
-    title = f"{metric} (lower is better; mean +- 95% CI)"
+    title = f"{metric} (lower is better; mean [95% CI])"
     if markdown:
         lines = [_markdown(title, results["demos"], rows, bold_lowest=True)]
     else:
@@ -284,9 +310,8 @@ def _text_cell(cell: Cell) -> str:
     nan = _nan_text(cell)
     if nan:
         return f"{nan:>{CELL_W}}"
-    mean, ci = cell[:2]
     # The prior has no CI: it is a mean over the demo counts.
-    return (f"{mean:7.2f}" if ci is None else f"{mean:7.2f}+-{ci:.2f}").ljust(CELL_W)
+    return f"{_interval_text(*cell[:2]):>7}".ljust(CELL_W)
 
 
 def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = False,
@@ -309,12 +334,10 @@ def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = F
         nan = _nan_text(cell)
         if nan:
             return nan
-        mean, ci = cell[:2]
-        if ci is None:
-            return f"{mean:.2f}"
         if signed:
-            return f"{mean:+.2f}±{ci:.2f}" + ("*" if _excludes_zero(cell) else "")
-        return f"{mean:.2f}±{ci:.2f}"
+            return _interval_text(*cell[:2], signed=True) + (
+                "*" if _excludes_zero(cell) else "")
+        return _interval_text(*cell[:2])
 
     lines = [f"<!-- {title} -->", "| " + " | ".join(header) + " |",
              "|" + "---|" * len(header)]
@@ -326,8 +349,8 @@ def _markdown(title: str, demos: list, rows: list[Row], *, bold_lowest: bool = F
 
 
 def _excludes_zero(cell) -> bool:
-    """Whether a paired cell's CI excludes 0 (its own flag, else |mean| > half-width)."""
-    return bool(cell[4]) if len(cell) > 4 else abs(cell[0]) > cell[1]
+    """Whether a paired cell's CI excludes 0 (its own flag, else its (low, high))."""
+    return bool(cell[4]) if len(cell) > 4 else bool(cell[1][0] > 0 or cell[1][1] < 0)
 
 
 def per_task(results: dict, method: str, split: str, demos: int | str,
@@ -356,7 +379,7 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
                  markdown: bool = False) -> str:
     """A table (plain text, or `markdown`) of paired differences: each method's `metric`
     minus that of `against`, task by task (every method is scored on the same tasks),
-    as mean +- 95% CI; '*' marks a CI that excludes 0. A positive difference means
+    as mean [95% CI]; '*' marks a CI that excludes 0. A positive difference means
     `against` is better. Where either method diverged on a task it says on how many.
 
     Paired CIs are tighter than the two methods' own CIs, which both carry the tasks'
@@ -376,22 +399,22 @@ def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "m
             for n, r in zip(demos, ref[split], strict=True):
                 diff = per_task(results, name, split, n, metric) - r
                 mean, low, high = evaluate.interval(diff)
-                cells.append((mean, (high - low) / 2, int(np.isnan(diff).sum()), diff.size,
+                cells.append((mean, (low, high), int(np.isnan(diff).sum()), diff.size,
                               bool(low > 0 or high < 0)))
             per_split.append(cells)
         rows.append((name, per_split, True))
     pooled = "seeds and tasks" if "seeds" in results else "tasks"
-    title = (f"{metric}: method minus {against}, paired over {pooled} (mean +- 95% CI "
-             f"half-width; * = CI excludes 0; > 0: {against} is better)")
+    title = (f"{metric}: method minus {against}, paired over {pooled} (mean [95% CI]; "
+             f"* = CI excludes 0; > 0: {against} is better)")
     if markdown:
         return _markdown(title, results["demos"], rows, signed=True)
 
     def text(cell: Cell) -> str:
         nan = _nan_text(cell)
-        mean, ci = cell[:2]
         if nan:
             return f"{nan:>{CELL_W}}"
-        return f"{mean:+7.2f}+-{ci:.2f}{'*' if _excludes_zero(cell) else ''}".ljust(CELL_W)
+        star = "*" if _excludes_zero(cell) else ""
+        return f"{_interval_text(*cell[:2], signed=True):>7}{star}".ljust(CELL_W)
 
     lines = _head(title, demos)
     for name, per_split, _ in rows:
@@ -645,14 +668,14 @@ def plot(results: dict, out: str, metric_env: str = "test", kind: str = "hard") 
         for name, per in results["methods"].items():
             cells = per["splits"][split]
             mean = np.array([cells[str(n)][metric][0] for n in demos])
-            ci = np.array([cells[str(n)][metric][1] for n in demos])
+            low, high = np.array([_low_high(cells[str(n)], metric) for n in demos]).T
             gaps |= bool(np.isnan(mean).any())
             method = per.get("method", name)
             colour = plotting.colour(method)
             style = "--s" if method in drawn else "-o"
             drawn.append(method)
             ax.plot(demos, mean, style, label=LABELS.get(name, name), ms=4, color=colour)
-            ax.fill_between(demos, mean - ci, mean + ci, color=colour, alpha=0.2)
+            ax.fill_between(demos, low, high, color=colour, alpha=0.2)  # asymmetric
         refs = results["references"][split]
         for ref, style in (("zero", ":"), ("goal_unknown_oracle", "--"), ("true", "-")):
             if _ref_key(ref, metric_env, kind) in refs:  # old results: no soft references
@@ -911,11 +934,11 @@ def _spread_text(results: dict) -> str:
             "tasks' adaptations diverged.")
     if seeds and len(seeds) > 1:
         return (what + f" Each cell: the mean over training seeds {seeds} (fixed before any "
-                "run) and each split's tasks, ± the half-width of a 95% bootstrap interval "
-                "that resamples seeds and tasks (its ends are in the JSON). Paired tables "
+                "run) and each split's tasks, then [low, high] of its 95% bootstrap "
+                "interval, which resamples seeds and tasks. Paired tables "
                 "give each method minus MandRIL over the same seeds and tasks (* where the "
                 "interval excludes 0).")
-    return (what + " Mean ± 95% CI over each split's tasks. Paired tables give each method "
+    return (what + " Mean [95% CI] over each split's tasks. Paired tables give each method "
             "minus MandRIL over the same tasks (* where the CI excludes 0).")
 
 
