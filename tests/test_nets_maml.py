@@ -138,6 +138,35 @@ def test_conditional_nets_read_the_demos_with_their_environment():
             net.apply(params, image, demo_image, demos[:1]), rtol=1e-5, atol=1e-6)
 
 
+def test_the_appendix_conditional_nets_read_a_map_channel_and_not_the_demos_image():
+    image = jax.random.uniform(jax.random.key(3), (80, 80, 3))
+    demo_image = jax.random.uniform(jax.random.key(4), (80, 80, 3))
+    demos = jnp.array([[0, 21, 42, 63] + [63] * 12, [399] * 16])
+    for net in (nets.DemoMapCNN((4, 4, 4, 4)),
+                nets.LSTMMapCNN((4, 4, 4, 4), hidden=8, embedding=4)):
+        params = net.init(jax.random.key(0), image, demo_image, demos)
+        # The first convolution reads 4 channels: the image and the map.
+        kernels = [p for path, p in jax.tree_util.tree_leaves_with_path(params)
+                   if "kernel" in jax.tree_util.keystr(path) and p.ndim == 4]
+        assert kernels[0].shape[2] == 4
+        out = net.apply(params, image, demo_image, demos)
+        chex.assert_shape(out, (400,))
+        assert not np.allclose(out, net.apply(params, image, demo_image, demos[:1]))
+        # The demos' own environment is not an input of the appendix's forms.
+        np.testing.assert_array_equal(out, net.apply(params, image, image, demos))
+        np.testing.assert_allclose(
+            net.apply(params, image, demo_image, demos, jnp.array([1.0, 0.0])),
+            net.apply(params, image, demo_image, demos[:1]), rtol=1e-5, atol=1e-6)
+    # DemoMapCNN's channel is the visitation map itself: a reward CNN on the image and
+    # the map, with the same parameters, gives the same rewards.
+    net = nets.DemoMapCNN((4, 4, 4, 4))
+    params = net.init(jax.random.key(0), image, demo_image, demos)
+    x = jnp.concatenate([image, nets.visitation_channel(demos)], -1)
+    np.testing.assert_allclose(net.apply(params, image, demo_image, demos),
+                               nets.RewardCNN((4, 4, 4, 4)).apply(
+                                   {"params": params["params"]["RewardCNN_0"]}, x), rtol=1e-6)
+
+
 def test_weighted_demo_target_is_the_target_of_the_kept_demos():
     mdp = grid_mdp(3, 3, moves=8, horizon=4)
     states = jnp.array([[0, 1, 2, 5, 8], [4, 4, 4, 4, 4], [6, 7, 8, 8, 8]])

@@ -1507,3 +1507,19 @@ def test_the_v2_validation_score_is_the_mean_over_its_demo_counts(data_dir):
     assert methods.val_demo_counts("lstm", _cfg(val_demos=[1, 5, 20]), 10) == [1, 5, 10]
     with pytest.raises(config.ConfigError, match="val_demos must be distinct ints >= 1"):
         _cfg(val_demos=[0, 5])
+
+
+@pytest.mark.parametrize("method", ["democond_paper", "lstm_paper"])
+def test_the_appendix_conditional_models_train_validate_and_score(data_dir, tmp_path, method):
+    cfg = _cfg(meta_steps=2, eval_every=2, val_demos=[1, 2])
+    summary = train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
+                          progress=False)
+    assert np.isfinite(summary[f"best_{methods.VAL_KEY}"])
+    _, _, params = train.load_params(str(tmp_path / method), "best")
+    val = methods.load_val(str(data_dir), cfg)
+    scores = methods.adapt_and_score(method, cfg, params, val, num_demos=2, steps=0, lr=1e-3)
+    chex_shape = {k: v.shape for k, v in scores.items() if k.startswith("evd")}
+    assert set(chex_shape.values()) == {(val.num_tasks, 1)}  # scored once: no adaptation
+    # reproduce trains them only where the config asks for the appendix's forms.
+    assert method not in [s.name for s in methods.run_specs(cfg)]
+    assert method in [s.name for s in methods.run_specs(_cfg(paper_conditional=True))]

@@ -17,7 +17,8 @@ from pathlib import Path
 
 ENVS = ("spriteworld", "houses")
 # The methods `train` trains, per env (the others adapt per task at evaluation).
-TRAINED = {"spriteworld": ("mandril", "pretrain", "democond", "lstm"),
+TRAINED = {"spriteworld": ("mandril", "pretrain", "democond", "lstm", "democond_paper",
+                           "lstm_paper"),
            "houses": ("mandril", "pretrain")}
 # Keys that only meta-test evaluation reads: a finished run is reused when they change.
 EVAL_ONLY = ("adapt_lrs", "scratch_lrs", "scratch_score_steps", "adapt_steps", "scratch_steps",
@@ -25,7 +26,7 @@ EVAL_ONLY = ("adapt_lrs", "scratch_lrs", "scratch_score_steps", "adapt_steps", "
 # Keys that only `reproduce` reads (which runs to make), per section too.
 REPRODUCE_ONLY = ("seeds", "tune_inner_lrs", "tune_inner_steps", "tune_outer_lrs",
                   "baseline_outer_lrs", "tune_rung_steps")
-SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs",)}
+SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs", "paper_conditional")}
 # Section keys that only meta-test evaluation reads (the Houses imitation baselines).
 SECTION_EVAL_ONLY = {"houses": ("momentum", "bc_lr", "bc_lrs", "bc_steps", "dagger_steps")}
 D_TR = ("demos", "expert", "expert_starts")
@@ -64,6 +65,9 @@ class SpriteWorldConfig:
     cond_outer_lrs: outer rates `reproduce` tries for the conditional baselines at
       its first seed, keeping the one with the best meta-val score for every seed
       (empty: outer_lr).
+    paper_conditional: whether `reproduce` also trains the appendix's literal
+      conditional models, "democond_paper" and "lstm_paper" (the demos' map, or an
+      LSTM's map of their positions, as an input channel; protocol v2).
     val_demos: the demo counts whose mean meta-val EVD is the validation score of every
       trained method (empty: protocol v1's, `train_demos` for MandRIL and pre-training,
       the ends of `cond_demos` for the conditional models).
@@ -79,6 +83,7 @@ class SpriteWorldConfig:
     cond_demos: tuple[int, int] = (1, 20)
     cond_outer_lrs: tuple[float, ...] = ()
     val_demos: tuple[int, ...] = ()
+    paper_conditional: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -373,6 +373,61 @@ class LSTMConditionalCNN(nn.Module):
         return RewardCNN(self.widths)(image, film=_film(summary, self.widths[3]))
 
 
+class DemoMapCNN(nn.Module):
+    """The demo-conditional baseline as the appendix builds it: the demos' visitation
+    map, upsampled bilinearly to image size, is a fourth input channel of the same CNN
+    on the scored environment's image. It never sees the demos' own environment (the
+    argument is accepted, for the conditional methods' one signature, and unused), so a
+    map of where the demos went says nothing about where the goal stands elsewhere."""
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+    grid: int = 20
+
+    @nn.compact
+    def __call__(self, image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
+                 weights: jax.Array | None = None) -> jax.Array:
+        """Maps the scored image [80, 80, C] and demos [N, T+1] (weights [N]) to rewards
+        [400]; `demo_image` is unused."""
+        del demo_image
+        vis = visitation_channel(demo_states, weights, grid=self.grid, image_px=image.shape[0])
+        return RewardCNN(self.widths)(jnp.concatenate([image, vis.astype(image.dtype)], -1))
+
+
+class LSTMMapCNN(nn.Module):
+    """The LSTM-conditional baseline as the appendix builds it: an LSTM reads each
+    demo's (x, y) positions, embedded; from its final hidden state a dense layer
+    predicts a `grid` x `grid` map (weighted over demos), upsampled bilinearly to image
+    size and fed to the same CNN as a fourth channel. Like `DemoMapCNN` it never sees
+    the demos' own environment (`demo_image` is unused)."""
+
+    widths: Sequence[int] = (256, 128, 64, 64)
+    hidden: int = 128
+    embedding: int = 64
+    grid: int = 20
+
+    @nn.compact
+    def __call__(self, image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
+                 weights: jax.Array | None = None) -> jax.Array:
+        """Maps the scored image [80, 80, C] and demos [N, T+1] (weights [N]) to rewards
+        [400]; `demo_image` is unused."""
+        del demo_image
+        chex.assert_rank(demo_states, 2)
+        w = demo_weights(demo_states, weights)
+        ys, xs = jnp.divmod(demo_states, self.grid)
+        coords = jnp.stack([ys, xs], -1).astype(jnp.float32) / (self.grid - 1)  # [N, T+1, 2]
+        embedded = nn.Dense(self.embedding, kernel_init=GLOROT, param_dtype=jnp.float32)(
+            coords)
+        cell = nn.OptimizedLSTMCell(self.hidden, kernel_init=GLOROT, param_dtype=jnp.float32)
+        final, _ = nn.RNN(cell, return_carry=True)(embedded)
+        maps = nn.Dense(self.grid * self.grid, kernel_init=GLOROT, param_dtype=jnp.float32)(
+            final[1])  # [N, grid^2], one per demo
+        spatial = jnp.einsum("n,ns->s", w, maps).reshape(self.grid, self.grid, 1)
+        px = image.shape[0]
+        channel = jax.image.resize(spatial, (px, px, 1), method="bilinear")
+        return RewardCNN(self.widths)(jnp.concatenate([image, channel.astype(image.dtype)],
+                                                      -1))
+
+
 def image_to_input(image: jax.Array) -> jax.Array:
     """Maps a uint8 image [..., 80, 80, 3] to float32 in [0, 1]."""
     return image.astype(jnp.float32) / 255.0

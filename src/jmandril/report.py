@@ -193,10 +193,12 @@ Row = tuple[str, list[list[Cell]], bool]
 LABELS = {"mandril": "MandRIL", "pretrain": "pre-train + fine-tune", "scratch": "scratch",
           "democond": "demo-conditional", "lstm": "LSTM-conditional",
           "mandril_demos": "MandRIL, D_tr = sampled demos",
-          "mandril_expert": "MandRIL, D_tr = expert visitations"}
+          "mandril_expert": "MandRIL, D_tr = expert visitations",
+          "democond_paper": "demo-conditional (appendix: map channel)",
+          "lstm_paper": "LSTM-conditional (appendix: map channel)"}
 # The order tables list methods in (others follow, in their stored order).
 ORDER = ("mandril", "mandril_expert", "mandril_demos", "pretrain", "democond", "lstm",
-         "scratch")
+         "democond_paper", "lstm_paper", "scratch")
 REF_LABELS = {"zero": "zero reward", "goal_unknown_oracle": "goal-unknown oracle",
               "true": "true reward"}
 # What the tables' words mean, printed under them.

@@ -115,12 +115,20 @@ def _run_differences(stored: dict, meta: dict) -> list[str]:
             continue
         if stored.get(key) != meta.get(key):
             out.append(f"{key}: {stored.get(key)!r} vs {meta.get(key)!r}")
-    raw = stored.get("config")
+    return out + training_differences(stored.get("config"), meta["config"])
+
+
+def training_differences(raw, now: dict) -> list[str]:
+    """The training keys, "key: stored vs now", in which a stored config (JSON) differs
+    from `now` (a config's JSON form): keys added since count as their defaults, and the
+    description and the evaluation- and reproduce-only keys, which change no training,
+    do not count."""
     try:
         old = json.loads(json.dumps(config_lib.from_dict(raw).to_json()))
     except (TypeError, ValueError):
-        return out + [f"config: {raw!r} is not a valid config"]
-    now = meta["config"]
+        return [f"config: {raw!r} is not a valid config"]
+    now = json.loads(json.dumps(now))
+    out = []
     free = ("description",) + config_lib.EVAL_ONLY + config_lib.REPRODUCE_ONLY
     for section, keys in (*config_lib.SECTION_REPRODUCE_ONLY.items(),
                           *config_lib.SECTION_EVAL_ONLY.items()):

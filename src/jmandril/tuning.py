@@ -106,18 +106,20 @@ def _record(keep: Path, run_name: str, rung: int, cand: Candidate, cfg: Config,
             train_fn: Callable[[Config, str], dict], run_dir: Path, val_key: str,
             code_version: str) -> dict:
     """A candidate's record at a rung: kept, or trained now and kept."""
+    from jmandril.train import training_differences
+
     path = keep / run_name / f"r{rung}-{cand.name}.json"
     want = json.loads(json.dumps(cfg.to_json()))
     if path.is_file():
         try:
             kept = json.loads(path.read_text())
-            same = kept["config"] == want
+            differ = training_differences(kept["config"], want)
         except (OSError, ValueError, KeyError, TypeError):
             raise ValueError(f"{path} is not a tuning record; remove it to train that "
                              "candidate again.") from None
-        if not same:
-            raise ValueError(f"{path} was made with another config; remove it (or the "
-                             "directory) to tune again.")
+        if differ:
+            raise ValueError(f"{path} was made with another config ({'; '.join(differ)}); "
+                             "remove it (or the directory) to tune again.")
         return kept
     summary = train_fn(cfg, str(run_dir))
     record = {"candidate": cand.as_dict(), "rung": rung, "config": want,

@@ -13,6 +13,10 @@ so no host round trip happens per step.
             image and visitation map; no inner loop.
   lstm      the CNN conditioned (FiLM) on an LSTM's reading of the image features
             along the demos' paths in their environment; no inner loop.
+  democond_paper, lstm_paper
+            the appendix's literal forms: the demos' visitation map, or an LSTM's map
+            of their (x, y) positions, as a fourth input channel of the same CNN; they
+            never see the demos' environment.
 """
 
 from __future__ import annotations
@@ -99,11 +103,18 @@ def make_net(method: str, cfg: Config):
     if method == "lstm":
         return nets.LSTMConditionalCNN(widths, hidden=sw.lstm_hidden,
                                        embedding=sw.lstm_embedding)
+    if method == "democond_paper":
+        return nets.DemoMapCNN(widths)
+    if method == "lstm_paper":
+        return nets.LSTMMapCNN(widths, hidden=sw.lstm_hidden, embedding=sw.lstm_embedding)
     raise ValueError(f"unknown method {method!r}.")
 
 
+CONDITIONAL = ("democond", "lstm", "democond_paper", "lstm_paper")
+
+
 def is_conditional(method: str) -> bool:
-    return method in ("democond", "lstm")
+    return method in CONDITIONAL
 
 
 def cond_inputs(image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
@@ -574,8 +585,9 @@ def run_specs(cfg: Config) -> list[family.RunSpec]:
     specs = [family.RunSpec(f"mandril_{form}", "mandril", {"spriteworld": {"d_tr": form}})
              for form in MANDRIL_FORMS]
     specs.append(family.RunSpec("pretrain", "pretrain", pin))
+    paper = cfg.spriteworld.paper_conditional
     specs += [family.RunSpec(m, m, pin, outer_lrs=tuple(cfg.spriteworld.cond_outer_lrs))
-              for m in METHODS if is_conditional(m)]
+              for m in METHODS if is_conditional(m) and (paper or not m.endswith("_paper"))]
     return specs
 
 
