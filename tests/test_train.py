@@ -1523,3 +1523,31 @@ def test_the_appendix_conditional_models_train_validate_and_score(data_dir, tmp_
     # reproduce trains them only where the config asks for the appendix's forms.
     assert method not in [s.name for s in methods.run_specs(cfg)]
     assert method in [s.name for s in methods.run_specs(_cfg(paper_conditional=True))]
+
+
+def test_train_runs_trains_every_seed_with_the_v2_picks_and_reuses_the_first_seeds_run(
+        tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        calls.append((Path(out).relative_to(tmp_path).as_posix(), cfg.seed, cfg.inner_lr,
+                      cfg.inner_steps, cfg.outer_lr))
+        return {f"best_{methods.VAL_KEY}": 1.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    base = config.load("cpu_v2")
+    specs = [s for s in methods.run_specs(base) if s.name.startswith("mandril")]
+    picks = {"mandril_demos": {"picked": {"inner_lr": 3e-3, "inner_steps": 3, "outer_lr": 1.5e-3},
+                               "run": str(tmp_path / "tune" / "r2-pick")}}
+    evaluate.train_runs(base, specs, [0, 1], data_dir="d", out=str(tmp_path), picks=picks)
+    assert calls == [("seed0/mandril_expert", 0, base.inner_lr, 1, base.outer_lr),
+                     ("tune/r2-pick", 0, 3e-3, 3, 1.5e-3),  # the pick's own rung-2 run
+                     ("seed1/mandril_expert", 1, base.inner_lr, 1, base.outer_lr),
+                     ("seed1/mandril_demos", 1, 3e-3, 3, 1.5e-3)]
+    # The v2 config tunes both MandRIL forms on one grid and every other run's outer rate.
+    grids = methods.tuning_grids(base)
+    assert grids["mandril_demos"] == grids["mandril_expert"] == {
+        "inner_lr": (3e-4, 1e-3, 3e-3), "inner_steps": (1, 3), "outer_lr": (5e-4, 1.5e-3)}
+    assert sorted(grids) == sorted(s.name for s in methods.run_specs(base))
+    assert grids["lstm_paper"] == {"outer_lr": (1e-4, 3e-4, 1e-3, 3e-3)}
+    assert methods.tuning_grids(config.load("cpu")) == {}  # v1 tunes nothing this way

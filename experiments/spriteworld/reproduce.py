@@ -106,7 +106,8 @@ def _run(args) -> int:
         return 0
     per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
-                                  train_only=args.train_only, keep=args.keep or None)
+                                  train_only=args.train_only, keep=args.keep or None,
+                                  grids=tuning_grids(cfg) or None)
     if args.train_only:
         print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
         return 0

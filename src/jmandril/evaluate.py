@@ -755,7 +755,7 @@ def _train_one(method, cfg, run: Path, data_dir, config_name, progress):
 
 def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir: str,
                out: str, config_name: str = "", progress: bool = True,
-               tuned: dict | None = None) -> dict[int, list[str]]:
+               tuned: dict | None = None, picks: dict | None = None) -> dict[int, list[str]]:
     """Trains every spec at every seed into OUT/seedN/NAME (finished runs are kept,
     interrupted ones resumed); returns {seed: run directories, in spec order}.
 
@@ -763,6 +763,10 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
     into OUT/seedF/NAME-lrR; the picks are written to OUT/tuning.json. `tuned` (a
     tuning.json written earlier, `check_tuning`) gives the picks instead, so that later
     seeds need not retrain the first seed's rates.
+
+    `picks` ({spec name: `tuning.successive_halving`'s result}, protocol v2) gives a
+    spec's tuned config keys: every seed trains with them, and the first seed's run is
+    the pick's own rung-2 run.
     """
     fam = family_lib.get(base.env)
     first = base.train_seeds[0]
@@ -797,8 +801,13 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
         for spec in specs:
             lr = picked[spec.name]
             run = _run_dir(root, spec, lr if len(spec.outer_lrs) > 1 else None)
-            _train_one(spec.method, _spec_config(base, spec, seed, lr), run, data_dir,
-                       config_name, progress)
+            cfg = _spec_config(base, spec, seed, lr)
+            if picks and spec.name in picks:
+                cfg = config_lib.from_dict({**cfg.to_json(), **picks[spec.name]["picked"]},
+                                           source=f"run {spec.name}")
+                if seed == first:
+                    run = Path(picks[spec.name]["run"])
+            _train_one(spec.method, cfg, run, data_dir, config_name, progress)
             runs[seed].append(str(run))
     return runs
 
@@ -918,7 +927,7 @@ def reproduce(
     methods: list[str] | None = None, specs: list[RunSpec] | None = None,
     demos: list[int] | None = None, eval_limit: int = 0, overrides: dict | None = None,
     progress: bool = True, train_only: bool = False, keep: str | None = None,
-    only: list[str] | None = None,
+    only: list[str] | None = None, grids: dict[str, dict] | None = None,
 ) -> list[dict]:
     """Trains every run (`specs`, else one per method of the config's family) at each
     seed (default: the config's `seeds`) with `train_runs`, and evaluates each seed's
@@ -937,6 +946,10 @@ def reproduce(
     until the seed is whole. `only` (names of runs or baselines) trains and evaluates
     those alone, a part of each seed not yet kept: the baselines, which need no
     training, can then run on one machine and the rest on another.
+
+    `grids` ({spec name: {config key: values}}, protocol v2) tunes those specs first
+    (`tune_runs`, records kept in KEEP/tuning, else OUT/tuning); every seed then trains
+    with the picks.
     """
     base = config_lib.load(config, **(overrides or {}))
     fam = family_lib.get(base.env)
@@ -954,9 +967,15 @@ def reproduce(
         path = keep_dir / "tuning.json"
         tuned = _read_kept(path, "readable JSON", "tune again")
         tuned = check_tuning(tuned, specs, first, str(path))
+    picks = None
+    if grids and any(kept.get(s) is None for s in seeds):
+        todo = [spec for spec in specs if only is None or spec.name in only]
+        picks = tune_runs(base, todo, grids, data_dir=data_dir, out=out,
+                          keep=str((keep_dir or Path(out)) / "tuning"), config_name=config,
+                          progress=progress)
     if train_only:
         train_runs(base, specs, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
-                   out=out, config_name=config, progress=progress, tuned=tuned)
+                   out=out, config_name=config, progress=progress, tuned=tuned, picks=picks)
         return []
     names = [spec.name for spec in specs]
     if only is not None:
@@ -979,7 +998,7 @@ def reproduce(
         unloaded = _kept_runs(parts, todo) if parts else {}
         runs = train_runs(base, [spec for spec in todo if spec.name not in unloaded], [seed],
                           data_dir=data_dir, out=out, config_name=config, progress=progress,
-                          tuned=tuned)[seed]
+                          tuned=tuned, picks=picks)[seed]
         trained = iter(runs)
         runs = [unloaded[spec.name][0] if spec.name in unloaded else next(trained)
                 for spec in todo]
