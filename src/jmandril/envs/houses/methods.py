@@ -507,12 +507,36 @@ def groups(data: HouseSplit) -> dict[str, np.ndarray]:
     return {"PICK": pick, "NAV": ~pick}
 
 
+def _step_cap(method: str, cfg: Config) -> int:
+    """The last step count a method's validation curve reaches (DAgger: BC's steps, then
+    a round of dagger_steps per demo, `train_demos` of them)."""
+    hs = cfg.houses
+    if method == "dagger":
+        return hs.bc_steps + cfg.train_demos * hs.dagger_steps
+    return {"bc": hs.bc_steps, "scratch": cfg.scratch_steps}.get(method, cfg.adapt_steps)
+
+
+def _with_step_cap(method: str, cfg: Config, cap: int) -> Config:
+    """cfg with `cap` steps for the method (DAgger: its BC and per-round steps scaled
+    alike, so the schedule keeps its shape)."""
+    hs = cfg.houses
+    if method in ("bc", "dagger"):
+        scale = cap / _step_cap(method, cfg)
+        return cfg.replace(houses=dataclasses.replace(
+            hs, bc_steps=round(hs.bc_steps * scale),
+            dagger_steps=round(hs.dagger_steps * scale)))
+    if method == "scratch":
+        return cfg.replace(scratch_steps=cap)
+    return cfg.replace(adapt_steps=cap)
+
+
 SCORING = family.Scoring(
     val_split="val", test_splits=TEST_SPLITS, metrics=("success",), picks={"hard": "success"},
     metric_kind={"success": "hard"}, higher_is_better=True,
     baselines=("scratch", "bc", "dagger"), load=load_eval,
     max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
-    references=references, groups=groups, full_curves=IRL_METHODS, extend_edges=2)
+    references=references, groups=groups, full_curves=IRL_METHODS, extend_edges=2,
+    step_cap=_step_cap, with_step_cap=_with_step_cap)
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
     dataset_lib.load_houses(data_dir)
