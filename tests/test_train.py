@@ -1551,3 +1551,23 @@ def test_train_runs_trains_every_seed_with_the_v2_picks_and_reuses_the_first_see
     assert sorted(grids) == sorted(s.name for s in methods.run_specs(base))
     assert grids["lstm_paper"] == {"outer_lr": (1e-4, 3e-4, 1e-3, 3e-3)}
     assert methods.tuning_grids(config.load("cpu")) == {}  # v1 tunes nothing this way
+
+
+def test_each_d_test_form_targets_what_it_names(data_dir):
+    from jmandril.envs.spriteworld import dataset as sw_dataset
+
+    stratum = methods.to_device(sw_dataset.load_split(str(data_dir), "meta_train"))
+    key = jax.random.key(7)
+    tasks = {form: methods.sample_slot(key, stratum, _cfg(d_test=form))[0].test
+             for form in config.D_TEST}
+    i = int(jax.random.randint(jax.random.split(key)[0], (), 0, stratum.num_tasks))
+    # The paper's D_test: the other environment's own sampled demos, all of them.
+    mdp = sw.task.spriteworld_mdp()
+    demos = stratum.demo_states[i, 1]
+    np.testing.assert_array_equal(tasks["other_env_demos"].inputs, stratum.image[i, 1])
+    np.testing.assert_allclose(tasks["other_env_demos"].counts,
+                               irl.demo_visitation_counts(mdp, demos), rtol=1e-6)
+    np.testing.assert_allclose(tasks["other_env_demos"].counts.sum(), sw.task.HORIZON, rtol=1e-6)
+    # The default: the other environment's exact expert visitations.
+    np.testing.assert_array_equal(tasks["other_env"].counts, stratum.expert_counts[i, 1])
+    np.testing.assert_array_equal(tasks["same_env"].inputs, stratum.image[i, 0])

@@ -30,7 +30,7 @@ SECTION_REPRODUCE_ONLY = {"spriteworld": ("cond_outer_lrs", "paper_conditional")
 # Section keys that only meta-test evaluation reads (the Houses imitation baselines).
 SECTION_EVAL_ONLY = {"houses": ("momentum", "bc_lr", "bc_lrs", "bc_steps", "dagger_steps")}
 D_TR = ("demos", "expert", "expert_starts")
-D_TEST = ("same_env", "other_env")
+D_TEST = ("same_env", "other_env", "other_env_demos")
 TASK_MAPS = ("auto", "unroll", "vmap", "map")  # parallel.TASK_MAPS; config sits below it
 # Knobs that were tried, not adopted and removed (docs/ablations.md): a stored run that
 # used one cannot be rebuilt by this version.
@@ -55,9 +55,10 @@ class SpriteWorldConfig:
       start states of `train_demos` sampled demos).
     train_demos_max: with d_tr "demos", each task's D_tr holds a number of demos drawn
       uniformly from [train_demos, train_demos_max] (0: always train_demos).
-    d_test: "same_env" (other demos of the training environment, disjoint from D_tr)
-      or "other_env" (the cached expert visitations of the task's second environment:
-      the same units at new positions, as meta-test is scored).
+    d_test: "same_env" (other demos of the training environment, disjoint from D_tr),
+      "other_env" (the cached expert visitations of the task's second environment:
+      the same units at new positions, as meta-test is scored) or "other_env_demos"
+      (the paper's: the second environment's sampled demos, all that are stored).
     lstm_hidden, lstm_embedding: the LSTM-conditional baseline's sizes.
     cond_embedding: the conditional baselines' task embedding (FiLM input) size.
     cond_demos: [min, max] demos the conditional baselines see per training task,

@@ -191,6 +191,8 @@ def sample_slot(
         train = maml.IRLTarget(image0, stratum.init[i, 0], stratum.expert_counts[i, 0])
     if sw.d_test == "same_env":
         test = maml.demo_target(mdp, image0, stratum.demo_states[i, 0][half:])
+    elif sw.d_test == "other_env_demos":  # the paper's D_test
+        test = maml.demo_target(mdp, stratum.image[i, 1], stratum.demo_states[i, 1])
     else:
         test = maml.IRLTarget(stratum.image[i, 1], stratum.init[i, 1],
                               stratum.expert_counts[i, 1])
