@@ -1571,3 +1571,70 @@ def test_each_d_test_form_targets_what_it_names(data_dir):
     # The default: the other environment's exact expert visitations.
     np.testing.assert_array_equal(tasks["other_env"].counts, stratum.expert_counts[i, 1])
     np.testing.assert_array_equal(tasks["same_env"].inputs, stratum.image[i, 0])
+
+
+def test_the_v2_headline_json_pairs_every_method_with_both_forms_and_keeps_picks_and_curves():
+    per_seed = []
+    for seed in (0, 1):
+        res = _fake_results(seed, shift=2.0)
+        demos_form = json.loads(json.dumps(res["methods"]["mandril_expert"]))
+        res["methods"] = {"mandril_demos": demos_form, **res["methods"]}
+        for name, form, score in (("mandril_expert", "expert", 3.0),
+                                  ("mandril_demos", "demos", 2.0)):
+            per = res["methods"][name]
+            per["config"] = {"spriteworld": {"d_tr": form}}
+            per["meta_val"] = {n: {"0.01": {"hard": [score, 1.0]}} for n in ("1", "2")}
+            per["picks"] = [{"demos": 1, "metric": "evd_test_hard", "lr": 0.01, "steps": 4,
+                             "lrs_tried": [0.003, 0.01, 0.03], "steps_cap": 20,
+                             "at_limit": False}]
+            per["training"] = {"steps": [250, 500], "loss": [9.0, 8.0], "val": [5.0, score]}
+        per_seed.append(res)
+    pooled = evaluate.pool_seeds(per_seed)
+    head = report.headline(pooled)
+    assert {c["method"] for c in head["cells"]} == {"mandril_demos", "mandril_expert",
+                                                    "scratch", "democond"}
+    assert head["headline_mandril"] == "mandril_demos"  # the lower meta-val score
+    pairs = {(p["method"], p["against"]) for p in head["paired"]}
+    assert {("scratch", "mandril_expert"), ("scratch", "mandril_demos"),
+            ("democond", "mandril_demos")} <= pairs
+    one = next(p for p in head["paired"] if (p["method"], p["against"], p["split"], p["demos"],
+                                             p["metric"]) == ("scratch", "mandril_demos",
+                                                              "test_new_sprites", 2,
+                                                              "evd_test_hard"))
+    diff = np.subtract(pooled["methods"]["scratch"]["splits"]["test_new_sprites"]["2"][
+        "tasks_evd_test_hard"], pooled["methods"]["mandril_demos"]["splits"][
+        "test_new_sprites"]["2"]["tasks_evd_test_hard"])
+    assert one["diff_mean"] == pytest.approx(diff.mean())
+    assert one["ci_low"] <= one["diff_mean"] <= one["ci_high"]
+    assert [(p["method"], p["seed"]) for p in head["picks"]] == [
+        ("mandril_demos", 0), ("mandril_demos", 1), ("mandril_expert", 0), ("mandril_expert", 1)]
+    assert head["picks"][0]["lrs_tried"] == [0.003, 0.01, 0.03]
+    curves = {(c["method"], c["seed"]): c for c in head["training"]}
+    assert curves["mandril_expert", 1]["val"] == [5.0, 3.0]
+    # v1's results (the headline form named "mandril") pair against it, as before.
+    v1 = report.headline(evaluate.pool_seeds([_fake_results(0, 2.0)],
+                                             rename={"mandril_expert": "mandril"}))
+    assert {p["against"] for p in v1["paired"]} == {"mandril"}
+    assert v1["headline_mandril"] == "mandril" and v1["picks"] == v1["training"] == []
+
+
+def test_training_curves_are_read_from_a_runs_log(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 1, "loss": 4.0}\n{"step": 2, "loss": 2.0, "val_evd_test_hard": 9.0}\n'
+        '{"step": 3, "loss": 1.0}\n{"step": 4, "loss": 3.0, "val_evd_test_hard": 7.0}\n'
+        '{"step": 5, "lo')
+    assert evaluate.training_curve(str(tmp_path)) == {"steps": [2, 4], "loss": [3.0, 2.0],
+                                                      "val": [9.0, 7.0]}
+    assert evaluate.training_curve(str(tmp_path / "elsewhere")) is None
+
+
+def test_the_training_curves_figure_draws_every_kept_curve(tmp_path):
+    pooled = evaluate.pool_seeds([_fake_results(0, 2.0)])
+    assert report.plot_training(pooled, str(tmp_path / "none.png")) is False
+    assert not (tmp_path / "none.png").exists()
+    for seed_res in [pooled]:
+        seed_res["methods"]["mandril_expert"]["training"] = [
+            {"seed": s, "steps": [250, 500], "loss": [9.0, 8.0], "val": [5.0, 4.0]}
+            for s in (0, 1)]
+    assert report.plot_training(pooled, str(tmp_path / "t.png")) is True
+    assert (tmp_path / "t.png").stat().st_size > 10_000

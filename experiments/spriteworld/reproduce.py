@@ -112,13 +112,17 @@ def _run(args) -> int:
         print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
         return 0
     out = Path(args.out) / "eval-all"
-    results = evaluate.pool_seeds(per_seed, rename=headline_names(cfg))
+    # Protocol v2 keeps each MandRIL form under its own name (rule 9 names the headline);
+    # v1 calls the config's form "mandril".
+    rename = {} if tuning_grids(cfg) else headline_names(cfg)
+    results = evaluate.pool_seeds(per_seed, rename=rename)
     results["seeds_planned"] = list(cfg.train_seeds)  # the page says which are still out
     write_json(out / "results.json", results)
     write_text(out / "results.csv", evaluate.to_csv(results))
     for env in ("test", "train"):
         report.plot(results, str(out / f"evd_{env}_env.png"), metric_env=env)
     report.plot(results, str(out / "evd_test_env_soft.png"), metric_env="test", kind="soft")
+    report.plot_training(results, str(out / "training.png"))
     # The picture's seed by a fixed rule, whichever seeds this call ran: the config's
     # first whose runs are on this machine (a kept seed's may be on another).
     pooled = {r["seed"]: r for r in per_seed}

@@ -146,6 +146,29 @@ def _best_mean_ci(curve: np.ndarray, higher: bool) -> tuple[float, float]:
         return float("nan"), float("nan")
 
 
+def training_curve(run_dir: str | None) -> dict | None:
+    """A trained run's curves from its metrics.jsonl: {"steps": the validated steps,
+    "loss": the mean training loss over the steps since the previous validation,
+    "val": the validation score there}; None where the run or its log is absent (a run
+    evaluated on another machine)."""
+    path = None if run_dir is None else Path(run_dir) / "metrics.jsonl"
+    if path is None or not path.is_file():
+        return None
+    steps, loss, val, window = [], [], [], []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # a line cut by a kill
+        window.append(row["loss"])
+        if any(k.startswith("val_") for k in row):
+            steps.append(row["step"])
+            loss.append(float(np.mean(window)))
+            val.append(next(v for k, v in row.items() if k.startswith("val_")))
+            window = []
+    return {"steps": steps, "loss": loss, "val": val}
+
+
 def load_entries(run_dirs: list[str], *, baselines: bool = True,
                  baseline_config: Config | None = None, names: list[str] | None = None,
                  unloaded: dict[str, tuple[str, Config]] | None = None,
@@ -294,6 +317,9 @@ def evaluate_entries(
                                     for sp in tests))
             bar.update()
         per["code_version"] = _code_version()  # a kept part may come from other code
+        curve = training_curve(e.run)
+        if curve is not None:  # kept with the results: the run may not travel with them
+            per["training"] = curve
         results["methods"][e.name] = per
         for path in (far, part):
             if path is not None:
@@ -584,6 +610,13 @@ def pool_seeds(per_seed: list[dict], *, rename: dict[str, str] | None = None,
         for key in pers[0]:
             if key.startswith(("chosen_steps", "chosen_lr")):
                 per[key] = {n: [p[key][n] for p in pers] for n in pers[0][key]}
+        seeds = [r.get("seed") for r in per_seed]
+        if any("picks" in p for p in pers):
+            per["picks"] = [{"seed": s, **pick} for s, p in zip(seeds, pers, strict=True)
+                            for pick in p.get("picks", [])]
+        if any("training" in p for p in pers):
+            per["training"] = [{"seed": s, **p["training"]}
+                               for s, p in zip(seeds, pers, strict=True) if "training" in p]
         for split, cells in pers[0]["splits"].items():
             per["splits"][split] = {
                 n: _pool_cell([p["splits"][split][n] for p in pers],

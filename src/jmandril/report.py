@@ -569,6 +569,29 @@ def meta_val_score(per: dict, demos: list) -> float:
     return float(np.mean(out))
 
 
+def mandril_forms(results: dict) -> list[str]:
+    """The names of the MandRIL runs in the results that pairs are taken against:
+    "mandril" (v1's headline form) where present, and each form under its own name."""
+    return [name for name, per in results["methods"].items()
+            if per.get("method") == "mandril" and (name == "mandril" or name.startswith(
+                "mandril_"))]
+
+
+def headline_mandril(results: dict) -> str | None:
+    """The MandRIL run that rule 5 names the headline: of the runs of each D_tr form, the
+    one with the lower meta-val score (a difference under 0.05 keeps the paper's form);
+    "mandril" where the results already name one so; None without both forms."""
+    if "mandril" in results["methods"]:
+        return "mandril"
+    forms = {per["config"].get("spriteworld", {}).get("d_tr"): name
+             for name, per in results["methods"].items() if per.get("method") == "mandril"}
+    if not {"expert", "demos"} <= set(forms):
+        return None
+    scores = {f: meta_val_score(results["methods"][forms[f]], results["demos"])
+              for f in ("expert", "demos")}
+    return forms["expert" if scores["expert"] < scores["demos"] - 0.05 else "demos"]
+
+
 def d_tr_rule(results: dict) -> str:
     """Rule 5 of docs/protocol.md applied to the MandRIL runs in the results: which D_tr
     form is the default, and the figures that decide it."""
@@ -795,17 +818,23 @@ REFERENCES = ("zero", "goal_unknown_oracle", "true")
 def headline(results: dict) -> dict:
     """The results in the machine-readable headline layout (docs/results/spriteworld.json):
     seeds; cells {method, split, demos, metric, mean, ci_low, ci_high, per_seed, tail};
-    paired {method, split, demos, metric, diff_mean, ci_low, ci_high} (method minus
-    MandRIL, over the same seeds and tasks); references {name: {split: {metric: mean}}};
-    and the same cells and pairs for runs beside the headline methods ("variants")."""
+    paired {method, against, split, demos, metric, diff_mean, ci_low, ci_high} (method
+    minus `against`, each MandRIL form, over the same seeds and tasks); references
+    {name: {split: {metric: mean}}}; headline_mandril (rule 5's form); picks {method,
+    seed, demos, metric, lr, steps, lrs_tried, steps_cap, at_limit}; training {method,
+    seed, steps, loss, val}; and, for v1's results, the same cells and pairs for runs
+    beside the headline methods ("variants")."""
     demos = [str(n) for n in results["demos"]]
     out = {"seeds": results.get("seeds", [results.get("seed")]),
            "seeds_planned": results.get("seeds_planned", results.get("seeds")),
            "measured": results.get("measured", {}), "code_version": results.get("code_version"),
            "data_seed": results.get("data_seed"), "cells": [], "paired": [],
            "references": {}, "variants": {"cells": [], "paired": []}}
+    # v1's results name the headline form "mandril" and keep other runs as variants;
+    # v2's keep every run under its own name, all of them headline cells.
+    top = HEADLINE_METHODS if "mandril" in results["methods"] else tuple(results["methods"])
     for name, per in results["methods"].items():
-        where = out if name in HEADLINE_METHODS else out["variants"]
+        where = out if name in top else out["variants"]
         for split in TEST_SPLITS:
             for n in demos:
                 cell = per["splits"][split][n]
@@ -827,6 +856,30 @@ def headline(results: dict) -> dict:
                     where["paired"].append({
                         "method": name, "split": split, "demos": int(n), "metric": metric,
                         "diff_mean": d_mean, "ci_low": d_low, "ci_high": d_high})
+    forms = mandril_forms(results)
+    for name, per in results["methods"].items():
+        where = out if name in top else out["variants"]
+        for against in forms:
+            if name == against or name == "mandril" or (
+                    against == "mandril" and "mandril" in results["methods"]):
+                continue  # v1's pairs against "mandril" are written above
+            for split in TEST_SPLITS:
+                for n in demos:
+                    for metric in methods.METRICS:
+                        diff = (per_task(results, name, split, n, metric)
+                                - per_task(results, against, split, n, metric))
+                        d_mean, d_low, d_high = evaluate.interval(diff)
+                        where["paired"].append({
+                            "method": name, "against": against, "split": split,
+                            "demos": int(n), "metric": metric, "diff_mean": d_mean,
+                            "ci_low": d_low, "ci_high": d_high})
+    for entry in (*out["paired"], *out["variants"]["paired"]):
+        entry.setdefault("against", "mandril")
+    out["headline_mandril"] = headline_mandril(results)
+    out["picks"] = [{"method": name, **pick} for name, per in results["methods"].items()
+                    for pick in per.get("picks", [])]
+    out["training"] = [{"method": name, **curve} for name, per in results["methods"].items()
+                       for curve in per.get("training", [])]
     for ref in REFERENCES:
         out["references"][ref] = {split: {
             m: results["references"][split][_ref_key(ref, *_metric_parts(m))][0]
@@ -836,10 +889,46 @@ def headline(results: dict) -> dict:
     return out
 
 
+def plot_training(results: dict, out: str) -> bool:
+    """Draws every trained run's curves (`evaluate.training_curve`, kept with the
+    results): its mean training loss between validations and its validation score,
+    against steps, a line per run and seed. Returns False, drawing nothing, where the
+    results keep no curves."""
+    runs = [(name, per.get("method", name), curve)
+            for name, per in results["methods"].items()
+            for curve in (per.get("training") or [])]
+    if not runs:
+        return False
+    plt = plotting.pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.8))
+    styles = ("-", "--", ":", "-.")
+    seeds = sorted({c.get("seed", 0) for _, _, c in runs}, key=str)
+    drawn = set()
+    for name, method, curve in runs:
+        style = styles[seeds.index(curve.get("seed", 0)) % len(styles)]
+        label = None if name in drawn else LABELS.get(name, name)
+        drawn.add(name)
+        colour = plotting.colour(name if name in plotting.METHOD_COLOURS else method)
+        left.plot(curve["steps"], curve["loss"], style, color=colour, label=label, lw=1)
+        right.plot(curve["steps"], curve["val"], style, color=colour, lw=1)
+    left.set_title("training loss (mean since the last validation)")
+    right.set_title("validation score (checkpoint rule; lower is better)")
+    for ax in (left, right):
+        ax.set_xlabel("training steps")
+    fig.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle("Every trained run; line style: seed "
+                 + ", ".join(f"{s} {st}" for s, st in zip(seeds, styles, strict=False)),
+                 fontsize=9)
+    fig.tight_layout()
+    plotting.save_png(fig, out, footer=footer(results))
+    return True
+
+
 PLOTS = {"evd_test_env.png": "Test-environment EVD (hard policy) against demonstrations",
          "evd_train_env.png": "Training-environment EVD (hard policy), the paper's Fig. 7",
          "evd_test_env_soft.png": "Test-environment EVD of the soft (MaxEnt) policy",
-         "rewards.png": "Learned rewards in test environments"}
+         "rewards.png": "Learned rewards in test environments",
+         "training.png": "Every trained run's training loss and validation curve"}
 
 
 def write_page(results_path: str | Path, page: str | Path, command: str) -> list[Path]:
