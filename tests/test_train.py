@@ -1632,9 +1632,7 @@ def test_the_training_curves_figure_draws_every_kept_curve(tmp_path):
     pooled = evaluate.pool_seeds([_fake_results(0, 2.0)])
     assert report.plot_training(pooled, str(tmp_path / "none.png")) is False
     assert not (tmp_path / "none.png").exists()
-    for seed_res in [pooled]:
-        seed_res["methods"]["mandril_expert"]["training"] = [
-            {"seed": s, "steps": [250, 500], "loss": [9.0, 8.0], "val": [5.0, 4.0]}
-            for s in (0, 1)]
+    pooled["methods"]["mandril_expert"]["training"] = [
+        {"seed": s, "steps": [250, 500], "loss": [9.0, 8.0], "val": [5.0, 4.0]} for s in (0, 1)]
     assert report.plot_training(pooled, str(tmp_path / "t.png")) is True
     assert (tmp_path / "t.png").stat().st_size > 10_000

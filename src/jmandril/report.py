@@ -857,7 +857,7 @@ def headline(results: dict) -> dict:
                         "method": name, "split": split, "demos": int(n), "metric": metric,
                         "diff_mean": d_mean, "ci_low": d_low, "ci_high": d_high})
     forms = mandril_forms(results)
-    for name, per in results["methods"].items():
+    for name in results["methods"]:
         where = out if name in top else out["variants"]
         for against in forms:
             if name == against or name == "mandril" or (
