@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow test-all lint train reproduce reproduce-houses demo bench bench-houses clean
+.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 pack-v2 reproduce-houses demo bench bench-houses clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,16 @@ SEEDS ?=
 reproduce: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py --keep docs/results/spriteworld-seeds \
 		--page docs/results/spriteworld.md $(if $(SEEDS),--seeds $(SEEDS))
+
+# Protocol v2 (docs/protocol.md): the same experiment with every method tuned alike.
+# Its parts are kept in docs/results/spriteworld-seeds/v2; `make pack-v2` packs the runs
+# still needed (stop the training first) so that another machine resumes them.
+V2 := --config cpu_v2 --keep docs/results/spriteworld-seeds/v2 --out runs/spriteworld-v2
+reproduce-v2: $(STAMP)
+	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) $(if $(SEEDS),--seeds $(SEEDS))
+
+pack-v2: $(STAMP)
+	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --pack
 
 # The Houses experiment (Table 5's layout, the config's 3 seeds, every method, every
 # TEST and UNSEEN HOUSES environment; houses_cpu config). Resumes where it stopped.

@@ -1636,3 +1636,40 @@ def test_the_training_curves_figure_draws_every_kept_curve(tmp_path):
         {"seed": s, "steps": [250, 500], "loss": [9.0, 8.0], "val": [5.0, 4.0]} for s in (0, 1)]
     assert report.plot_training(pooled, str(tmp_path / "t.png")) is True
     assert (tmp_path / "t.png").stat().st_size > 10_000
+
+
+def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp_path):
+    cfg = _cfg()
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "a" / "m"),
+                progress=False)
+    out = tmp_path / "b"
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(out / "seed0" / "m"),
+                progress=False, stop_after=3)
+    packed = evaluate.pack_runs(str(out), str(tmp_path / "carried"))
+    assert [p.relative_to(tmp_path).as_posix() for p in packed] == [
+        "carried/seed0/m.tar.gz"]
+    shutil.rmtree(out)  # the other machine has the pack alone
+    carry = evaluate.Carry(out, tmp_path / "carried")
+    evaluate._train_one("mandril", cfg, out / "seed0" / "m", str(data_dir), "", False, carry)
+    _, _, pa = train.load_params(str(tmp_path / "a" / "m"), "latest")
+    _, _, pb = train.load_params(str(out / "seed0" / "m"), "latest")
+    for x, y in zip(_leaves(pa), _leaves(pb), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # Finished now: packed only when asked for finished runs too.
+    assert evaluate.pack_runs(str(out), str(tmp_path / "c")) == []
+    assert len(evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
+    # A damaged or hostile pack is refused in one line, naming it.
+    from jmandril.io import DataError, unpack_dir
+
+    bad = tmp_path / "bad.tar.gz"
+    bad.write_bytes(b"not a tar")
+    with pytest.raises(DataError, match="bad.tar.gz is not a packed run"):
+        unpack_dir(bad, tmp_path / "x")
+    import tarfile
+
+    evil = tmp_path / "evil.tar.gz"
+    with tarfile.open(evil, "w:gz") as tar:
+        tar.add(tmp_path / "bad.tar.gz", arcname="../escape")
+    with pytest.raises(DataError, match="members outside the run"):
+        unpack_dir(evil, tmp_path / "y")
+    assert not (tmp_path / "escape").exists() and not (tmp_path / "y").exists()

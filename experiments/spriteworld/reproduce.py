@@ -48,6 +48,10 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default="",
                         help="with --tune-only: comma-separated run names to tune (default: "
                              "every run with a grid)")
+    parser.add_argument("--pack", action="store_true",
+                        help="pack every unfinished run under --out, and every finished one "
+                             "past tuning's first rung, into KEEP/carried, for a later run "
+                             "on another machine to resume (stop the training first)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config key (use a fresh --out)")
     parser.add_argument("--keep", default="", metavar="DIR",
@@ -86,6 +90,13 @@ def _run(args) -> int:
         demos = [int(n) for n in args.demos.split(",")]
     except ValueError:
         raise ValueError(f"--demos takes comma-separated ints, got {args.demos!r}.") from None
+    if args.pack:
+        if not args.keep:
+            raise ValueError("--pack keeps the runs: give --keep DIR.")
+        for path in evaluate.pack_runs(args.out, str(Path(args.keep) / "carried"),
+                                       finished=True):
+            print(f"packed {path}")
+        return 0
     if args.tune_only:
         if not args.keep:
             raise ValueError("--tune-only keeps its records: give --keep DIR.")
@@ -97,9 +108,10 @@ def _run(args) -> int:
                              f"{', '.join(grids) or 'nothing'}.")
         specs = [s for s in run_specs(cfg) if s.name in names]
         specs.sort(key=lambda s: names.index(s.name))
-        picks = evaluate.tune_runs(cfg, specs, grids, data_dir=args.data, out=args.out,
-                                   keep=str(Path(args.keep) / "tuning"),
-                                   config_name=args.config)
+        picks = evaluate.tune_runs(
+            cfg, specs, grids, data_dir=args.data, out=args.out,
+            keep=str(Path(args.keep) / "tuning"), config_name=args.config,
+            carry=evaluate.Carry(Path(args.out), Path(args.keep) / "carried"))
         for name, pick in picks.items():
             print(f"{name}: {pick['picked']} ({pick['run']})")
         print(f"done in {time.perf_counter() - t0:.0f} s")

@@ -774,8 +774,58 @@ def _run_dir(root: Path, spec: RunSpec, outer_lr: float | None) -> Path:
     return root / (spec.name if outer_lr is None else f"{spec.name}-lr{outer_lr:g}")
 
 
-def _train_one(method, cfg, run: Path, data_dir, config_name, progress):
+PACK_SKIP = ("tb",)  # TensorBoard logs: rewritten from metrics.jsonl's numbers anyway
+
+
+@dataclasses.dataclass(frozen=True)
+class Carry:
+    """Where runs travel between machines: each run directory under `out` packed as
+    DIR/RELPATH.tar.gz (`pack_runs`), unpacked before training where the run is
+    absent here, so that a run interrupted on one machine resumes on another."""
+
+    out: Path
+    dir: Path
+
+    def path(self, run: Path) -> Path | None:
+        try:
+            rel = Path(run).resolve().relative_to(self.out.resolve())
+        except ValueError:  # a run outside `out` does not travel
+            return None
+        return self.dir / f"{rel.as_posix()}.tar.gz"
+
+
+def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]:
+    """Packs every run under `out` that is not finished (and, with `finished`, the
+    finished ones too, but for the first rung of tuning, whose record is all that is
+    kept) into `carry_dir`; returns the packs written. Stop the training first: a run
+    is packed as it stands on disk."""
+    from jmandril.io import pack_dir
+
+    carry = Carry(Path(out), Path(carry_dir))
+    written = []
+    for run_file in sorted(Path(out).rglob("run.json")):
+        run = run_file.parent
+        done = (run / "summary.json").is_file()
+        if done and (not finished or run.name.startswith("r1-")):
+            continue
+        dest = carry.path(run)
+        pack_dir(run, dest, skip=PACK_SKIP)
+        written.append(dest)
+    return written
+
+
+def _train_one(method, cfg, run: Path, data_dir, config_name, progress,
+               carry: Carry | None = None):
     from jmandril import train as train_lib
+    from jmandril.io import unpack_dir
+
+    packed = None if carry is None else carry.path(run)
+    if packed is not None and packed.is_file() and not (run / "run.json").is_file():
+        if run.exists() and not any(run.iterdir()):
+            run.rmdir()
+        unpack_dir(packed, run)  # carried from another machine: resume it here
+        if progress:
+            print(f"{run}: unpacked from {packed}", flush=True)
 
     if progress:
         done = (run / "summary.json").is_file()  # train() checks and reuses it
@@ -788,7 +838,8 @@ def _train_one(method, cfg, run: Path, data_dir, config_name, progress):
 
 def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir: str,
                out: str, config_name: str = "", progress: bool = True,
-               tuned: dict | None = None, picks: dict | None = None) -> dict[int, list[str]]:
+               tuned: dict | None = None, picks: dict | None = None,
+               carry: Carry | None = None) -> dict[int, list[str]]:
     """Trains every spec at every seed into OUT/seedN/NAME (finished runs are kept,
     interrupted ones resumed); returns {seed: run directories, in spec order}.
 
@@ -818,7 +869,7 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
         for lr in spec.outer_lrs:
             cfg = _spec_config(base, spec, first, lr)
             summary = _train_one(spec.method, cfg, _run_dir(Path(out) / f"seed{first}", spec, lr),
-                                 data_dir, config_name, progress)
+                                 data_dir, config_name, progress, carry)
             scores[lr] = float(summary[f"best_{fam.val_key}"])
         best = min(spec.outer_lrs, key=lambda lr: (scores[lr], spec.outer_lrs.index(lr)))
         picked[spec.name] = best
@@ -840,13 +891,14 @@ def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir
                                            source=f"run {spec.name}")
                 if seed == first:
                     run = Path(picks[spec.name]["run"])
-            _train_one(spec.method, cfg, run, data_dir, config_name, progress)
+            _train_one(spec.method, cfg, run, data_dir, config_name, progress, carry)
             runs[seed].append(str(run))
     return runs
 
 
 def tune_runs(base: Config, specs: list[RunSpec], grids: dict[str, dict], *, data_dir: str,
-              out: str, keep: str, config_name: str = "", progress: bool = True) -> dict:
+              out: str, keep: str, config_name: str = "", progress: bool = True,
+              carry: Carry | None = None) -> dict:
     """Tunes each spec that has a grid ({spec name: {config key: values}}) at the
     config's first seed by successive halving (`tuning.successive_halving`, protocol v2
     rule 3): candidates train into OUT/seedF/tune/NAME/, their records are kept in
@@ -866,15 +918,16 @@ def tune_runs(base: Config, specs: list[RunSpec], grids: dict[str, dict], *, dat
             cfg, spec.name, grids[spec.name], keep=keep, out=str(Path(out) / f"seed{first}" /
                                                                   "tune"),
             train_fn=functools.partial(_train_at, spec.method, data_dir=data_dir,
-                                       config_name=config_name, progress=progress),
+                                       config_name=config_name, progress=progress,
+                                       carry=carry),
             val_key=fam.val_key, code_version=_code_version(), progress=progress)
         write_json(picks_path, picks)
     return picks
 
 
 def _train_at(method: str, cfg: Config, run: str, *, data_dir: str, config_name: str,
-              progress: bool) -> dict:
-    return _train_one(method, cfg, Path(run), data_dir, config_name, progress)
+              progress: bool, carry: Carry | None = None) -> dict:
+    return _train_one(method, cfg, Path(run), data_dir, config_name, progress, carry)
 
 
 def check_tuning(tuning: dict, specs: list[RunSpec], first: int, source: str) -> dict:
@@ -1000,15 +1053,17 @@ def reproduce(
         path = keep_dir / "tuning.json"
         tuned = _read_kept(path, "readable JSON", "tune again")
         tuned = check_tuning(tuned, specs, first, str(path))
+    carry = Carry(Path(out), keep_dir / "carried") if keep_dir else None
     picks = None
     if grids and any(kept.get(s) is None for s in seeds):
         todo = [spec for spec in specs if only is None or spec.name in only]
         picks = tune_runs(base, todo, grids, data_dir=data_dir, out=out,
                           keep=str((keep_dir or Path(out)) / "tuning"), config_name=config,
-                          progress=progress)
+                          progress=progress, carry=carry)
     if train_only:
         train_runs(base, specs, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
-                   out=out, config_name=config, progress=progress, tuned=tuned, picks=picks)
+                   out=out, config_name=config, progress=progress, tuned=tuned, picks=picks,
+                   carry=carry)
         return []
     names = [spec.name for spec in specs]
     if only is not None:
@@ -1031,7 +1086,7 @@ def reproduce(
         unloaded = _kept_runs(parts, todo) if parts else {}
         runs = train_runs(base, [spec for spec in todo if spec.name not in unloaded], [seed],
                           data_dir=data_dir, out=out, config_name=config, progress=progress,
-                          tuned=tuned, picks=picks)[seed]
+                          tuned=tuned, picks=picks, carry=carry)[seed]
         trained = iter(runs)
         runs = [unloaded[spec.name][0] if spec.name in unloaded else next(trained)
                 for spec in todo]

@@ -10,6 +10,7 @@ import io
 import json
 import os
 import shutil
+import tarfile
 import tempfile
 import zipfile
 from collections.abc import Iterator
@@ -94,6 +95,37 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+
+
+def pack_dir(src: str | os.PathLike, dest: str | os.PathLike,
+             skip: tuple[str, ...] = ()) -> None:
+    """Writes directory `src` as a gzipped tar at `dest`, atomically, leaving out the
+    top-level entries named in `skip`; `unpack_dir` restores it."""
+    src = Path(src)
+    with atomic_path(dest) as tmp, tarfile.open(tmp, "w:gz") as tar:
+        for entry in sorted(src.iterdir()):
+            if entry.name not in skip:
+                tar.add(entry, arcname=entry.name)
+
+
+def unpack_dir(src: str | os.PathLike, dest: str | os.PathLike) -> None:
+    """Restores a `pack_dir` archive into `dest`, which must not exist: extracted beside
+    it, then renamed onto it. Raises DataError (naming `src`) on a damaged archive or
+    one whose members would land outside `dest`."""
+    if Path(dest).exists():
+        raise FileExistsError(f"{dest} already exists; remove it to unpack {src} there.")
+    try:
+        with atomic_dir(dest) as tmp, tarfile.open(src, "r:gz") as tar:
+            members = tar.getmembers()
+            bad = [m.name for m in members if m.name.startswith(("/", "\\")) or ".." in
+                   Path(m.name).parts or not (m.isfile() or m.isdir())]
+            if bad:
+                raise tarfile.TarError(f"members outside the run or not plain files: {bad}")
+            safe = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
+            tar.extractall(tmp, members=members, **safe)
+    except (tarfile.TarError, OSError, EOFError) as err:
+        raise DataError(f"{src} is not a packed run ({err}); remove it to train that run "
+                        "again.") from None
 
 
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> str:
