@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 pack-v2 reproduce-houses demo bench bench-houses clean
+.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -60,6 +60,11 @@ pack-v2: $(STAMP)
 reproduce-houses: $(STAMP)
 	$(BIN)/python experiments/houses/reproduce.py --page docs/results/houses.md \
 		--json docs/results/houses.json --keep docs/results/houses-seeds
+
+# Houses under protocol v2 (every method's step cap 100, extended in rate and steps).
+reproduce-houses-v2: $(STAMP)
+	$(BIN)/python experiments/houses/reproduce.py --config houses_cpu_v2 \
+		--keep docs/results/houses-seeds/v2 --out runs/houses-v2
 
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo
