@@ -95,3 +95,21 @@ def test_the_planner_bench_compares_with_a_reference_in_float32_and_float64(tmp_
     (tmp_path / "text.npy").write_text("not an array")
     with pytest.raises(ValueError, match=r"text.npy: not a .npy array"):
         bench.bench_planner(tasks=2, repeats=1, imitation_occupancy=str(tmp_path / "text.npy"))
+
+
+def test_xla_counts_a_matmuls_flops_as_two_per_multiply_add():
+    a = jnp.ones((64, 48))
+    b = jnp.ones((48, 32))
+    assert bench.xla_flops(lambda a, b: a @ b, a, b) == 2 * 64 * 48 * 32
+
+
+def test_the_floor_bench_reports_every_piece_against_the_peaks():
+    r = bench.bench_floor(size=64, repeats=1)
+    assert r["peak_matmul_gflops"] > 0 and r["peak_conv_gflops"] > 0
+    for piece in ("train", "adapt", "score"):
+        assert r[f"{piece}_gflop"] > 0 and r[f"{piece}_s"] > 0
+        assert r[f"{piece}_gflops"] == pytest.approx(r[f"{piece}_gflop"] / r[f"{piece}_s"])
+    # The meta-gradient holds an adaptation step's work and more (its second order).
+    assert r["train_gflop"] > 2 * r["adapt_gflop"]
+    assert r["train_step_gflops"] == pytest.approx(
+        r["train_gflop"] * 32 / r["train_step_s"])  # the cpu config's 32 slots

@@ -1404,6 +1404,8 @@ def test_bad_command_line_values_get_one_line_and_exit_status_2(data_dir, tmp_pa
         ("bench", "meta-step", "--widths", "64,64,32"):
             "--widths: takes four comma-separated ints >= 1, got '64,64,32'",
         ("bench", "planner", "--chunk", "0"): "--chunk: must be an int >= 1",
+        ("bench", "floor", "--size", "8"): "--size: must be an int >= 64",
+        ("bench", "floor", "--config", "houses_cpu"): "bench floor times SpriteWorld's pieces",
         ("train", "--method", "mandril"): "required: --out",
         ("train", "--method", "bc", "--out", str(tmp_path / "r")): "invalid choice",
         ("evaluate", "r", "--data", d, "--demos", "1,x", "--out", str(tmp_path / "e")):

@@ -253,7 +253,7 @@ def _random_split(key: jax.Array, shape: tuple[int, ...], demos: int):
         init=jax.nn.softmax(jax.random.normal(k[1], shape + (2, S))),
         cost=jax.random.uniform(k[2], shape + (2, S), maxval=8.0),
         expert_counts=jnp.full(shape + (2, S), T / S),
-        demo_states=jax.random.randint(k[3], shape + (2, demos, T + 1), 0, S))
+        demo_states=jax.random.randint(k[3], shape + (2, demos, T + 1), 0, S, jnp.int32))
 
 
 def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = None,
@@ -310,6 +310,104 @@ def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = No
             "device": str(jax.devices()[0]), "config": config, "task_map": base.task_map,
             "task_chunk": base.task_chunk, "batch_size": base.batch_size,
             "adapt_tasks": tasks, "by_method": rows}
+
+
+def xla_flops(fn: Callable, *args) -> float:
+    """The floating-point operations XLA's cost analysis counts in `jit(fn)(*args)`
+    (NaN where the backend reports none)."""
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per computation
+        cost = cost[0] if cost else {}
+    return float((cost or {}).get("flops", float("nan")))
+
+
+def bench_floor(*, config: str = "cpu", size: int = 2048, repeats: int = 5) -> dict:
+    """The machine's float32 peak beside the work of one task's training, adaptation
+    and scoring steps in the config's nets, each as a fraction of that peak.
+
+    Peak: a [size, size] @ [size, size] matmul and a 3x3, 64-to-64-channel convolution
+    over 8 images of 80 x 80 (FLOPs by hand: 2 per multiply-add). Pieces, for one task,
+    their FLOPs from XLA's cost analysis and their median time, each jitted alone:
+    `train` MandRIL's second-order meta-gradient (cfg.inner_steps inner steps), `adapt`
+    one SGD step of meta-test adaptation (the MaxEnt gradient and the update), `score`
+    one scoring of the hard and soft policies' EVD in both environments.
+    """
+    from jmandril import config as config_lib
+    from jmandril import maml
+    from jmandril.envs.spriteworld import methods
+    from jmandril.envs.spriteworld import task as task_lib
+
+    if size < 64 or repeats < 1:
+        raise ValueError(f"--size must be >= 64 and --repeats >= 1, got {size} and {repeats}.")
+    cfg = config_lib.load(config)
+    if cfg.env != "spriteworld":
+        raise ValueError(f"bench floor times SpriteWorld's pieces; config {config!r} is for "
+                         f"env {cfg.env!r}.")
+    k = jax.random.split(jax.random.key(0), 4)
+    a = jax.random.normal(k[0], (size, size), jnp.float32)
+    b = jax.random.normal(k[1], (size, size), jnp.float32)
+    x = jax.random.normal(k[2], (8, 80, 80, 64), jnp.float32)
+    w = jax.random.normal(k[3], (3, 3, 64, 64), jnp.float32)
+    matmul = jax.jit(lambda a, b: a @ b)
+    conv = jax.jit(lambda x, w: jax.lax.conv_general_dilated(
+        x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+    peaks = {
+        "matmul": 2.0 * size ** 3 / median_seconds(lambda: matmul(a, b), repeats=repeats),
+        "conv": 2.0 * 8 * 80 * 80 * 64 * 64 * 9 / median_seconds(lambda: conv(x, w),
+                                                                repeats=repeats)}
+    mdp = task_lib.spriteworld_mdp()
+    fn = methods.reward_fn("mandril", cfg)
+    params = methods.init_params("mandril", cfg, jax.random.key(1))
+    data = _random_split(jax.random.key(2), (1,), 4)
+    image = data.image[0, 0]
+    target = maml.demo_target(mdp, image, data.demo_states[0, 0, :1])
+    task = maml.MetaTask(train=target, test=maml.IRLTarget(
+        data.image[0, 1], data.init[0, 1], data.expert_counts[0, 1]))
+    tx = maml.inner_sgd(cfg.inner_lr)
+
+    def train_piece(p, task):
+        return jax.grad(maml.meta_loss)(p, mdp, fn, task, inner_steps=cfg.inner_steps,
+                                        inner_lr=cfg.inner_lr)
+
+    def adapt_piece(p, target):
+        g = jax.grad(maml.irl_loss)(p, mdp, fn, target)
+        updates, _ = tx.update(g, tx.init(p), p)
+        return jax.tree_util.tree_map(lambda a, u: a + u, p, updates)
+
+    def score_piece(p, data):
+        return methods._score(fn, p, data, 0, lambda e: data.image[0, e])
+
+    pieces = {"train": (train_piece, (params, task)), "adapt": (adapt_piece, (params, target)),
+              "score": (score_piece, (params, data))}
+    out = {"impl": "jmandril", "jax": jax.__version__, "backend": jax.default_backend(),
+           "device": str(jax.devices()[0]), "config": config,
+           "widths": list(cfg.spriteworld.widths), "inner_steps": cfg.inner_steps,
+           "peak_matmul_gflops": peaks["matmul"] / 1e9, "peak_conv_gflops": peaks["conv"] / 1e9}
+    for name, (piece, args) in pieces.items():
+        flops = xla_flops(piece, *args)
+        jitted = jax.jit(piece)
+        seconds = median_seconds(lambda jitted=jitted, args=args: jitted(*args),
+                                 repeats=repeats)
+        out[f"{name}_gflop"] = flops / 1e9
+        out[f"{name}_s"] = seconds
+        out[f"{name}_gflops"] = flops / seconds / 1e9
+        out[f"{name}_of_conv_peak"] = flops / seconds / peaks["conv"]
+    # The config's whole training step (cfg.batch_size slots, its task batching), against
+    # the per-task FLOPs above times the slots.
+    from jmandril import parallel
+
+    mesh = parallel.make_mesh(1, cfg.batch_size)
+    strata = _random_split(jax.random.key(3), (cfg.batch_size, 2), 4)
+    grad = parallel.make_value_and_grad(methods.slot_loss("mandril", cfg), mesh,
+                                        batch_size=cfg.batch_size, chunk=cfg.task_chunk,
+                                        task_map=cfg.task_map)
+    replicated = parallel.replicate(params, mesh)
+    step_s = median_seconds(lambda: grad(replicated, jax.random.key(4), strata),
+                            repeats=repeats)
+    out["train_step_s"] = step_s
+    out["train_step_gflops"] = out["train_gflop"] * cfg.batch_size / step_s
+    out["train_step_of_matmul_peak"] = out["train_step_gflops"] * 1e9 / peaks["matmul"]
+    return out
 
 
 def _peak_rss_gb() -> float:

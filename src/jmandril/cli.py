@@ -136,6 +136,13 @@ def _bench_meta_step(args: argparse.Namespace) -> None:
         bench.print_result(result, args.json)
 
 
+def _bench_floor(args: argparse.Namespace) -> None:
+    from jmandril import bench
+
+    bench.print_result(bench.bench_floor(config=args.config, size=args.size,
+                                         repeats=args.repeats), args.json)
+
+
 def _bench_batching(args: argparse.Namespace) -> None:
     from jmandril import bench
 
@@ -471,6 +478,17 @@ def build_parser() -> argparse.ArgumentParser:
     batching.add_argument("--repeats", type=_at_least(1), default=3, help="timed repeats (median)")
     batching.add_argument("--json", action="store_true", help="print one JSON line")
     batching.set_defaults(func=_bench_batching)
+
+    floor = bench_cases.add_parser(
+        "floor", help="the machine's float32 peak beside the FLOPs and time of one training, "
+                      "adaptation and scoring step")
+    floor.add_argument("--config", default="cpu",
+                       help="a shipped SpriteWorld config or a JSON file's path")
+    floor.add_argument("--size", type=_at_least(64), default=2048,
+                       help="the peak matmul's side (size x size @ size x size)")
+    floor.add_argument("--repeats", type=_at_least(1), default=5, help="timed repeats (median)")
+    floor.add_argument("--json", action="store_true", help="print one JSON line")
+    floor.set_defaults(func=_bench_floor)
 
     tr = commands.add_parser("train",
                              help="train a method on a data set's training split")
