@@ -1675,3 +1675,16 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
     with pytest.raises(DataError, match="members outside the run"):
         unpack_dir(evil, tmp_path / "y")
     assert not (tmp_path / "escape").exists() and not (tmp_path / "y").exists()
+
+
+def test_every_step_size_shares_one_compiled_adaptation(data_dir):
+    cfg = _cfg()
+    val = methods.load_val(str(data_dir), cfg)
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    methods._compiled.cache_clear()
+    a = methods.adapt_and_score("mandril", cfg, params, val, num_demos=1, steps=2, lr=1e-3)
+    b = methods.adapt_and_score("mandril", cfg, params, val, num_demos=1, steps=2, lr=3e-2)
+    assert methods._compiled.cache_info().currsize == 1  # the rate is an argument
+    assert not np.array_equal(a["evd_test_hard"][:, 2:], b["evd_test_hard"][:, 2:]) or \
+        not np.array_equal(a["evd_test_soft"][:, 2:], b["evd_test_soft"][:, 2:])
+    np.testing.assert_array_equal(a["evd_test_hard"][:, 0], b["evd_test_hard"][:, 0])

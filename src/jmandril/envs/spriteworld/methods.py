@@ -343,7 +343,8 @@ def adapt_and_score(
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
-    compiled = _compiled(method, cfg, float(lr), optimizer, adapt_start)
+    compiled = _compiled(method, cfg, optimizer, adapt_start)
+    rate = jnp.asarray(lr, jnp.float32)  # an argument: one compiled program for every rate
 
     if is_conditional(method):
         out = compiled.score_conditional(params, data, demos, test_only)
@@ -354,7 +355,7 @@ def adapt_and_score(
     else:
         params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
     targets = compiled.targets(data, demos)
-    opt_state = jax.vmap(compiled.tx.init)(params)
+    opt_state = jax.vmap(compiled.make_tx(rate).init)(params)
     diverged = jnp.zeros((n,), bool)
     metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
     history = {k: [] for k in metrics + ("diverged",)
@@ -365,7 +366,8 @@ def adapt_and_score(
                          f"got {list(at)}.")
     for t in range(at[-1] + 1):
         if t:
-            params, opt_state, diverged = compiled.step(params, opt_state, targets, diverged)
+            params, opt_state, diverged = compiled.step(rate, params, opt_state, targets,
+                                                        diverged)
         if t not in at:
             continue
         for k, v in compiled.score(params, data, test_only).items():
@@ -417,12 +419,14 @@ def adapt_target(mdp, image: jax.Array, init: jax.Array, demos: jax.Array,
 
 
 @functools.cache
-def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
+def _compiled(method: str, cfg: Config, optimizer: str,
               adapt_start: str = "demos") -> types.SimpleNamespace:
     """Jitted adaptation and scoring functions, built once per (method, config, rule).
 
-    Data, demos and targets are arguments, not closed-over constants, so evaluating
-    more splits and demo counts reuses the compiled code (same shapes: no retrace).
+    Data, demos, targets and the step size are arguments, not closed-over constants, so
+    evaluating more splits, demo counts and step sizes reuses the compiled code (same
+    shapes: no retrace); the outputs are bitwise those of a program compiled for one
+    step size (`tests/test_train.py`, the golden files).
     Tasks are batched as in training (cfg.task_map, cfg.task_chunk tasks per call,
     `parallel.chunked_task_map`): adapted parameters differ per task, and on XLA:CPU
     a vmap over them makes grouped convolutions, about 6 times slower than "unroll"
@@ -430,11 +434,14 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
     """
     mdp = task_lib.spriteworld_mdp()
     fn = reward_fn(method, cfg)
-    tx = maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+    def make_tx(lr):
+        return maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
+
     per_task = functools.partial(parallel.chunked_task_map, task_map=cfg.task_map,
                                  chunk=cfg.task_chunk)
 
-    def one_step(_, x):
+    def one_step(lr, x):
+        tx = make_tx(lr)
         p, s, t, bad = x
         g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
         upd, s_new = tx.update(g, s, p)
@@ -446,8 +453,8 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
 
     step_tasks = per_task(one_step)
 
-    def step(params, opt_state, targets, diverged):
-        return step_tasks(None, (params, opt_state, targets, diverged))
+    def step(lr, params, opt_state, targets, diverged):
+        return step_tasks(lr, (params, opt_state, targets, diverged))
 
     def scorer(test_only, conditional):
         def one(shared, x):
@@ -478,7 +485,8 @@ def _compiled(method: str, cfg: Config, lr: float, optimizer: str,
     def test_rewards(params, data):
         return rewards(data, (params, jnp.arange(data.num_tasks)))
 
-    return types.SimpleNamespace(tx=tx, step=step, score=score, test_rewards=test_rewards,
+    return types.SimpleNamespace(make_tx=make_tx, step=step, score=score,
+                                 test_rewards=test_rewards,
                                  score_conditional=score_conditional, targets=targets)
 
 
