@@ -6,10 +6,13 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: install test test-slow test-all lint train reproduce reproduce-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
 
-$(STAMP): pyproject.toml
+# The exact versions in requirements.lock (those that made the shipped figures), within
+# pyproject.toml's ranges; LOCK= (empty) installs the newest versions the ranges allow.
+LOCK ?= -c requirements.lock
+$(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet $(LOCK) -e '.[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)

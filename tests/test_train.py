@@ -1688,3 +1688,21 @@ def test_every_step_size_shares_one_compiled_adaptation(data_dir):
     assert not np.array_equal(a["evd_test_hard"][:, 2:], b["evd_test_hard"][:, 2:]) or \
         not np.array_equal(a["evd_test_soft"][:, 2:], b["evd_test_soft"][:, 2:])
     np.testing.assert_array_equal(a["evd_test_hard"][:, 0], b["evd_test_hard"][:, 0])
+
+
+def test_training_without_tensorboardx_logs_metrics_only(data_dir, tmp_path, monkeypatch,
+                                                         capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # an import of it fails
+    out = tmp_path / "run"
+    train.train("pretrain", _cfg(meta_steps=1), data_dir=str(data_dir), out=str(out))
+    assert "pip install 'jmandril[tb]'" in capsys.readouterr().out
+    assert (out / "metrics.jsonl").is_file() and not (out / "tb").exists()
+    from jmandril.io import require
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(ImportError, match=r"matplotlib is not installed; pip install "
+                                          r"'jmandril\[plots\]' brings it"):
+        plotting.pyplot()
+    assert require("json", "none").dumps([1]) == "[1]"

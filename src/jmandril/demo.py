@@ -50,11 +50,9 @@ def planner_demo(*, out: str, seed: int = 0) -> dict:
 
 
 def _draw(path: Path, reward, visits, states) -> None:
-    import matplotlib
+    from jmandril.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(8, 4))
     axes[0].imshow(-np.asarray(reward).reshape(20, 20), cmap="magma_r")
     axes[0].set_title("cost (goal = 0)")

@@ -65,6 +65,18 @@ def check_output(path: str | os.PathLike, kind: str, what: str = "--out") -> Non
                               f"({err.strerror or err}).") from None
 
 
+def require(module: str, extra: str):
+    """Imports an optional dependency, or raises ImportError saying which extra brings
+    it (`pip install 'jmandril[EXTRA]'`)."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(f"{module} is not installed; pip install 'jmandril[{extra}]' "
+                          "brings it.") from None
+
+
 def write_json(path: str | os.PathLike, obj) -> None:
     """Writes `obj` as JSON atomically."""
     with atomic_path(path) as tmp:

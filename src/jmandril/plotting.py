@@ -16,10 +16,11 @@ METHOD_COLOURS = {
 
 
 def pyplot():
-    """matplotlib.pyplot on the Agg backend (no screen needed)."""
-    import matplotlib
+    """matplotlib.pyplot on the Agg backend (no screen needed); matplotlib comes with
+    `pip install 'jmandril[plots]'`."""
+    from jmandril.io import require
 
-    matplotlib.use("Agg")
+    require("matplotlib", "plots").use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

@@ -239,10 +239,7 @@ def train(
     if primary:
         _truncate_metrics(out / "metrics.jsonl", start)
 
-    from tensorboardX import SummaryWriter
-
-    writer = SummaryWriter(str(out / "tb"), purge_step=start if start else None) if primary \
-        else None
+    writer = _tensorboard(out / "tb", start, progress) if primary else None
     summary = {"method": method, "steps": cfg.meta_steps, "devices": mesh.size,
                "processes": jax.process_count()}
     end = cfg.meta_steps if stop_after is None else min(cfg.meta_steps, start + stop_after)
@@ -287,7 +284,7 @@ def train(
         if primary:
             _append_metrics(out / "metrics.jsonl", row)
             for k, v in row.items():
-                if k != "step":
+                if k != "step" and writer is not None:
                     writer.add_scalar(k, v, done)
         post = {"loss": f"{loss:.3f}"}
         if val is not None:  # nothing to show before the first validation
@@ -303,11 +300,26 @@ def train(
                     "best_step": best_step, "seconds": time.perf_counter() - t0})
     if stopped:
         summary["stopped_early"] = stopped
-    if primary:
+    if writer is not None:
         writer.close()
+    if primary:
         if end == cfg.meta_steps or stopped:
             write_json(out / "summary.json", summary)
     return summary
+
+
+def _tensorboard(path: Path, start: int, progress: bool):
+    """A TensorBoard writer at `path` (`tensorboard --logdir RUN/tb`), or None where
+    tensorboardX is not installed (`pip install 'jmandril[tb]'`): metrics.jsonl holds the
+    same numbers either way."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        if progress:
+            print("tensorboardX is not installed: no TensorBoard logs, metrics.jsonl only "
+                  "(pip install 'jmandril[tb]' brings it).", flush=True)
+        return None
+    return SummaryWriter(str(path), purge_step=start if start else None)
 
 
 def _saved(state: TrainState, best_val: float, mesh) -> dict:

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jmandril import mdp as mdp_lib
+from jmandril.io import require
 
 
 class TrajectoryError(ValueError):
@@ -73,10 +74,9 @@ class GymMDP:
 
 def _make(env: Any, **kwargs):
     if isinstance(env, str):
-        import gymnasium
-
+        gymnasium = require("gymnasium", "gym")
         if env.startswith("MiniGrid"):
-            import minigrid  # noqa: F401  (registers the MiniGrid ids)
+            require("minigrid", "gym")  # registers the MiniGrid ids
         return gymnasium.make(env, **kwargs)
     if kwargs:
         raise TypeError("keyword arguments are for an environment given by its id.")
