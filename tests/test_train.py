@@ -1706,3 +1706,14 @@ def test_training_without_tensorboardx_logs_metrics_only(data_dir, tmp_path, mon
                                           r"'jmandril\[plots\]' brings it"):
         plotting.pyplot()
     assert require("json", "none").dumps([1]) == "[1]"
+
+
+def test_a_footer_names_the_runs_own_seed_and_never_none():
+    assert plotting.measured_footer([None], [{"date": "2026-01-01"}]).startswith(
+        "jmandril; measured 2026-01-01")
+    entries = [evaluate.Entry("a", "mandril", _cfg(seed=3)),
+               evaluate.Entry("scratch", "scratch", _cfg(seed=3))]
+    assert evaluate._common_seed(entries, None) == 3
+    assert evaluate._common_seed(entries, 5) == 5
+    assert evaluate._common_seed(entries + [evaluate.Entry("b", "mandril", _cfg(seed=4))],
+                                 None) is None

@@ -243,7 +243,7 @@ def evaluate_entries(
     results = {"env": fam.name, "methods": {}, "references": {}, "reference_tasks": {},
                "groups": {}, "demos": list(demos), "data": str(data_dir),
                "data_seed": manifest["seed"], "code_version": _code_version(),
-               "measured": measured(), "seed": seed}
+               "measured": measured(), "seed": _common_seed(entries, seed)}
     for split, data in tests.items():
         ref = sc.references(data_dir, split, data)
         results["references"][split] = {k: mean_ci(v) for k, v in ref.items()}
@@ -330,6 +330,15 @@ def evaluate_entries(
     bar.close()
     results["seconds"] = time.perf_counter() - t0
     return results
+
+
+def _common_seed(entries: list[Entry], seed: int | None) -> int | None:
+    """The seed the results were made with: `seed`, else the entries' own where they
+    share one (None where they differ)."""
+    if seed is not None:
+        return seed
+    seeds = {e.cfg.seed for e in entries}
+    return seeds.pop() if len(seeds) == 1 else None
 
 
 def _read_kept(path: Path, what: str, remedy: str, *fields: str):

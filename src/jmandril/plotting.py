@@ -40,7 +40,7 @@ def measured_footer(seeds, measured: list[dict]) -> str:
     where = "; ".join(unique("machine")) or "(machine not recorded)"
     if unique("cpu"):
         where += f", CPU {'; '.join(unique('cpu'))}"
-    seeds = [str(s) for s in seeds]
+    seeds = [str(s) for s in seeds if s is not None]  # None: not recorded
     which = (f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)}; " if seeds
              else "")
     return (f"jmandril; {which}measured {', '.join(unique('date')) or '(date not recorded)'}"
