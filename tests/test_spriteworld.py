@@ -335,3 +335,15 @@ def test_the_fast_terrain_draw_is_exactly_rng_choice():
         fast, plain = np.random.default_rng(seed), np.random.default_rng(seed)
         np.testing.assert_array_equal(terrain.generate_terrain(fast), _reference_terrain(plain))
         assert fast.bit_generator.state == plain.bit_generator.state, seed
+
+
+def test_generation_shows_a_bar_for_the_expert_planning_and_each_splits_own_time(
+        tmp_path, capsys):
+    sizes = {"meta_train": 2, "meta_val": 1, "test_new_positions": 1, "test_new_sprites": 1}
+    sw.generate(tmp_path / "d", seed=3, sizes=sizes, num_demos=2, progress=True)
+    out, err = capsys.readouterr()
+    assert "planning the experts, drawing their demos" in err  # the long batched call
+    assert "experts planned, demos drawn" in err  # its bar kept, marked done
+    lines = [line for line in out.splitlines() if "tasks in" in line]
+    assert [line.split(":")[0].strip() for line in lines] == list(sizes)
+    assert lines[0].strip().startswith("meta_train: 2 tasks in ")

@@ -133,14 +133,18 @@ def generate_split(
     pool = library.held_out_ids if split == "test_new_sprites" else library.seen_ids
     margin = 0 if split == "meta_train" else task_lib.EVAL_MARGIN
     envs, units = [], []
-    bar = tqdm(range(num_tasks), desc=f"{split}: tasks", disable=not progress, leave=False,
-               dynamic_ncols=True, mininterval=1.0)
-    for i in bar:
+    # One bar per split, kept: a step per task's environments, then the experts' plans
+    # and demos, one batched call (most of the time on a CPU), named while it runs.
+    bar = tqdm(total=num_tasks, desc=split, disable=not progress, dynamic_ncols=True,
+               mininterval=1.0, unit="task")
+    for i in range(num_tasks):
         rng = np.random.default_rng(np.random.SeedSequence([seed, split_id, i]))
         ids = rng.choice(pool, size=3, replace=False)
         units.append(ids)
         envs.append([task_lib.sample_environment(rng, library, ids, margin=margin)
                      for _ in range(2)])
+        bar.update()
+    bar.set_postfix_str("planning the experts, drawing their demos", refresh=True)
     flat = [e for pair in envs for e in pair]
     init = np.stack([e.init for e in flat])
     cost = np.stack([e.cost for e in flat])
@@ -149,6 +153,8 @@ def generate_split(
         np.asarray(x) for x in _expert_batch(jnp.asarray(init), jnp.asarray(cost), keys,
                                              num_demos)
     )
+    bar.set_postfix_str("experts planned, demos drawn", refresh=False)
+    bar.close()
 
     def pair(x):
         return x.reshape((num_tasks, 2) + x.shape[1:])
@@ -194,7 +200,6 @@ def generate(
     if any(n < 1 for n in sizes.values()) or num_demos < 1:
         raise ValueError(f"sizes and num_demos must be >= 1, got {sizes}, {num_demos}.")
     library = sprites_lib.build_library()
-    t0 = time.perf_counter()
     with atomic_dir(out) as tmp:
         manifest = {
             "format": FORMAT,
@@ -207,12 +212,14 @@ def generate(
             "splits": {},
         }
         for split in SPLITS:
+            t_split = time.perf_counter()
             data = generate_split(seed, split, sizes[split], num_demos, library, progress)
             digest = _write_npz(tmp / f"{split}.npz", _arrays(data))
             manifest["splits"][split] = {"num_tasks": data.num_tasks, "sha256": digest}
             if progress:
-                print(f"  {split:>20}: {data.num_tasks} tasks "
-                      f"({time.perf_counter() - t0:.1f} s)", flush=True)
+                print(f"  {split:>20}: {data.num_tasks} tasks in "
+                      f"{time.perf_counter() - t_split:.1f} s", flush=True)
+
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return manifest
 
