@@ -590,7 +590,7 @@ def footers(monkeypatch):
 
 
 def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path,
-                                                                         footers):
+                                                                         footers, capsys):
     cfg = _cfg(meta_steps=1, adapt_steps=1, scratch_steps=1)
     for method in ("mandril", "democond"):
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
@@ -615,6 +615,19 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
     with pytest.raises(ValueError, match="not a SpriteWorld conditional"):
         report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1,
                             demos=2, conditional=[str(tmp_path / "mandril")])
+    # The defaults (3 tasks, 5 demos) shrink to a small data set's 2 demos a task.
+    report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(tmp_path / "d.png"))
+    assert (tmp_path / "d.png").stat().st_size > 0
+    # `show spriteworld` takes its defaults from the data too, and a run directory given
+    # for the data set is named as one, with the data set it was trained on.
+    from jmandril import cli
+
+    assert cli.main(["show", "spriteworld", str(data_dir), "--out", str(tmp_path / "s.png")]) == 0
+    assert cli.main(["show", "spriteworld", str(tmp_path / "mandril"), "--out",
+                     str(tmp_path / "r.png")]) == 2
+    err = capsys.readouterr().err
+    assert "is a training run, not a SpriteWorld data set; it was trained on" in err
+    assert "jmandril data spriteworld --out" not in err and not (tmp_path / "r.png").exists()
 
 
 def test_expert_starts_target_is_the_demos_in_expectation(data_dir):

@@ -418,15 +418,18 @@ def build_parser() -> argparse.ArgumentParser:
     show_sw.add_argument("data", help="data set directory")
     show_sw.add_argument("--out", required=True, help="PNG to write")
     show_sw.add_argument("--split", default="meta_val", help="the split to draw from")
-    show_sw.add_argument("--tasks", type=_at_least(1), default=4, help="how many tasks to draw")
+    show_sw.add_argument("--tasks", type=_at_least(1), default=None,
+                         help="how many tasks to draw (default: 4, or all the split holds)")
     show_sw.set_defaults(func=_show_spriteworld)
     show_rw = show_what.add_parser("rewards", help="true cost vs learned rewards of a run")
     show_rw.add_argument("run", help="run directory")
     show_rw.add_argument("--data", default="data/spriteworld", help="SpriteWorld data set")
     show_rw.add_argument("--out", required=True, help="PNG to write")
     show_rw.add_argument("--split", default="test_new_positions", help="the split to draw from")
-    show_rw.add_argument("--tasks", type=_at_least(1), default=3, help="how many tasks to draw")
-    show_rw.add_argument("--demos", type=_at_least(1), default=5, help="demos to adapt on")
+    show_rw.add_argument("--tasks", type=_at_least(1), default=None,
+                         help="how many tasks to draw (default: 3, or all the split holds)")
+    show_rw.add_argument("--demos", type=_at_least(1), default=None,
+                         help="demos to adapt on (default: 5, or the most a task holds)")
     show_rw.add_argument("--conditional", action="append", default=[], metavar="RUN",
                          help="a democond or lstm run whose reward given the same demos is "
                               "drawn beside (repeatable)")

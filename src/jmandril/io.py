@@ -213,6 +213,14 @@ def read_manifest(root: str | os.PathLike, *, fmt: str, version: int, name: str,
     root = Path(root)
     hint = f"regenerate it with `{command} --out {root}`"
     path = root / "manifest.json"
+    if not path.is_file() and (root / "run.json").is_file():  # a run given for its data
+        try:
+            data = json.loads((root / "run.json").read_text()).get("data")
+        except (ValueError, AttributeError, OSError):
+            data = None
+        where = f"; it was trained on {data}" if isinstance(data, str) else ""
+        raise DataError(f"{root} is a training run, not a {name} data set{where}; give the "
+                        "data set's directory.")
     if not path.is_file():
         raise DataError(f"{root} is not a {name} data set (no manifest.json); {hint}.")
     try:

@@ -746,8 +746,8 @@ def _conditional_reward_fn(run_dir: str):
 
 
 def plot_rewards(
-    run_dir: str, root: str, out: str, *, split: str = "test_new_positions", tasks: int = 3,
-    demos: int = 5, conditional: Sequence[str] = (),
+    run_dir: str, root: str, out: str, *, split: str = "test_new_positions",
+    tasks: int | None = None, demos: int | None = None, conditional: Sequence[str] = (),
 ) -> None:
     """Draws, per task, the test environment's image and true cost beside a run's learned
     reward before and after adapting on `demos` demos of the training environment, and
@@ -764,6 +764,9 @@ def plot_rewards(
                          "goes in `conditional`).")
     split_data = dataset_lib.load_split(root, split)
     half = split_data.demo_states.shape[2] // 2
+    # Defaults (3 tasks, 5 demos) shrink to what a small data set holds.
+    tasks = min(3, split_data.num_tasks) if tasks is None else tasks
+    demos = min(5, half) if demos is None else demos
     if not 1 <= demos <= half:
         raise ValueError(f"--demos must lie in [1, {half}] for {root}, got {demos}.")
     if not 1 <= tasks <= split_data.num_tasks:

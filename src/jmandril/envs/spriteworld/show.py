@@ -43,11 +43,13 @@ def show_sprites(out: str | os.PathLike) -> None:
 
 def show_dataset(
     root: str | os.PathLike, out: str | os.PathLike, *, split: str = "meta_val",
-    tasks: int = 4, demos: int = 3,
+    tasks: int | None = None, demos: int = 3,
 ) -> None:
-    """Draws, for a few tasks, the image, the true cost, expert visitations and demos."""
+    """Draws, for a few tasks (default: 4, or all the split holds if fewer), the image,
+    the true cost, expert visitations and demos."""
     plt = _pyplot()
     data = dataset_lib.load_split(root, split)
+    tasks = min(4, data.num_tasks) if tasks is None else tasks
     if not 1 <= tasks <= data.num_tasks:
         raise ValueError(f"--tasks must lie in [1, {data.num_tasks}] for {split}, got {tasks}.")
     fig, axes = plt.subplots(tasks, 4, figsize=(11, 2.8 * tasks), squeeze=False)
@@ -61,19 +63,29 @@ def show_dataset(
             (visits, "expert visitations", "viridis"),
             (img, f"{demos} demos", None),
         ]
-        for ax, (pic, title, cmap) in zip(axes[row], panels, strict=True):
+        for j, (ax, (pic, title, cmap)) in enumerate(zip(axes[row], panels, strict=True)):
             extent = (-0.5, 19.5, 19.5, -0.5)
-            ax.imshow(pic, cmap=cmap, extent=extent, interpolation="nearest")
+            im = ax.imshow(pic, cmap=cmap, extent=extent, interpolation="nearest")
             ax.set_title(title, fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
+            if cmap is not None:  # the maps' scales: cost per step, visits per episode
+                bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
+                bar.ax.tick_params(labelsize=6)
+                bar.set_label("cost per step" if j == 1 else "expected visits", fontsize=6)
         for k in range(min(demos, data.num_demos)):
             ys, xs = np.divmod(data.demo_states[row, 0, k].astype(int), 20)
-            axes[row, 3].plot(xs, ys, "-o", ms=2.5, lw=1.2)
+            line, = axes[row, 3].plot(xs, ys, "-o", ms=2.5, lw=1.2)
+            axes[row, 3].plot(xs[0], ys[0], "s", ms=6, mfc="white", mec=line.get_color(),
+                              label="start" if k == 0 else None)
+        if demos:
+            axes[row, 3].legend(fontsize=6, loc="lower right", handlelength=1)
         goal = data.unit_cells[row, 0, 0].reshape(20, 20)
         gy, gx = np.nonzero(goal)
-        axes[row, 1].scatter(gx, gy, marker="*", s=12, c="cyan")
-    fig.suptitle(f"SpriteWorld {split}: goal cells starred on the cost map", fontsize=10)
+        axes[row, 1].scatter(gx, gy, marker="*", s=12, c="cyan", label="goal")
+        axes[row, 1].legend(fontsize=6, loc="lower right", handlelength=1)
+    fig.suptitle(f"SpriteWorld {split}: goal cells starred on the cost map; each demo's "
+                 "start a square", fontsize=10)
     # Room for the title above the first row's panel titles, however many rows.
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.45 / fig.get_figheight()))
     _save(fig, out)
