@@ -1730,3 +1730,38 @@ def test_a_footer_names_the_runs_own_seed_and_never_none():
     assert evaluate._common_seed(entries, 5) == 5
     assert evaluate._common_seed(entries + [evaluate.Entry("b", "mandril", _cfg(seed=4))],
                                  None) is None
+
+
+def test_every_option_with_a_default_shows_it_zero_included():
+    import argparse
+    import subprocess
+    import sys
+
+    from jmandril import cli
+
+    proc = subprocess.run([sys.executable, "-m", "jmandril.cli", "data", "spriteworld",
+                           "--help"], capture_output=True, text=True, timeout=60)
+    text = " ".join(proc.stdout.split())
+    assert "the data set's seed (default: 0)" in text
+    assert "meta-train tasks (default: 1000)" in text
+    fmt = cli._HELP("x")
+    zero = argparse.Action(["--n"], "n", default=0, help="a count")
+    assert fmt._get_help_string(zero) == "a count (default: 0)"
+    flag = argparse.Action(["--f"], "f", default=False, help="a flag")
+    assert fmt._get_help_string(flag) == "a flag"
+
+
+def test_train_ends_with_a_readable_summary_that_says_how_to_go_on():
+    from jmandril import cli
+
+    text = cli.train_summary_text(
+        {"method": "mandril", "steps": 4500, "finished_step": 2000, "stopped_early": 2000,
+         "best_step": 1000, "best_val_evd_test_hard": 6.25, "seconds": 812.4},
+        "runs/m", "data/spriteworld")
+    assert text.splitlines() == [
+        "trained mandril for 2000 of 4500 steps, stopped early at step 2000 (patience) in "
+        "812 s.",
+        "best checkpoint: step 1000, val_evd_test_hard 6.250 (lower is better)",
+        "run: runs/m  (metrics.jsonl; TensorBoard: tensorboard --logdir runs/m/tb)",
+        "evaluate it: jmandril evaluate runs/m --data data/spriteworld --out runs/m-eval"]
+    assert "{" not in text  # not a dict's repr

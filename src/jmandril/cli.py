@@ -188,7 +188,23 @@ def _train(args: argparse.Namespace) -> None:
     summary = train.train(args.method, cfg, data_dir=data, out=args.out,
                           resume=args.resume, config_name=args.config, devices=args.devices)
     if jax_process_index() == 0:
-        print(summary)
+        print(train_summary_text(summary, args.out, data))
+
+
+def train_summary_text(summary: dict, out: str, data: str) -> str:
+    """What `jmandril train` prints when it ends: the best checkpoint and its score,
+    where the run and its logs are, and how to evaluate it."""
+    key = next((k for k in summary if k.startswith("best_") and k != "best_step"), None)
+    stopped = (f", stopped early at step {summary['stopped_early']} (patience)"
+               if "stopped_early" in summary else "")
+    lines = [f"trained {summary['method']} for {summary['finished_step']} of "
+             f"{summary['steps']} steps{stopped} in {summary.get('seconds', 0):.0f} s."]
+    if key is not None:
+        lines.append(f"best checkpoint: step {summary.get('best_step', '?')}, "
+                     f"{key[len('best_'):]} {summary[key]:.3f} (lower is better)")
+    lines += [f"run: {out}  (metrics.jsonl; TensorBoard: tensorboard --logdir {out}/tb)",
+              f"evaluate it: jmandril evaluate {out} --data {data} --out {out}-eval"]
+    return "\n".join(lines)
 
 
 def jax_process_index() -> int:
@@ -309,7 +325,8 @@ class _HELP(argparse.HelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if (action.required or action.default in (None, False, argparse.SUPPRESS)
+        # `is`, not `in`: 0 == False, and a default of 0 is still worth showing.
+        if (action.required or any(action.default is v for v in (None, False, argparse.SUPPRESS))
                 or "default" in text or not action.option_strings):
             return text
         default = action.default
@@ -493,8 +510,12 @@ def build_parser() -> argparse.ArgumentParser:
     floor.add_argument("--json", action="store_true", help="print one JSON line")
     floor.set_defaults(func=_bench_floor)
 
-    tr = commands.add_parser("train",
-                             help="train a method on a data set's training split")
+    tr = commands.add_parser(
+        "train", help="train a method on a data set's training split",
+        description="Trains a method; OUT gets run.json, metrics.jsonl (loss and validation "
+                    "score per step), checkpoints/latest and checkpoints/best (orbax), "
+                    "summary.json when done, and TensorBoard logs in OUT/tb (`tensorboard "
+                    "--logdir OUT/tb`; pip install 'jmandril[tb]').")
     tr.add_argument("--method", required=True, choices=TRAINABLE,
                     help="SpriteWorld: " + ", ".join(TRAINED["spriteworld"]) + "; Houses (a "
                          "config with env houses): " + ", ".join(TRAINED["houses"]))
