@@ -1,6 +1,8 @@
 """The Python API for a prior over intent (fit_prior / adapt / maxent_irl) on a small
 synthetic family whose goal lives only in the reward."""
 
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -212,3 +214,45 @@ class Listed(nn.Module):
     @nn.compact
     def __call__(self, x):
         return nn.Dense(self.widths[0])(x)[:, 0]
+
+
+def test_adapt_takes_demos_in_every_form_and_refuses_bad_ones_by_name(family):
+    train, test = family
+    cfg = P.PriorConfig(meta_steps=2, batch_size=2, inner_steps=1, inner_lr=0.5)
+    p = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False)
+    task, _ = test[0]
+    demos = np.asarray(task.demos)
+    _, r = P.adapt(p, task, demos[:1])
+    # The (states, actions) pair of envs.gym.demo_states gives the same reward.
+    _, r_pair = P.adapt(p, task, (demos[:1], np.zeros((1, T), np.int32)))
+    np.testing.assert_array_equal(r, r_pair)
+    S = SIZE * SIZE
+    far = demos[:1].copy()
+    far[0, 1] = (far[0, 0] + 2 * SIZE) % S  # two rows away: no move does that
+    if far[0, 2] != far[0, 1]:
+        far[0, 2:] = far[0, 1]
+    cases = {
+        "demos[0, 3] = 99 is not a state of this MDP (0 .. 24)":
+            lambda: P.adapt(p, task, np.where(np.arange(T + 1) == 3, 99, demos[:1])),
+        "demos[0, 0] = -3 is not a state": lambda: P.adapt(
+            p, task, np.where(np.arange(T + 1) == 0, -3, demos[:1])),
+        "demos must hold integer states, got dtype float": lambda: P.adapt(
+            p, task, demos[:1].astype(np.float32)),
+        "demos[0] moves from state": lambda: P.adapt(p, task, far),
+        "demos must be [K, T+1 = 9] states": lambda: P.adapt(p, task, demos[:1, :5]),
+        "steps must be an int >= 0, got -1": lambda: P.adapt(p, task, steps=-1),
+        "lr must be a finite number > 0, got nan": lambda: P.adapt(p, task, lr=float("nan")),
+        "steps must be an int >= 0, got 2.5": lambda: P.maxent_irl(
+            Linear(), task, key=jax.random.key(0), steps=2.5),
+    }
+    for message, call in cases.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            call()
+    # A task family whose demos leave the state space is refused before any training.
+    broken = [t.replace(demos=jnp.where(jnp.arange(T + 1) == 2, 99, t.demos)) if i == 1 else t
+              for i, t in enumerate(train)]
+    with pytest.raises(ValueError, match=r"task 1's demos\[0, 2\] = 99 is not a state"):
+        P.fit_prior(broken, Linear(), cfg, jax.random.key(0), progress=False)
+    import jmandril
+
+    assert jmandril.prior.fit_prior is P.fit_prior and jmandril.envs.__name__ == "jmandril.envs"

@@ -8,6 +8,7 @@ Modules, bottom to top:
   parallel   task batching and data-parallel meta-gradients over devices.
   maml       MandRIL: the inner SGD steps and the meta-loss.
   family     the environment-family protocol that `train` drives.
+  prior      a prior over your own task family: Task, fit_prior, adapt, maxent_irl.
   envs       SpriteWorld and Houses: generators, data sets, methods.
   train      the training step and the loop around it; evaluate, report: meta-test.
 
@@ -29,7 +30,7 @@ _EXPORTS = {
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 _MODULES = ("irl", "mdp", "planning", "nets", "maml", "parallel", "family", "config",
-            "train", "evaluate", "report")
+            "prior", "envs", "train", "tuning", "evaluate", "report")
 
 __all__ = ["irl", "mdp", "planning", *sorted(_WHERE)]
 

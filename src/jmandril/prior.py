@@ -187,6 +187,7 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
                 np.shape(t.demos)[0] < need_demos:
             raise ValueError(f"task {i}'s demos are {np.shape(t.demos)}; they must be [K, "
                              f"T+1 = {t.mdp.horizon + 1}] with K >= {need_demos}.")
+        check_demos(t.mdp, t.demos, f"task {i}'s demos")  # states in range, moves possible
     K = min(np.shape(t.demos)[0] for t in tasks)
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x),
                                   *[t.replace(demos=jnp.asarray(t.demos[:K])) for t in tasks])
@@ -260,6 +261,50 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
                  losses=np.asarray(losses))
 
 
+def check_demos(mdp: TabularMDP, demos, name: str = "demos") -> np.ndarray:
+    """Demonstrations as [K, T+1] int32 states, checked: an array of integer states, or
+    the (states, actions) pair that `envs.gym.demo_states` returns; each state in
+    [0, S) and each move one the MDP can make (some allowed action reaches it with
+    positive probability). Raises ValueError naming `name` and what it takes."""
+    if isinstance(demos, tuple) and len(demos) == 2:
+        demos = demos[0]  # (states, actions): the states are what the loss reads
+    arr = np.asarray(demos)
+    T1, S = mdp.horizon + 1, mdp.num_states
+    if arr.ndim != 2 or arr.shape[1] != T1:
+        raise ValueError(f"{name} must be [K, T+1 = {T1}] states (or the (states, actions) "
+                         f"pair of envs.gym.demo_states), got shape {arr.shape}.")
+    if arr.shape[0] < 1:
+        raise ValueError(f"{name} holds no demonstration (K = 0).")
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must hold integer states, got dtype {arr.dtype}.")
+    bad = (arr < 0) | (arr >= S)
+    if bad.any():
+        k, t = map(int, np.argwhere(bad)[0])
+        raise ValueError(f"{name}[{k}, {t}] = {int(arr[k, t])} is not a state of this MDP "
+                         f"(0 .. {S - 1}).")
+    s, s_next = arr[:, :-1], arr[:, 1:]
+    if mdp.is_deterministic:
+        reach = np.asarray(mdp.next_state)[s] == s_next[..., None]  # [K, T, A]
+    else:
+        reach = np.asarray(mdp.transition)[s, :, s_next] > 0
+    if mdp.action_mask is not None:
+        reach &= np.asarray(mdp.action_mask)[s]
+    impossible = ~reach.any(-1)
+    if impossible.any():
+        k, t = map(int, np.argwhere(impossible)[0])
+        raise ValueError(f"{name}[{k}] moves from state {int(s[k, t])} to {int(s_next[k, t])} "
+                         f"at step {t}, which no allowed action of this MDP can do.")
+    return arr.astype(np.int32)
+
+
+def _check_rule(steps, lr) -> None:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"steps must be an int >= 0, got {steps!r}.")
+    if isinstance(lr, bool) or not isinstance(lr, (int, float, np.floating)) or not (
+            0 < lr < float("inf")):
+        raise ValueError(f"lr must be a finite number > 0, got {lr!r}.")
+
+
 def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False,
          on=None):
     _, reward_fn, grad = _fns(net)
@@ -278,11 +323,8 @@ def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool 
             raise ValueError(f"`on` inputs are a {type(on).__name__}; they must be the same "
                              f"kind of pytree as the task's {type(task.inputs).__name__}.")
     scored = task.inputs if on is None else on
-    demos = task.demos if demos is None else jnp.asarray(demos)
-    if demos.ndim != 2 or demos.shape[1] != task.mdp.horizon + 1:
-        raise ValueError(f"demos must be [K, T+1 = {task.mdp.horizon + 1}] states, got "
-                         f"{demos.shape}.")
-    target = maml.demo_target(task.mdp, task.inputs, demos)
+    demos = check_demos(task.mdp, task.demos if demos is None else demos)
+    target = maml.demo_target(task.mdp, task.inputs, jnp.asarray(demos))
     state = tx.init(params)
     rewards = [reward_fn(params, scored)] if trace else []
     for _ in range(steps):
@@ -303,9 +345,11 @@ def adapt(prior: Prior, task: Task, demos=None, *, steps: int | None = None,
     gives the reward there instead: what the adapted net says where it never saw a demo.
     """
     cfg = prior.config
-    return _fit(prior.params, prior.reward_net, task, demos,
-                cfg.inner_steps if steps is None else steps,
-                maml.inner_sgd(cfg.inner_lr if lr is None else lr), trace, on)
+    steps = cfg.inner_steps if steps is None else steps
+    lr = cfg.inner_lr if lr is None else lr
+    _check_rule(steps, lr)
+    return _fit(prior.params, prior.reward_net, task, demos, int(steps), maml.inner_sgd(lr),
+                trace, on)
 
 
 def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
@@ -313,8 +357,10 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     """MaxEnt IRL from scratch (the net's own init), by Adam: the baseline a prior must
     beat. Returns the parameters and the reward [S] (with `trace`, [steps+1, S]; with
     `on`, of those inputs, as in `adapt`)."""
+    _check_rule(steps, lr)
     params = reward_net.init(key, task.inputs)
-    return _fit(params, reward_net, task, demos, steps, optax.adam(lr), trace, on)
+    return _fit(params, reward_net, task, demos, int(steps), optax.adam(lr), trace, on)
 
 
-__all__ = ["Task", "PriorConfig", "Prior", "meta_loss", "fit_prior", "adapt", "maxent_irl"]
+__all__ = ["Task", "PriorConfig", "Prior", "meta_loss", "fit_prior", "adapt", "maxent_irl",
+           "check_demos"]
