@@ -1588,7 +1588,8 @@ def test_each_d_test_form_targets_what_it_names(data_dir):
     np.testing.assert_array_equal(tasks["same_env"].inputs, stratum.image[i, 0])
 
 
-def test_the_v2_headline_json_pairs_every_method_with_both_forms_and_keeps_picks_and_curves():
+def test_the_v2_headline_json_pairs_every_method_with_both_forms_and_keeps_picks_and_curves(
+        tmp_path):
     per_seed = []
     for seed in (0, 1):
         res = _fake_results(seed, shift=2.0)
@@ -1626,6 +1627,19 @@ def test_the_v2_headline_json_pairs_every_method_with_both_forms_and_keeps_picks
     assert head["picks"][0]["lrs_tried"] == [0.003, 0.01, 0.03]
     curves = {(c["method"], c["seed"]): c for c in head["training"]}
     assert curves["mandril_expert", 1]["val"] == [5.0, 3.0]
+    # The page pairs every method with both forms and reads the bars for each, the
+    # headline form first.
+    from jmandril.io import write_json
+
+    write_json(tmp_path / "all" / "results.json", pooled)
+    report.write_page(tmp_path / "all" / "results.json", tmp_path / "docs" / "sw.md", "CMD")
+    page = (tmp_path / "docs" / "sw.md").read_text()
+    assert page.count("method minus mandril_demos") == 1
+    assert page.count("method minus mandril_expert") == 1
+    assert page.index("method minus mandril_demos") < page.index("method minus mandril_expert")
+    assert "### MandRIL, D_tr = sampled demos (the headline form, rule 9)" in page
+    assert "### MandRIL, D_tr = expert visitations\n" in page
+    assert "(no MandRIL run" not in page
     # v1's results (the headline form named "mandril") pair against it, as before.
     v1 = report.headline(evaluate.pool_seeds([_fake_results(0, 2.0)],
                                              rename={"mandril_expert": "mandril"}))

@@ -469,15 +469,22 @@ def _cell(results: dict, name: str, split: str, n, metric: str = "evd_test_hard"
     return results["methods"][name]["splits"][split][str(n)][metric]
 
 
-def bars(results: dict) -> list[str]:
+def bars(results: dict, mandril: str | None = None) -> list[str]:
     """The SpriteWorld issue's bars and the paper's findings, each read off the results
-    (test-environment hard EVD, seed means) and marked met or missed with its figures."""
+    (test-environment hard EVD, seed means) and marked met or missed with its figures,
+    for the MandRIL run named `mandril` (default: "mandril", else rule 5's headline form)
+    against every run that is not a MandRIL form."""
     demos = [str(n) for n in results["demos"]]
     names = list(results["methods"])
-    if "mandril" not in names:
-        return ["(no run named mandril in these results)"]
-    base = [n for n in HEADLINE_METHODS if n in names and n != "mandril"]
-    cond = [n for n in ("democond", "lstm") if n in names]
+    name = mandril or ("mandril" if "mandril" in names else headline_mandril(results))
+    if name not in names:
+        return ["(no MandRIL run in these results)"]
+    forms = mandril_forms(results)
+    base = [n for n in HEADLINE_METHODS if n in names and n != "mandril"] if \
+        "mandril" in names else [n for n in names if n not in forms]
+    cond = [n for n in names if methods.is_conditional(results["methods"][n].get("method", n))]
+    # The paper's findings compare MandRIL with the baselines, not with its other form.
+    others = [n for n in names if n == name or n not in forms]
     out = []
 
     def mark(ok: bool) -> str:
@@ -485,10 +492,10 @@ def bars(results: dict) -> list[str]:
 
     first, five, last = demos[0], next((n for n in demos if int(n) >= 5), demos[-1]), demos[-1]
     for split in TEST_SPLITS:
-        m = _cell(results, "mandril", split, first)[0]
+        m = _cell(results, name, split, first)[0]
         parts, ok = [], True
         for b in base:
-            diff = per_task(results, b, split, first) - per_task(results, "mandril", split, first)
+            diff = per_task(results, b, split, first) - per_task(results, name, split, first)
             mean, low, high = evaluate.interval(diff)
             below = _cell(results, b, split, first)[0] > m and low > 0
             ok &= below
@@ -497,7 +504,7 @@ def bars(results: dict) -> list[str]:
         out.append(f"[{mark(ok)}] {split}, {_demos(first)}: MandRIL {m:.2f} below every "
                    f"baseline with the paired CI above 0: " + "; ".join(parts))
     for split in TEST_SPLITS:
-        m = _cell(results, "mandril", split, five)[0]
+        m = _cell(results, name, split, five)[0]
         oracle = results["references"][split]["goal_unknown_oracle_test"][0]
         out.append(f"[{mark(m < oracle)}] {split}, {_demos(five)}: MandRIL {m:.2f} below the "
                    f"goal-unknown oracle's {oracle:.2f}")
@@ -523,28 +530,28 @@ def bars(results: dict) -> list[str]:
         out.append(f"[{mark(cap is not None and max(picked) < cap)}] scratch's picked step "
                    f"counts ({min(picked)}-{max(picked)}) are below its cap of {cap}")
     # The paper's findings, as the same figures read them.
-    best = {n: min(names, key=lambda k, n=n: np.mean(
+    best = {n: min(others, key=lambda k, n=n: np.mean(
         [_cell(results, k, sp, n)[0] for sp in TEST_SPLITS])) for n in demos}
     few = [n for n in demos if int(n) <= 3]
-    out.append(f"[{mark(all(best[n] == 'mandril' for n in few))}] paper: MandRIL is best "
+    out.append(f"[{mark(all(best[n] == name for n in few))}] paper: MandRIL is best "
                "at few demos: lowest mean (both splits averaged) at " + ", ".join(
                    f"{_demos(n)}: {best[n]}" for n in few))
     for c in cond:
         curve = [np.mean([_cell(results, c, sp, n)[0] for sp in TEST_SPLITS]) for n in demos]
-        gaps = [np.mean([_cell(results, c, sp, n)[0] - _cell(results, "mandril", sp, n)[0]
+        gaps = [np.mean([_cell(results, c, sp, n)[0] - _cell(results, name, sp, n)[0]
                          for sp in TEST_SPLITS]) for n in demos]
         out.append(f"[{mark(curve[-1] < curve[0] and gaps[0] > 0 and gaps[-1] < gaps[0])}] "
                    f"paper: {c} trails MandRIL at {_demos(first)} and improves with demos "
                    "(the paper: overfits until about 10 demos): EVD " + ", ".join(
                        f"{n}: {v:.2f}" for n, v in zip(demos, curve, strict=True)))
     if "scratch" in names:
-        gaps = [np.mean([_cell(results, "scratch", sp, n)[0] - _cell(results, "mandril", sp, n)[0]
+        gaps = [np.mean([_cell(results, "scratch", sp, n)[0] - _cell(results, name, sp, n)[0]
                          for sp in TEST_SPLITS]) for n in demos]
         fewer = [g for n, g in zip(demos, gaps, strict=True) if int(n) < 20]
         # Caught up: at the most demos the paired 95% CI of scratch minus MandRIL holds 0
         # on every split (a narrowing gap alone is not catching up).
         last = {sp: evaluate.interval(per_task(results, "scratch", sp, demos[-1])
-                                      - per_task(results, "mandril", sp, demos[-1]))
+                                      - per_task(results, name, sp, demos[-1]))
                 for sp in TEST_SPLITS}
         caught = all(low <= 0 <= high for _, low, high in last.values())
         ok = bool(fewer) and min(fewer) > 0 and caught
@@ -958,7 +965,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         _spread_text(results),
         "## Test environment, hard policy (the paper's Figs. 4/5)",
         table(results, "evd_test_hard", markdown=True),
-        paired_table(results, "evd_test_hard", markdown=True),
+        *_paired_tables(results),
         "### Tail: tasks scored worse than the zero reward",
         tails(results, "evd_test_hard", markdown=True),
         "## Training environment, hard policy (Fig. 7)",
@@ -966,7 +973,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         "## Test environment, soft policy",
         table(results, "evd_test_soft", markdown=True),
         "## The bars, read off these results",
-        "\n".join(f"- {line}" for line in bars(results)),
+        *_bars_text(results),
         "## What validation picked",
         "```\n" + d_tr_rule(results) + "\n\n" + picks(results) + "\n" + PICKS_LEGEND
         + "\n```",
@@ -990,6 +997,29 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         written.append(target)
     write_text(page, "\n\n".join(parts) + "\n")
     return [page] + written
+
+
+def _paired_tables(results: dict) -> list[str]:
+    """The page's paired tables: against "mandril" (v1's results), else against each
+    MandRIL form (v2's), the headline form first."""
+    if "mandril" in results["methods"]:
+        return [paired_table(results, "evd_test_hard", markdown=True)]
+    head = headline_mandril(results)
+    forms = sorted(mandril_forms(results), key=lambda f: f != head)
+    return [paired_table(results, "evd_test_hard", against=f, markdown=True) for f in forms]
+
+
+def _bars_text(results: dict) -> list[str]:
+    """The page's bars: for "mandril" (v1), else for each MandRIL form, the headline
+    form (rule 9) first and named so."""
+    if "mandril" in results["methods"] or not mandril_forms(results):
+        return ["\n".join(f"- {line}" for line in bars(results))]
+    head = headline_mandril(results)
+    out = []
+    for form in sorted(mandril_forms(results), key=lambda f: f != head):
+        label = LABELS.get(form, form) + (" (the headline form, rule 9)" if form == head else "")
+        out += [f"### {label}", "\n".join(f"- {line}" for line in bars(results, form))]
+    return out
 
 
 def measured_text(results: dict) -> str:
