@@ -505,3 +505,22 @@ def test_houses_v2_caps_every_method_alike_and_doubles_daggers_schedule_whole():
     # v1's config keeps v1's cap and rule.
     v1 = config.load("houses_cpu")
     assert hm._step_cap("mandril", v1) == 20 and v1.step_extensions == 0
+
+
+def test_houses_json_keeps_the_v2_picks_and_training_curves_where_the_seeds_have_them():
+    rng = np.random.default_rng(1)
+    per_seed = [_fake_houses_results(s, rng) for s in (0, 1)]
+    tab = report.houses_table(per_seed, list(M.METHODS))
+    args = (tab, report.houses_paired(per_seed, list(M.METHODS)), report.houses_curves(per_seed))
+    assert "picks" not in report.houses_json(per_seed, *args)  # v1's seeds: none kept
+    for r in per_seed:
+        r["methods"]["scratch"]["picks"] = [{"demos": 5, "metric": "success", "lr": 3e-4,
+                                             "steps": 57, "lrs_tried": [1e-4, 3e-4, 1e-3],
+                                             "steps_cap": 100, "at_limit": False}]
+        r["methods"]["mandril"]["training"] = {"steps": [50, 100], "loss": [3.0, 2.0],
+                                               "val": [0.4, 0.3]}
+    out = report.houses_json(per_seed, *args)
+    assert [(p["method"], p["seed"], p["steps"]) for p in out["picks"]] == [
+        ("per_task_irl", 0, 57), ("per_task_irl", 1, 57)]
+    assert [(c["method"], c["seed"], c["val"]) for c in out["training"]] == [
+        ("mandril", 0, [0.4, 0.3]), ("mandril", 1, [0.4, 0.3])]

@@ -1174,8 +1174,20 @@ def houses_json(per_seed: list[dict], tab: dict, paired: dict, curves: dict) -> 
     refs = {name: {split: tab[key][split]["TOTAL"]["mean"] for split in HOUSES_SPLITS
                    if "TOTAL" in tab.get(key, {}).get(split, {})}
             for name, key in (("expert", "expert"), ("zero", "zero_reward"))}
-    return {"seeds": [int(r["seed"]) for r in per_seed], "cells": cells, "by_step": by_step,
-            "paired": pairs, "references": refs}
+    out = {"seeds": [int(r["seed"]) for r in per_seed], "cells": cells, "by_step": by_step,
+           "paired": pairs, "references": refs}
+    # Protocol v2's picks and training curves, where the seeds' results keep them.
+    picks = [{"method": HOUSES_JSON_NAMES.get(m, m), "seed": int(r["seed"]), **pick}
+             for r in per_seed for m, per in r["methods"].items()
+             for pick in per.get("picks", [])]
+    training = [{"method": HOUSES_JSON_NAMES.get(m, m), "seed": int(r["seed"]),
+                 **per["training"]}
+                for r in per_seed for m, per in r["methods"].items() if "training" in per]
+    if picks:
+        out["picks"] = picks
+    if training:
+        out["training"] = training
+    return out
 
 
 def houses_markdown(tab: dict, names: dict[str, str] | None = None) -> str:
