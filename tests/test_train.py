@@ -590,7 +590,8 @@ def footers(monkeypatch):
 
 
 def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_dir, tmp_path,
-                                                                         footers, capsys):
+                                                                         footers, capsys,
+                                                                         monkeypatch):
     cfg = _cfg(meta_steps=1, adapt_steps=1, scratch_steps=1)
     for method in ("mandril", "democond"):
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
@@ -615,9 +616,18 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
     with pytest.raises(ValueError, match="not a SpriteWorld conditional"):
         report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(out), tasks=1,
                             demos=2, conditional=[str(tmp_path / "mandril")])
-    # The defaults (3 tasks, 5 demos) shrink to a small data set's 2 demos a task.
-    report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(tmp_path / "d.png"))
+    # The defaults (3 tasks, 5 demos) shrink to a small data set's 2 demos a task; the
+    # adaptation drawn is the one asked for (what meta-val picked), named in its title.
+    import matplotlib.axes
+
+    titles = []
+    real_title = matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title", lambda ax, t, *a, **k: (
+        titles.append(t), real_title(ax, t, *a, **k))[1])
+    report.plot_rewards(str(tmp_path / "mandril"), str(data_dir), str(tmp_path / "d.png"),
+                        adapt=(3e-3, 2), scratch=(1e-2, 3))
     assert (tmp_path / "d.png").stat().st_size > 0
+    assert "after 2 steps at 0.003" in titles and "scratch after 3 steps at 0.01" in titles
     # `show spriteworld` takes its defaults from the data too, and a run directory given
     # for the data set is named as one, with the data set it was trained on.
     from jmandril import cli

@@ -62,10 +62,17 @@ def _run(args) -> None:
     print("[4/4] drawing the pictures", flush=True)
     plot, rewards = out / "evd_test_env.png", out / "rewards.png"
     report.plot(results, str(plot), metric_env="test")
-    report.plot_rewards(str(run), args.data, str(rewards), demos=max(demos))
+    # Adapted as meta-val picked (hard policy) at the most demos, as the tables are.
+    most = str(max(demos))
+    picked = {name: (per["chosen_lr"][most], per["chosen_steps"][most])
+              for name, per in results["methods"].items()}
+    report.plot_rewards(str(run), args.data, str(rewards), demos=max(demos),
+                        adapt=picked["mandril"], scratch=picked["scratch"])
     print()
     print(report.table(results))
+    print()
     print(report.paired_table(results))
+    print()
     print(report.picks(results))
     print(report.LEGEND)
     print(report.PICKS_LEGEND)

@@ -755,12 +755,17 @@ def _conditional_reward_fn(run_dir: str):
 def plot_rewards(
     run_dir: str, root: str, out: str, *, split: str = "test_new_positions",
     tasks: int | None = None, demos: int | None = None, conditional: Sequence[str] = (),
+    adapt: tuple[float, int] | None = None, scratch: tuple[float, int] | None = None,
 ) -> None:
     """Draws, per task, the test environment's image and true cost beside a run's learned
     reward before and after adapting on `demos` demos of the training environment, and
     learning from scratch's; then, for each run in `conditional` (democond, lstm), its
     reward given those demos. Each reward panel has its own colour scale (a reward's
-    scale is arbitrary): light = attractive (a high reward), dark = avoided."""
+    scale is arbitrary): light = attractive (a high reward), dark = avoided.
+
+    adapt, scratch: (step size, step count) of the run's SGD adaptation and of learning
+    from scratch (e.g. what meta-val picked); default: the config's inner_lr and
+    adapt_steps, scratch_lr and scratch_steps."""
     import jax
 
     plt = plotting.pyplot()
@@ -784,19 +789,20 @@ def plot_rewards(
     columns = 5 + len(conditional)
     fig, axes = plt.subplots(tasks, columns, figsize=(3.0 * columns, 3.0 * tasks),
                              squeeze=False)
+    adapt_lr, adapt_steps = adapt or (cfg.inner_lr, cfg.adapt_steps)
+    scratch_lr, scratch_steps = scratch or (cfg.scratch_lr, cfg.scratch_steps)
     for row in range(tasks):
         prior, adapted = methods.adapted_rewards(
-            method, cfg, params, data, row, num_demos=demos, steps=cfg.adapt_steps,
-            lr=cfg.inner_lr)
-        _, scratch = methods.adapted_rewards(
-            method, cfg, None, data, row, num_demos=demos, steps=cfg.scratch_steps,
-            lr=cfg.scratch_lr, optimizer="adam", key=jax.random.key(row))
+            method, cfg, params, data, row, num_demos=demos, steps=adapt_steps, lr=adapt_lr)
+        _, from_scratch = methods.adapted_rewards(
+            method, cfg, None, data, row, num_demos=demos, steps=scratch_steps,
+            lr=scratch_lr, optimizer="adam", key=jax.random.key(row))
         panels = [
             (np.asarray(data.image[row, 1]), "test env. image"),
             (-np.asarray(data.cost[row, 1]), "true reward (-cost)"),
             (prior, f"{LABELS.get(method, method)} prior"),
-            (adapted, f"after {cfg.adapt_steps} steps"),
-            (scratch, f"scratch after {cfg.scratch_steps} steps"),
+            (adapted, f"after {adapt_steps} steps at {adapt_lr:g}"),
+            (from_scratch, f"scratch after {scratch_steps} steps at {scratch_lr:g}"),
         ]
         for cond, reward in cond_fns:
             panels.append((reward(data, row, demos), f"{LABELS.get(cond, cond)}, {demos} demos"))
