@@ -347,3 +347,20 @@ def test_generation_shows_a_bar_for_the_expert_planning_and_each_splits_own_time
     lines = [line for line in out.splitlines() if "tasks in" in line]
     assert [line.split(":")[0].strip() for line in lines] == list(sizes)
     assert lines[0].strip().startswith("meta_train: 2 tasks in ")
+
+
+def test_the_data_picture_has_colourbars_a_goal_legend_and_each_demos_start(
+        tmp_path, monkeypatch):
+    from jmandril.envs.spriteworld import show
+
+    sizes = {"meta_train": 2, "meta_val": 2, "test_new_positions": 1, "test_new_sprites": 1}
+    sw.generate(tmp_path / "d", seed=3, sizes=sizes, num_demos=4, progress=False)
+    figs = []
+    monkeypatch.setattr(show, "_save", lambda fig, out: figs.append(fig))
+    show.show_dataset(tmp_path / "d", tmp_path / "x.png")  # --tasks: all 2 the split holds
+    (fig,) = figs
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert labels.count("cost per step") == 2 and labels.count("expected visits") == 2
+    legends = [[t.get_text() for t in ax.get_legend().get_texts()]
+               for ax in fig.axes if ax.get_legend() is not None]
+    assert legends.count(["goal"]) == 2 and legends.count(["start"]) == 2

@@ -1768,6 +1768,10 @@ def test_every_option_with_a_default_shows_it_zero_included():
     text = " ".join(proc.stdout.split())
     assert "the data set's seed (default: 0)" in text
     assert "meta-train tasks (default: 1000)" in text
+    proc = subprocess.run([sys.executable, "-m", "jmandril.cli", "train", "--help"],
+                          capture_output=True, text=True, timeout=60)
+    assert "TensorBoard logs in OUT/tb (`tensorboard --logdir OUT/tb`" in " ".join(
+        proc.stdout.split())
     fmt = cli._HELP("x")
     zero = argparse.Action(["--n"], "n", default=0, help="a count")
     assert fmt._get_help_string(zero) == "a count (default: 0)"
