@@ -371,7 +371,6 @@ def test_adapt_start_init_takes_the_expected_visitations_over_the_whole_start_di
                                  lr=0.1, adapt_start="goal")
 
 
-@pytest.mark.slow
 def _table_refuses_damaged_results(results: dict, path: Path, capsys, count: int = 60):
     """The results-file corpus: `count` seeded mutations of `results` (keys dropped,
     types swapped, numbers out of range) through `jmandril table`, each of which prints
