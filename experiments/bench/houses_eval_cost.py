@@ -53,9 +53,10 @@ def main() -> None:
     irl_state = sgd.init(irl)
     t = {
         "bc_step": _ms(lambda: M._bc_step(bc, bc_state, states, actions, weight, row.code,
-                                          tx=adam)),
+                                          jnp.float32(cfg.houses.bc_lr))),
         "policy_success": _ms(lambda: M._policy_success_of(bc, row)),
-        "irl_step": _ms(lambda: M._irl_step(irl, irl_state, row, num_demos=k, tx=sgd)),
+        "irl_step": _ms(lambda: M._irl_step(irl, irl_state, row, jnp.float32(cfg.inner_lr),
+                                            num_demos=k, momentum=0.0)),
         "reward_success": _ms(lambda: M._reward_success_of(irl, row)),
     }
     for name, ms in t.items():

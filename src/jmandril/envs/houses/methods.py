@@ -300,8 +300,10 @@ def _adam(lr: float) -> optax.GradientTransformation:
     return optax.adam(lr)
 
 
-@functools.partial(jax.jit, static_argnames=("num_demos", "tx"))
-def _irl_step(params, opt_state, row, *, num_demos, tx):
+@functools.partial(jax.jit, static_argnames=("num_demos", "momentum"))
+def _irl_step(params, opt_state, row, lr, *, num_demos, momentum):
+    # The rate is an argument: every rate of a grid shares one compiled step.
+    tx = optax.sgd(lr, momentum=momentum or None)
     mdp = env_mdp(row)
     grads = jax.grad(maml.irl_loss)(params, mdp, reward_fn, demo_target(row, num_demos))
     updates, opt_state = tx.update(grads, opt_state, params)
@@ -330,7 +332,8 @@ def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
     state = tx.init(params)
     scored = {0: _reward_success_of(params, row)} if 0 in wanted else {}
     for k in range(1, rule.steps + 1):
-        params, state = _irl_step(params, state, row, num_demos=num_demos, tx=tx)
+        params, state = _irl_step(params, state, row, jnp.float32(rule.lr),
+                                  num_demos=num_demos, momentum=rule.momentum)
         if k in wanted:
             scored[k] = _reward_success_of(params, row)
     return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
@@ -351,8 +354,9 @@ def _bc_loss(params, states, actions, weight, code):
     return jnp.sum(weight * nll) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-@functools.partial(jax.jit, static_argnames=("tx",))
-def _bc_step(params, opt_state, states, actions, weight, code, *, tx):
+@jax.jit
+def _bc_step(params, opt_state, states, actions, weight, code, lr):
+    tx = optax.adam(lr)  # the rate an argument, as `_irl_step`'s
     grads = jax.grad(_bc_loss)(params, states, actions, weight, code)
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state
@@ -410,7 +414,8 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
         nonlocal done
         s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
         for _ in range(n):
-            params, opt_state = _bc_step(params, opt_state, s, a, w, row.code, tx=tx)
+            params, opt_state = _bc_step(params, opt_state, s, a, w, row.code,
+                                         jnp.float32(lr))
             done += 1
             score(params, done)
         return params, opt_state
