@@ -1696,6 +1696,7 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
     # Finished now: packed only when asked for finished runs too.
     assert evaluate.pack_runs(str(out), str(tmp_path / "c")) == []
     assert len(evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
+    assert evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
     # A damaged or hostile pack is refused in one line, naming it.
     from jmandril.io import DataError, unpack_dir
 

@@ -807,7 +807,7 @@ def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]
     """Packs every run under `out` that is not finished (and, with `finished`, the
     finished ones too, but for the first rung of tuning, whose record is all that is
     kept) into `carry_dir`; returns the packs written. Stop the training first: a run
-    is packed as it stands on disk."""
+    is packed as it stands on disk. A finished run already packed is not packed again."""
     from jmandril.io import pack_dir
 
     carry = Carry(Path(out), Path(carry_dir))
@@ -818,6 +818,8 @@ def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]
         if done and (not finished or run.name.startswith("r1-")):
             continue
         dest = carry.path(run)
+        if done and dest.is_file():
+            continue  # a finished run does not change: its pack stands (no new bytes)
         pack_dir(run, dest, skip=PACK_SKIP)
         written.append(dest)
     return written
