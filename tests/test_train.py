@@ -1693,8 +1693,12 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
     _, _, pb = train.load_params(str(out / "seed0" / "m"), "latest")
     for x, y in zip(_leaves(pa), _leaves(pb), strict=True):
         np.testing.assert_array_equal(x, y)
-    # Finished now: packed only when asked for finished runs too.
+    # Finished now: packed only when asked for finished runs too, and the unfinished
+    # state packed before is replaced by the finished run.
     assert evaluate.pack_runs(str(out), str(tmp_path / "c")) == []
+    assert not evaluate._packed_finished(packed[0])
+    assert evaluate.pack_runs(str(out), str(tmp_path / "carried"), finished=True) == packed
+    assert evaluate._packed_finished(packed[0])
     assert len(evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
     assert evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
     # A damaged or hostile pack is refused in one line, naming it.

@@ -818,11 +818,22 @@ def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]
         if done and (not finished or run.name.startswith("r1-")):
             continue
         dest = carry.path(run)
-        if done and dest.is_file():
+        if done and dest.is_file() and _packed_finished(dest):
             continue  # a finished run does not change: its pack stands (no new bytes)
         pack_dir(run, dest, skip=PACK_SKIP)
         written.append(dest)
     return written
+
+
+def _packed_finished(pack: Path) -> bool:
+    """Whether a pack holds a finished run (its summary.json)."""
+    import tarfile
+
+    try:
+        with tarfile.open(pack, "r:gz") as tar:
+            return "summary.json" in tar.getnames()
+    except (tarfile.TarError, OSError, EOFError):
+        return False  # damaged: pack it again
 
 
 def _train_one(method, cfg, run: Path, data_dir, config_name, progress,
