@@ -93,7 +93,7 @@ def from_toy_text(env: Any, horizon: int, discount: float = 1.0, *, dtype=None,
     """A gymnasium environment with a transition table `P` as a TabularMDP.
 
     Args:
-      env: an environment or its id ("FrozenLake-v1", "CliffWalking-v1", "Taxi-v3");
+      env: an environment or its id ("FrozenLake-v1", "CliffWalking-v1", "Taxi-v4");
         `make_kwargs` go to gymnasium.make (e.g. is_slippery=False).
       horizon: T, the number of steps a demo takes.
       discount: gamma.
