@@ -256,3 +256,32 @@ def test_adapt_takes_demos_in_every_form_and_refuses_bad_ones_by_name(family):
     import jmandril
 
     assert jmandril.prior.fit_prior is P.fit_prior and jmandril.envs.__name__ == "jmandril.envs"
+
+
+def test_a_saved_prior_loads_back_and_a_bad_file_is_refused_by_name(family, tmp_path):
+    from jmandril.io import DataError
+
+    train, test = family
+    cfg = P.PriorConfig(meta_steps=2, batch_size=2, inner_steps=1, inner_lr=0.5)
+    p = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False)
+    path = tmp_path / "prior.msgpack"
+    P.save_prior(p, path)
+    task, _ = test[0]
+    back = P.load_prior(path, Linear(), task.inputs)
+    chex.assert_trees_all_equal(back.params, p.params)
+    assert back.config == p.config
+    np.testing.assert_array_equal(back.losses, p.losses)
+    np.testing.assert_array_equal(P.adapt(back, task, steps=1)[1], P.adapt(p, task, steps=1)[1])
+    (tmp_path / "junk").write_bytes(b"\x00\x01 not msgpack")
+    with pytest.raises(DataError, match="junk is not a saved prior"):
+        P.load_prior(tmp_path / "junk", Linear(), task.inputs)
+
+    class Wider(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dense(1)(nn.Dense(4)(x))[:, 0]
+
+    with pytest.raises(DataError, match="parameters of another net than Wider"):
+        P.load_prior(path, Wider(), task.inputs)
+    with pytest.raises(DataError, match="cannot read it"):
+        P.load_prior(tmp_path / "missing", Linear(), task.inputs)

@@ -29,6 +29,7 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from jmandril import maml, parallel
+from jmandril.io import DataError, atomic_path
 from jmandril.mdp import TabularMDP
 
 
@@ -362,5 +363,59 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     return _fit(params, reward_net, task, demos, int(steps), optax.adam(lr), trace, on)
 
 
+PRIOR_FORMAT, PRIOR_VERSION = "jmandril-prior", 1
+
+
+def save_prior(prior: Prior, path) -> None:
+    """Writes a fitted prior (its parameters, config and losses; not the net's code) to
+    one file, atomically; `load_prior` reads it back beside the same net."""
+    from flax import serialization
+
+    blob = {"format": PRIOR_FORMAT, "version": PRIOR_VERSION,
+            "config": dataclasses.asdict(prior.config),
+            "losses": np.asarray(prior.losses, np.float64),
+            "params": jax.tree_util.tree_map(np.asarray, prior.params)}
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(serialization.msgpack_serialize(blob))
+
+
+def load_prior(path, reward_net: nn.Module, inputs) -> Prior:
+    """Reads a prior written by `save_prior` for `reward_net`, checking that its
+    parameters have the shapes `reward_net` gives on `inputs` (one task's); raises
+    DataError naming the file on a damaged, foreign or mismatched one."""
+    from flax import serialization
+
+    try:
+        blob = serialization.msgpack_restore(open(path, "rb").read())
+    except OSError as err:
+        raise DataError(f"{path}: cannot read it ({err.strerror or err}).") from None
+    except Exception:  # msgpack raises its own types on damaged bytes
+        raise DataError(f"{path} is not a saved prior (unreadable); write it with "
+                        "prior.save_prior.") from None
+    if not isinstance(blob, dict) or blob.get("format") != PRIOR_FORMAT:
+        raise DataError(f"{path} is not a saved prior; write it with prior.save_prior.")
+    if blob.get("version") != PRIOR_VERSION:
+        raise DataError(f"{path} is a version {blob.get('version')!r} prior; this jmandril "
+                        f"reads version {PRIOR_VERSION}.")
+    want = jax.eval_shape(reward_net.init, jax.random.key(0), inputs)
+    got = blob.get("params")
+    try:
+        same = jax.tree_util.tree_structure(want) == jax.tree_util.tree_structure(got) and all(
+            a.shape == np.shape(b) for a, b in zip(jax.tree_util.tree_leaves(want),
+                                                   jax.tree_util.tree_leaves(got), strict=True))
+    except (TypeError, ValueError):
+        same = False
+    if not same:
+        raise DataError(f"{path} holds parameters of another net than {type(reward_net).__name__} "
+                        "on these inputs (their tree or shapes differ).")
+    try:
+        config = PriorConfig(**blob["config"])
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: its config is not a PriorConfig ({err}).") from None
+    params = jax.tree_util.tree_map(jnp.asarray, got)
+    return Prior(reward_net=reward_net, params=params, config=config,
+                 losses=np.asarray(blob.get("losses", []), np.float64))
+
+
 __all__ = ["Task", "PriorConfig", "Prior", "meta_loss", "fit_prior", "adapt", "maxent_irl",
-           "check_demos"]
+           "check_demos", "save_prior", "load_prior"]
