@@ -10,7 +10,13 @@
 
 An episode's end is a state property here: a state entered by a terminating
 transition is terminal and absorbing (every action stays, reward 0), so that a
-finite-horizon MaxEnt planner sees episodes of any length as T steps. gymnasium and
+finite-horizon MaxEnt planner sees episodes of any length as T steps. A caution for soft
+planning: every action of an absorbing state is allowed, so soft value iteration credits
+it log|A| per remaining step, as it does any other state; two terminal states of equal
+reward (FrozenLake's hole and its goal once entered) then have equal soft values, and a
+soft expert is not pushed away from a hole by anything but the reward it gives. Give the
+terminal states a reward of their own (e.g. a negative one for holes) where that
+matters; the hard planner is unaffected. gymnasium and
 minigrid are an optional extra (`pip install 'jmandril[gym]'`), imported only when a
 function needs them.
 """
