@@ -182,3 +182,16 @@ def test_environments_that_cannot_be_tabular_say_why():
         G.from_minigrid("CliffWalking-v1", horizon=5)
     with pytest.raises(ValueError, match="init must be"):
         G.from_minigrid("MiniGrid-Empty-5x5-v0", horizon=5, init="anywhere")
+
+
+def test_a_minigrid_observation_dict_gets_a_short_error_that_says_what_to_record():
+    g = G.from_minigrid("MiniGrid-Empty-5x5-v0", horizon=5)
+    obs = {"image": np.zeros((7, 7, 3), np.uint8), "direction": 0, "mission": "get to the goal"}
+    with pytest.raises(G.TrajectoryError) as info:
+        G.demo_states(g, [([obs, obs], [0])])
+    message = str(info.value)
+    assert "holds no agent pose" in message and "agent_pos" in message and len(message) < 300
+    with pytest.raises(G.TrajectoryError, match=r"observation \[\[0\.0, 0\.0, .*\.\.\. is "
+                                                 r"not a state index"):
+        G.demo_states(G.from_toy_text("CliffWalking-v1", horizon=30),
+                      [([np.zeros((10, 10)), 1], [0])])

@@ -255,10 +255,18 @@ def _default_state(g: GymMDP) -> Callable[[Any], int]:
     def state(o):
         if g.poses is not None and np.ndim(o) == 1 and np.size(o) == 3:
             return g.state_of(*map(int, o))  # a MiniGrid (x, y, direction)
-        if np.ndim(o) == 0 and np.issubdtype(np.asarray(o).dtype, np.integer):
+        if isinstance(o, Mapping) and g.poses is not None:
+            raise TrajectoryError(
+                f"a MiniGrid observation dict (keys {sorted(o)}) holds no agent pose; record "
+                "(*env.unwrapped.agent_pos, env.unwrapped.agent_dir) at each step and pass "
+                "those triples as obs, or pass obs_to_state.")
+        if not isinstance(o, Mapping) and np.ndim(o) == 0 and np.issubdtype(
+                np.asarray(o).dtype, np.integer):
             return int(o)
-        raise TrajectoryError(f"observation {np.asarray(o).tolist()!r} is not a state "
-                              "index; pass obs_to_state to map observations to states.")
+        shown = repr(o if isinstance(o, Mapping) else np.asarray(o).tolist())
+        shown = shown if len(shown) <= 80 else shown[:77] + "..."
+        raise TrajectoryError(f"observation {shown} is not a state index; pass obs_to_state "
+                              "to map observations to states.")
     return state
 
 
