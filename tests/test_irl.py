@@ -171,3 +171,15 @@ def test_second_order_derivative_through_one_inner_step_matches_finite_differenc
 
     fo = ravel_pytree(jax.grad(first_order)(theta))[0]
     assert float(jnp.abs(fo - fd).max()) > 1e-3
+
+
+def test_shape_errors_name_the_argument_and_its_shape():
+    mdp = grid_mdp(3, 3, moves=4, horizon=8)
+    with pytest.raises(AssertionError, match=r"states must be \[N, T\+1 = 9\]"):
+        irl.maxent_nll(mdp, jnp.zeros(9), jnp.zeros((2, 8), jnp.int32),
+                       jnp.zeros((2, 8), jnp.int32))
+    with pytest.raises(AssertionError, match=r"actions must be \[N = 2, T = 8\]"):
+        irl.maxent_nll(mdp, jnp.zeros(9), jnp.zeros((2, 9), jnp.int32),
+                       jnp.zeros((2, 7), jnp.int32))
+    with pytest.raises(AssertionError, match=r"reward must be \[S = 9\] or \[S, A = 4\]"):
+        planning.soft_value_iteration(mdp, jnp.zeros(7))

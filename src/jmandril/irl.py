@@ -25,9 +25,12 @@ from jmandril.mdp import TabularMDP
 
 
 def _check_demos(mdp: TabularMDP, states: jax.Array, actions: jax.Array) -> None:
-    chex.assert_rank([states, actions], 2)
-    chex.assert_shape(states, (None, mdp.horizon + 1))
-    chex.assert_shape(actions, (states.shape[0], mdp.horizon))
+    T = mdp.horizon
+    chex.assert_rank(states, 2, custom_message=f"states must be [N, T+1 = {T + 1}]")
+    chex.assert_rank(actions, 2, custom_message=f"actions must be [N, T = {T}]")
+    chex.assert_shape(states, (None, T + 1), custom_message=f"states must be [N, T+1 = {T + 1}]")
+    chex.assert_shape(actions, (states.shape[0], T),
+                      custom_message=f"actions must be [N = {states.shape[0]}, T = {T}]")
 
 
 def trajectory_log_likelihood(
@@ -70,13 +73,15 @@ def demo_visitation_counts(mdp: TabularMDP, states: jax.Array,
       weights: [N] demo weights summing to 1 (default: uniform, 1/N); zeros mask
         padding demos out.
     """
-    chex.assert_rank(states, 2)
-    chex.assert_shape(states, (None, mdp.horizon + 1))
+    T1 = mdp.horizon + 1
+    chex.assert_rank(states, 2, custom_message=f"states must be [N, T+1 = {T1}]")
+    chex.assert_shape(states, (None, T1), custom_message=f"states must be [N, T+1 = {T1}]")
     discounts = planning.discounts(mdp, mdp.init.dtype)
     onehot = jax.nn.one_hot(states[:, :-1], mdp.num_states, dtype=mdp.init.dtype)
     if weights is None:
         return jnp.einsum("t,nts->s", discounts, onehot) / states.shape[0]
-    chex.assert_shape(weights, (states.shape[0],))
+    chex.assert_shape(weights, (states.shape[0],),
+                      custom_message=f"weights must be [N = {states.shape[0]}]")
     return jnp.einsum("n,t,nts->s", weights.astype(onehot.dtype), discounts, onehot)
 
 

@@ -29,10 +29,11 @@ LOG_ZERO = -1e30
 def _as_state_action(mdp: TabularMDP, reward: jax.Array) -> jax.Array:
     """Broadcasts a reward [S] or [S, A] to [S, A]."""
     num_states, num_actions = mdp.num_states, mdp.num_actions
+    where = f"reward must be [S = {num_states}] or [S, A = {num_actions}]"
     if reward.ndim == 1:
-        chex.assert_shape(reward, (num_states,))
+        chex.assert_shape(reward, (num_states,), custom_message=where)
         return jnp.broadcast_to(reward[:, None], (num_states, num_actions))
-    chex.assert_shape(reward, (num_states, num_actions))
+    chex.assert_shape(reward, (num_states, num_actions), custom_message=where)
     return reward
 
 
