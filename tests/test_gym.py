@@ -195,3 +195,9 @@ def test_a_minigrid_observation_dict_gets_a_short_error_that_says_what_to_record
                                                  r"not a state index"):
         G.demo_states(G.from_toy_text("CliffWalking-v1", horizon=30),
                       [([np.zeros((10, 10)), 1], [0])])
+
+
+def test_the_reward_comes_in_the_mdps_dtype():
+    for g in (G.from_toy_text("FrozenLake-v1", horizon=5),
+              G.from_minigrid("MiniGrid-Empty-5x5-v0", horizon=5)):
+        assert g.reward.dtype == g.mdp.init.dtype  # float32 unless x64 is on (as in tests)

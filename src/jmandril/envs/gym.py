@@ -45,8 +45,8 @@ class GymMDP:
     Attributes:
       mdp: the TabularMDP (toy-text: stochastic [S, A, S]; MiniGrid: deterministic
         [S, A] next states), terminal states absorbing.
-      reward: [S, A] float, the environment's expected reward per action (MiniGrid: 1
-        for stepping onto the goal, without its time discount).
+      reward: [S, A] float in the MDP's dtype, the environment's expected reward per
+        action (MiniGrid: 1 for stepping onto the goal, without its time discount).
       terminal: [S] bool, where an episode ends.
       inputs: [S, ...] what a reward net reads per state: a one-hot [S] (toy-text), or
         the fully observable grid encoding [W, H, 3] with the agent drawn in it, as
@@ -152,8 +152,8 @@ def from_toy_text(env: Any, horizon: int, discount: float = 1.0, *, dtype=None,
     R[ends] = 0.0
     mdp = mdp_lib.TabularMDP.from_transitions(P, np.asarray(init, np.float64), horizon,
                                               discount, dtype=dtype)
-    return GymMDP(mdp=mdp, reward=R, terminal=ends, inputs=np.eye(S, dtype=np.float32),
-                  name=name)
+    return GymMDP(mdp=mdp, reward=R.astype(mdp.init.dtype), terminal=ends,
+                  inputs=np.eye(S, dtype=np.float32), name=name)
 
 
 # MiniGrid's actions that move the agent and change nothing else.
@@ -218,8 +218,8 @@ def from_minigrid(env: Any, horizon: int, discount: float = 1.0, *, seed: int = 
         [np.full(S, OBJECT_TO_IDX["agent"]), np.full(S, COLOR_TO_IDX["red"]), poses[:, 2]], 1)
     mdp = mdp_lib.TabularMDP.from_next_states(nxt, start, horizon, discount,
                                               dtype=dtype or jnp.float32)
-    return GymMDP(mdp=mdp, reward=R, terminal=terminal, inputs=inputs.astype(np.uint8),
-                  poses=poses, name=name)
+    return GymMDP(mdp=mdp, reward=R.astype(mdp.init.dtype), terminal=terminal,
+                  inputs=inputs.astype(np.uint8), poses=poses, name=name)
 
 
 # ---- Demonstrations -------------------------------------------------------------------
