@@ -576,6 +576,9 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert "Regenerate this page: `CMD`" in page and md[1] in page
     assert results["measured"]["date"] in page and "core" in results["measured"]["machine"]
     assert {p.name for p in written} >= {"sw.md", "sw.json", "sw.csv"}
+    # One evaluation keeps each trained run's curves (a dict, not per seed): in the JSON.
+    curves = json.loads((tmp_path / "docs" / "sw.json").read_text())["training"]
+    assert [c["method"] for c in curves] == ["mandril"] and curves[0]["steps"]
 
 
 @pytest.fixture

@@ -895,7 +895,7 @@ def headline(results: dict) -> dict:
     out["picks"] = [{"method": name, **pick} for name, per in results["methods"].items()
                     for pick in per.get("picks", [])]
     out["training"] = [{"method": name, **curve} for name, per in results["methods"].items()
-                       for curve in per.get("training", [])]
+                       for curve in _curves(per)]
     for ref in REFERENCES:
         out["references"][ref] = {split: {
             m: results["references"][split][_ref_key(ref, *_metric_parts(m))][0]
@@ -905,14 +905,20 @@ def headline(results: dict) -> dict:
     return out
 
 
+def _curves(per: dict) -> list[dict]:
+    """A method's kept training curves: one evaluation's (a dict, `evaluate`) or each
+    seed's (a list, `evaluate.pool_seeds`); none for an untrained method."""
+    curves = per.get("training")
+    return [curves] if isinstance(curves, dict) else list(curves or [])
+
+
 def plot_training(results: dict, out: str) -> bool:
     """Draws every trained run's curves (`evaluate.training_curve`, kept with the
     results): its mean training loss between validations and its validation score,
     against steps, a line per run and seed. Returns False, drawing nothing, where the
     results keep no curves."""
     runs = [(name, per.get("method", name), curve)
-            for name, per in results["methods"].items()
-            for curve in (per.get("training") or [])]
+            for name, per in results["methods"].items() for curve in _curves(per)]
     if not runs:
         return False
     plt = plotting.pyplot()
