@@ -70,9 +70,9 @@ def test_two_processes_equal_one_process_with_eight_devices(eight_device_runs, d
     outputs = [p.communicate(timeout=600) for p in procs]
     for p, (_, err) in zip(procs, outputs, strict=True):
         assert p.returncode == 0, err[-3000:]
-    assert "'devices': 8" in outputs[0][0] and "'processes': 2" in outputs[0][0]
+    assert "on 8 devices (2 processes)" in outputs[0][0]
     # Only the first process prints its summary (gloo's connection lines aside).
-    assert "'devices'" not in outputs[1][0]
+    assert "trained mandril" not in outputs[1][0]
     rows = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4]
     _, _, two = train.load_state(str(run), "latest")

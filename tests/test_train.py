@@ -1336,7 +1336,8 @@ def test_the_spriteworld_reproduce_command_trains_every_seed_pools_and_resumes(
         assert (out / "eval-all" / name).stat().st_size > 0
     # A rerun reuses every run and every seed's evaluation, and gives the same pool.
     assert mod.main(argv) == 0
-    assert "training" not in capsys.readouterr().out.replace("training took", "")
+    rerun = capsys.readouterr().out
+    assert not any(line.startswith("training ") for line in rerun.splitlines())  # none
     assert json.loads((out / "eval-all" / "results.json").read_text())["methods"] == \
         pooled["methods"]
 
@@ -1794,8 +1795,8 @@ def test_train_ends_with_a_readable_summary_that_says_how_to_go_on():
          "best_step": 1000, "best_val_evd_test_hard": 6.25, "seconds": 812.4},
         "runs/m", "data/spriteworld")
     assert text.splitlines() == [
-        "trained mandril for 2000 of 4500 steps, stopped early at step 2000 (patience) in "
-        "812 s.",
+        "trained mandril for 2000 of 4500 steps, stopped early at step 2000 (patience) on "
+        "1 device in 812 s.",
         "best checkpoint: step 1000, val_evd_test_hard 6.250 (lower is better)",
         "run: runs/m  (metrics.jsonl; TensorBoard: tensorboard --logdir runs/m/tb)",
         "evaluate it: jmandril evaluate runs/m --data data/spriteworld --out runs/m-eval"]

@@ -197,8 +197,12 @@ def train_summary_text(summary: dict, out: str, data: str) -> str:
     key = next((k for k in summary if k.startswith("best_") and k != "best_step"), None)
     stopped = (f", stopped early at step {summary['stopped_early']} (patience)"
                if "stopped_early" in summary else "")
+    devices = summary.get("devices", 1)
+    where = (f" on {devices} device{'s' if devices != 1 else ''}"
+             + (f" ({summary['processes']} processes)" if summary.get("processes", 1) > 1
+                else ""))
     lines = [f"trained {summary['method']} for {summary['finished_step']} of "
-             f"{summary['steps']} steps{stopped} in {summary.get('seconds', 0):.0f} s."]
+             f"{summary['steps']} steps{stopped}{where} in {summary.get('seconds', 0):.0f} s."]
     if key is not None:
         lines.append(f"best checkpoint: step {summary.get('best_step', '?')}, "
                      f"{key[len('best_'):]} {summary[key]:.3f} (lower is better)")

@@ -1195,10 +1195,18 @@ def houses_json(per_seed: list[dict], tab: dict, paired: dict, curves: dict) -> 
     training = [{"method": HOUSES_JSON_NAMES.get(m, m), "seed": int(r["seed"]),
                  **per["training"]}
                 for r in per_seed for m, per in r["methods"].items() if "training" in per]
+    # A fixed order, whatever order a kept file holds its methods in.
+    order = list(HOUSES_JSON_NAMES.values())
+
+    def rank(entry):
+        m = entry["method"]
+        return (order.index(m) if m in order else len(order), m, entry["seed"],
+                entry.get("demos", 0))
+
     if picks:
-        out["picks"] = picks
+        out["picks"] = sorted(picks, key=rank)
     if training:
-        out["training"] = training
+        out["training"] = sorted(training, key=rank)
     return out
 
 
