@@ -232,6 +232,32 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
     assert "TEST PICK" in md and "UNSEEN HOUSES TOTAL" in md
 
 
+def test_a_doubled_irl_cap_continues_from_the_last_one_with_the_same_numbers(
+        tiny_data, monkeypatch):
+    cfg = _cfg()
+    data = M.load_eval(tiny_data, "test", cfg, limit=2)
+    prior = M.init_params("mandril", cfg, jax.random.key(0))
+    for method, params, lr in (("mandril", prior, 0.1), ("scratch", None, cfg.scratch_lr)):
+        fresh = M.adapt(method, M._with_step_cap(method, cfg, 4), params, data, num_demos=2,
+                        lr=lr, seed=1)["success"]
+        resume = {}
+        M.adapt(method, cfg, params, data, num_demos=2, lr=lr, seed=1, resume=resume)
+        step, taken = M._irl_step, []
+        monkeypatch.setattr(M, "_irl_step", lambda *a, step=step, taken=taken, **k: (
+            taken.append(1) or step(*a, **k)))
+        resumed = M.adapt(method, M._with_step_cap(method, cfg, 4), params, data,
+                          num_demos=2, lr=lr, seed=1, resume=resume)["success"]
+        monkeypatch.undo()
+        assert len(taken) == 2 * data.num_envs, method  # steps 3 and 4 of each
+        np.testing.assert_array_equal(resumed, fresh, err_msg=method)
+    # Another step size's state is not used.
+    other = M.adapt("mandril", M._with_step_cap("mandril", cfg, 4), prior, data, num_demos=2,
+                    lr=0.03, seed=1, resume=resume)["success"]
+    np.testing.assert_array_equal(other, M.adapt(
+        "mandril", M._with_step_cap("mandril", cfg, 4), prior, data, num_demos=2, lr=0.03,
+        seed=1)["success"])
+
+
 def test_a_diverged_reward_or_policy_counts_as_failure(tiny_data):
     data = M.to_device(M.load_fields(tiny_data, "test"))
     row = jax.tree_util.tree_map(lambda x: x[0], data)

@@ -7,7 +7,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src" / "jmandril"
 # Bottom to top; a module may import its own layer and those below.
 LAYERS = [
-    ("mdp",), ("planning",), ("irl",), ("io", "config"), ("nets", "parallel", "plotting"),
+    ("mdp",), ("planning",), ("irl",), ("io", "config", "stats"), ("nets", "parallel", "plotting"),
     ("maml",), ("family", "prior"), ("envs",), ("train", "tuning"), ("evaluate",),
     ("report", "bench", "demo", "serve"), ("cli",),
 ]

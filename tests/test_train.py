@@ -284,6 +284,45 @@ def test_adaptation_records_every_step_and_reference_lines_order(data_dir):
         methods.adapt_and_score("mandril", cfg, params, data, num_demos=3, steps=1, lr=0.1)
 
 
+def test_a_resumed_adaptation_is_bitwise_a_fresh_one_and_skips_the_steps_it_has(
+        data_dir, monkeypatch):
+    data = methods.to_device(sw.load_split(data_dir, "meta_val"))
+    cfg = _cfg()
+    params = methods.init_params("mandril", cfg, jax.random.key(0))
+    for kw in (dict(params=params, lr=0.05, steps_at=(None, None)),
+               dict(params=None, lr=0.01, optimizer="adam", key=jax.random.key(3),
+                    steps_at=([0, 1, 3], [0, 1, 3, 5, 6]))):
+        kw = dict(kw)
+        few, more = kw.pop("steps_at")
+        fresh = methods.adapt_and_score("mandril", cfg, data=data, num_demos=2, steps=6,
+                                        score_steps=more, **kw)
+        resume = {}
+        methods.adapt_and_score("mandril", cfg, data=data, num_demos=2, steps=3,
+                                score_steps=few, resume=resume, **kw)
+        compiled = methods._compiled("mandril", methods._program_config(cfg),
+                                      kw.get("optimizer", "sgd"), "demos")
+        step, taken = compiled.step, []
+        monkeypatch.setattr(compiled, "step", lambda *a, step=step, taken=taken: (
+            taken.append(1) or step(*a)))
+        resumed = methods.adapt_and_score("mandril", cfg, data=data, num_demos=2, steps=6,
+                                          score_steps=more, resume=resume, **kw)
+        monkeypatch.undo()
+        assert len(taken) == 3  # steps 4, 5 and 6 only
+        assert set(resumed) == set(fresh)
+        for k in fresh:
+            np.testing.assert_array_equal(resumed[k], fresh[k], err_msg=k)
+    # A state left by another rule (here: another step size) is not used.
+    resume = {}
+    methods.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=2, lr=0.05,
+                            resume=resume)
+    other = methods.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3,
+                                    lr=0.01, resume=resume)
+    again = methods.adapt_and_score("mandril", cfg, params, data, num_demos=2, steps=3,
+                                    lr=0.01)
+    for k in again:
+        np.testing.assert_array_equal(other[k], again[k], err_msg=k)
+
+
 def test_a_diverged_adaptation_scores_nan_and_is_never_the_picked_step(data_dir):
     data = methods.to_device(sw.load_split(data_dir, "meta_val"))
     cfg = _cfg()
@@ -825,7 +864,7 @@ def _toy_family(curves: dict, grid):
     from jmandril import family
 
     def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
-              split_index=0, test_only=False):
+              split_index=0, test_only=False, resume=None):
         val, test, diverged = (np.asarray(c, np.float64) for c in curves[lr])
         full = val if split_index < 0 else test
         at = list(range(full.shape[1])) if score_steps is None else list(score_steps)
@@ -922,7 +961,7 @@ def test_a_rate_picked_at_the_grid_edge_extends_the_grid_on_validation_only(tmp_
     seen = []
 
     def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
-              split_index=0, test_only=False):
+              split_index=0, test_only=False, resume=None):
         seen.append((lr, split_index))
         evd = 1.0 + abs(np.log10(lr) + 1.0)
         return {"evd_test_hard": np.tile([9.0, evd], (2, 1))}
@@ -1470,8 +1509,12 @@ def test_protocol_v2_keeps_a_rate_where_a_task_diverged_and_extends_rates_and_st
     seen = []
 
     def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
-              split_index=0, test_only=False):
+              split_index=0, test_only=False, resume=None):
         seen.append((lr, cfg.adapt_steps, split_index))
+        if split_index < 0:  # one state dict per step size, handed on to each doubling
+            assert resume.setdefault("lr", lr) == lr
+            resume.setdefault("caps", []).append(cfg.adapt_steps)
+            assert resume["caps"] == [20, 40, 80][:len(resume["caps"])]
         t = np.arange(cfg.adapt_steps + 1)
         speed = {1e-3: 0.01, 3e-3: 0.02, 1e-2: 0.04, 3e-2: 0.03, 1e-1: 0.02}[round(lr, 6)]
         evd = np.tile(9.0 - speed * t, (2, 1))

@@ -29,6 +29,7 @@ from jmandril import config as config_lib
 from jmandril import family as family_lib
 from jmandril.config import Config
 from jmandril.io import DataError, write_json, write_text
+from jmandril.stats import BOOT_REPS, interval, mean_ci  # noqa: F401 (re-exported)
 
 
 def pick_step(evd: np.ndarray) -> int:
@@ -71,13 +72,6 @@ def _eligible(curves: dict, exclude: bool = True) -> list:
     clean = [lr for lr, c in curves.items()
              if "diverged" not in c or not np.asarray(c["diverged"]).any()]
     return clean or list(curves)
-
-
-def mean_ci(x: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its 95% confidence interval (normal, 1.96 s.e.)."""
-    x = np.asarray(x, np.float64)
-    half = 1.96 * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
-    return float(x.mean()), float(half)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -392,14 +386,20 @@ def _pick_on_validation(sc, e: Entry, val, n: int, rates: list, edges: dict, hom
     kinds = list(sc.picks)
     exclude = e.cfg.exclude_diverged
     cfg, doublings, rates = e.cfg, 0, list(rates)
+    # Each step size's adaptation state, kept across the cap's doublings so that a
+    # doubled cap continues from the last one's steps (bitwise the same scores).
+    states: dict[float, dict] = {}
     while True:
         # Only the picking metrics are needed on validation, at the family's step
         # counts (None: every step).
         grid = sc.score_grid(e.method, cfg)
         cap = sc.step_cap(e.method, cfg)
-        validate_at = functools.partial(
-            _validate, sc, dataclasses.replace(e, cfg=cfg), val, n, grid, homes, per, seed,
-            demos, eval_limit, suffix=f"-cap{cap}" if doublings else "")
+
+        def validate_at(lr, cfg=cfg, grid=grid, suffix=f"-cap{cap}" if doublings else ""):
+            return _validate(sc, dataclasses.replace(e, cfg=cfg), val, n, grid, homes, per,
+                             seed, demos, eval_limit, lr, suffix=suffix,
+                             resume=states.setdefault(lr, {}))
+
         curves = {lr: validate_at(lr) for lr in rates}
         if edges["extend"]:
             curves = _extend_at_edges(curves, validate_at, sc, sign, kinds, edges["extend"],
@@ -430,12 +430,15 @@ def _pick_on_validation(sc, e: Entry, val, n: int, rates: list, edges: dict, hom
 
 
 def _validate(sc, e: Entry, val, n: int, grid, homes, per: dict, seed: int,
-              demos: list[int], eval_limit: int, lr: float, suffix: str = "") -> dict:
-    """One step size's validation curves (kept as a piece: see `_piece`)."""
+              demos: list[int], eval_limit: int, lr: float, suffix: str = "",
+              resume: dict | None = None) -> dict:
+    """One step size's validation curves (kept as a piece: see `_piece`); `resume`, the
+    adaptation's state from a smaller step cap (`Scoring.adapt`)."""
     return _piece(homes, f"val-{n}-{lr!r}{suffix}", per, seed, demos, eval_limit,
                   functools.partial(
         sc.adapt, e.method, e.cfg, e.params, val, num_demos=n, lr=lr, seed=seed,
-        split_index=-1, test_only=True, **({} if grid is None else {"score_steps": grid})))
+        split_index=-1, test_only=True, resume=resume,
+        **({} if grid is None else {"score_steps": grid})))
 
 
 def _piece(homes: list[Path], name: str, per: dict, seed: int, demos: list[int],
@@ -553,31 +556,6 @@ def _score_split(sc, e: Entry, data, n: int, picked: dict, seed: int, split_inde
     if curve is not None:
         cell.update({f"curve_{k}": v for k, v in curve.items()})
     return cell
-
-
-BOOT_REPS = 10_000  # bootstrap resamples; its generator is seeded, so CIs are reproducible
-
-
-def interval(x, *, reps: int = BOOT_REPS) -> tuple[float, float, float]:
-    """Mean and 95% CI (low, high) of scores x [N] (over tasks: normal, 1.96 s.e.) or
-    x [S, N] (seeds x tasks: a two-level bootstrap, resampling seeds and tasks, so the
-    interval carries both sources of spread). NaN anywhere gives NaN."""
-    x = np.asarray(x, np.float64)
-    if x.ndim == 1 or x.shape[0] == 1:
-        mean, half = mean_ci(x.reshape(-1))
-        return mean, mean - half, mean + half
-    if x.ndim != 2 or not x.size:
-        raise ValueError(f"interval takes scores [N] or [seeds, N], got shape {x.shape}.")
-    if not np.isfinite(x).all():
-        return float("nan"), float("nan"), float("nan")
-    s, n = x.shape
-    rng = np.random.default_rng(0)
-    seeds = rng.integers(0, s, (reps, s))
-    tasks = rng.integers(0, n, (reps, n))
-    rows = x[:, tasks].mean(-1).T  # [reps, S]: each seed's mean over the drawn tasks
-    stats = np.take_along_axis(rows, seeds, axis=1).mean(1)
-    low, high = np.percentile(stats, [2.5, 97.5])
-    return float(x.mean()), float(low), float(high)
 
 
 def pool_seeds(per_seed: list[dict], *, rename: dict[str, str] | None = None,

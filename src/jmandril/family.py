@@ -42,8 +42,11 @@ class Scoring:
       rates: (method, cfg) -> the step sizes its adaptation tries (empty: it does not
         adapt; its demos are an input, or it is scored once).
       adapt: (method, cfg, params, data, *, num_demos, lr, score_steps, seed,
-        split_index) -> {metric: [N, K]} after each of `score_steps` (K of them; one
-        column for a method that does not adapt). `params` None: from scratch.
+        split_index, test_only, resume) -> {metric: [N, K]} after each of `score_steps`
+        (K of them; one column for a method that does not adapt). `params` None: from
+        scratch. `resume`: a dict kept per step size across validation's step-cap
+        doublings; an adaptation may continue from the state it left there, with scores
+        bitwise those of starting again, or ignore it.
       references: (data_dir, split, data) -> {name: [N]} reference scores.
       groups: (data) -> {group: [N] bool}: task groups tables also report.
       full_curves: whether meta-test also records the mean of every step (curves): for

@@ -323,19 +323,34 @@ def _wanted_steps(score_steps, total: int) -> list[int]:
 
 
 def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
-              score_steps=None) -> np.ndarray:
+              score_steps=None, resume: dict | None = None) -> np.ndarray:
     """MaxEnt IRL on one environment's demos from `params`; [steps + 1] success rates
     of the hard-optimal policy after 0..steps updates, or after each of `score_steps`
-    only (the others are not computed)."""
+    only (the others are not computed).
+
+    resume: a dict kept for this environment, start and rule across calls with more
+    steps (`Scoring.adapt`): a call continues from the state the last one left there,
+    through the same compiled steps (bitwise the same scores), and leaves its own."""
     wanted = _wanted_steps(score_steps, rule.steps)
-    tx = rule.optimizer()
-    state = tx.init(params)
-    scored = {0: _reward_success_of(params, row)} if 0 in wanted else {}
-    for k in range(1, rule.steps + 1):
+    key = (float(rule.lr), rule.momentum, num_demos)
+    kept = (resume or {}).get("state")
+    if kept is not None and (kept["rule"] != key or kept["t"] > rule.steps
+                             or not {k for k in wanted if k <= kept["t"]} <= set(kept["scored"])):
+        kept = None  # made for another call: start again
+    if kept is not None:
+        t0, params, state, scored = kept["t"] + 1, kept["params"], kept["opt_state"], dict(
+            kept["scored"])
+    else:
+        t0, state = 1, rule.optimizer().init(params)
+        scored = {0: _reward_success_of(params, row)} if 0 in wanted else {}
+    for k in range(t0, rule.steps + 1):
         params, state = _irl_step(params, state, row, jnp.float32(rule.lr),
                                   num_demos=num_demos, momentum=rule.momentum)
         if k in wanted:
             scored[k] = _reward_success_of(params, row)
+    if resume is not None:
+        resume["state"] = {"rule": key, "t": rule.steps, "params": params,
+                           "opt_state": state, "scored": scored}
     return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
 
 
@@ -456,7 +471,8 @@ def _rates(method: str, cfg: Config) -> list[float]:
 
 
 def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int, lr: float,
-          score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False):
+          score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False,
+          resume: dict | None = None):
     """Each environment's success after adapting on its demos, {"success": [N, K]}.
 
     mandril / pretrain adapt `params` by `adapt_steps` of SGD at `lr`; scratch adapts a
@@ -478,11 +494,16 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
                 unit="env", leave=False, disable=None, dynamic_ncols=True)
     for i in envs:
         row, k = _row(data, i), jax.random.fold_in(key, i)
+        # IRL continues a doubled step cap from the state `resume` keeps per environment;
+        # cloning starts again (DAgger's schedule is rescaled, not extended).
+        state = None if resume is None else resume.setdefault((method, seed, split, i), {})
         if method in ("mandril", "pretrain"):
-            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps)
+            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps,
+                              resume=state)
         elif method == "scratch":
             curve = adapt_irl(init_params("scratch", cfg, k), row,
-                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos, score_steps)
+                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos, score_steps,
+                              resume=state)
         elif method in ("bc", "dagger"):
             rounds = num_demos if method == "dagger" else 0
             curve = clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,

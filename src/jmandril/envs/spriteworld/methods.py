@@ -308,6 +308,7 @@ def adapt_and_score(
     test_only: bool = False,
     score_steps: list[int] | None = None,
     adapt_start: str = "demos",
+    resume: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """Adapts on each task's first `num_demos` training-environment demos.
 
@@ -324,6 +325,14 @@ def adapt_and_score(
       adapt_start: the start distribution of the adaptation loss's expected term
         (`adapt_target`): "demos" (the demos' own starts) or "init" (the
         environment's whole start distribution).
+
+    resume: a dict the caller keeps for one adaptation (these data, demos, start
+      parameters, step size and rule) across calls with more steps: a call continues
+      from the state the last one left there (its parameters, optimiser state and
+      scores so far), and leaves its own. Steps are the same compiled calls in the same
+      order, so the scores are bitwise those of adapting from step 0 (a step-cap
+      doubling on validation need not redo the steps it has). A state that does not
+      fit the call (other rule, fewer steps, other scored counts) is not used.
 
     A step whose gradient or parameters are not finite is not taken: that task keeps
     its last finite parameters (its last finite reward is scored) and is marked
@@ -343,28 +352,38 @@ def adapt_and_score(
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
-    compiled = _compiled(method, cfg, optimizer, adapt_start)
+    compiled = _compiled(method, _program_config(cfg), optimizer, adapt_start)
     rate = jnp.asarray(lr, jnp.float32)  # an argument: one compiled program for every rate
 
     if is_conditional(method):
         out = compiled.score_conditional(params, data, demos, test_only)
         return {k: np.asarray(v)[:, None] for k, v in out.items()}
 
-    if params is None:
-        params = jax.vmap(lambda k: init_params(method, cfg, k))(jax.random.split(key, n))
-    else:
-        params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape), params)
-    targets = compiled.targets(data, demos)
-    opt_state = jax.vmap(compiled.make_tx(rate).init)(params)
-    diverged = jnp.zeros((n,), bool)
-    metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
-    history = {k: [] for k in metrics + ("diverged",)
-               + (("reward_test",) if keep_rewards else ())}
     at = range(steps + 1) if score_steps is None else list(score_steps)
     if not at or list(at) != sorted(set(at)) or not 0 <= at[0] <= at[-1] <= steps:
         raise ValueError(f"score_steps must be increasing step counts in [0, {steps}], "
                          f"got {list(at)}.")
-    for t in range(at[-1] + 1):
+    metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
+    rule = (method, optimizer, adapt_start, num_demos, float(lr), test_only, keep_rewards)
+    state = (resume or {}).get("state")
+    if state is not None and (state["rule"] != rule or state["t"] > at[-1]
+                              or state["scored"] != [s for s in at if s <= state["t"]]):
+        state = None  # made for another call: start again
+    targets = compiled.targets(data, demos)
+    if state is not None:
+        t0, params, opt_state, diverged = state["t"] + 1, *state["carry"]
+        history = {k: list(v) for k, v in state["history"].items()}
+    else:
+        if params is None:
+            params = jax.vmap(lambda k: init_params(method, cfg, k))(jax.random.split(key, n))
+        else:
+            params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape),
+                                            params)
+        opt_state = jax.vmap(compiled.make_tx(rate).init)(params)
+        diverged = jnp.zeros((n,), bool)
+        t0, history = 0, {k: [] for k in metrics + ("diverged",)
+                          + (("reward_test",) if keep_rewards else ())}
+    for t in range(t0, at[-1] + 1):
         if t:
             params, opt_state, diverged = compiled.step(rate, params, opt_state, targets,
                                                         diverged)
@@ -375,6 +394,10 @@ def adapt_and_score(
         history["diverged"].append(np.asarray(diverged))
         if keep_rewards:
             history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
+    if resume is not None:
+        resume["state"] = {"rule": rule, "t": at[-1], "scored": [s for s in at],
+                           "carry": (params, opt_state, diverged),
+                           "history": {k: list(v) for k, v in history.items()}}
     return _last_finite({k: np.stack(v, axis=1) for k, v in history.items()}, metrics)
 
 
@@ -418,10 +441,22 @@ def adapt_target(mdp, image: jax.Array, init: jax.Array, demos: jax.Array,
     return target.replace(start=init) if adapt_start == "init" else target
 
 
+def _program_config(cfg: Config) -> Config:
+    """The fields of cfg that `_compiled`'s programs read (the nets' widths, the task
+    batching), the rest left at their defaults: a step cap's doubling on validation, or
+    another run's training knobs, reuse the programs already compiled (bitwise the same
+    code) rather than compiling them again."""
+    sw = cfg.spriteworld
+    return Config(task_map=cfg.task_map, task_chunk=cfg.task_chunk, spriteworld=type(sw)(
+        widths=sw.widths, lstm_hidden=sw.lstm_hidden, lstm_embedding=sw.lstm_embedding,
+        cond_embedding=sw.cond_embedding))
+
+
 @functools.cache
 def _compiled(method: str, cfg: Config, optimizer: str,
               adapt_start: str = "demos") -> types.SimpleNamespace:
-    """Jitted adaptation and scoring functions, built once per (method, config, rule).
+    """Jitted adaptation and scoring functions, built once per (method, nets and
+    batching, rule): `cfg` is a `_program_config`, and these programs read no other field.
 
     Data, demos, targets and the step size are arguments, not closed-over constants, so
     evaluating more splits, demo counts and step sizes reuses the compiled code (same
@@ -676,7 +711,8 @@ def _rates(method: str, cfg: Config) -> list[float]:
 
 
 def _adapt(method: str, cfg: Config, params, data: DeviceSplit, *, num_demos: int, lr: float,
-           score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False):
+           score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False,
+           resume: dict | None = None):
     """`adapt_and_score` by the method's rule: learning from scratch is Adam from a
     Glorot init per task, keyed by `seed` (meta-val) or `seed + 1` (meta-test);
     the others adapt `params` by SGD."""
@@ -684,11 +720,11 @@ def _adapt(method: str, cfg: Config, params, data: DeviceSplit, *, num_demos: in
         key = jax.random.key(seed if split_index < 0 else seed + 1)
         return adapt_and_score("mandril", cfg, None, data, num_demos=num_demos,
                                steps=cfg.scratch_steps, lr=lr, optimizer="adam", key=key,
-                               score_steps=score_steps, test_only=test_only)
+                               score_steps=score_steps, test_only=test_only, resume=resume)
     # lr None: a conditional method, scored once (its demos are an input).
     return adapt_and_score(method, cfg, params, data, num_demos=num_demos,
                            steps=cfg.adapt_steps, lr=cfg.inner_lr if lr is None else lr,
-                           score_steps=score_steps, test_only=test_only)
+                           score_steps=score_steps, test_only=test_only, resume=resume)
 
 
 def _references(data_dir: str, split: str, data: DeviceSplit) -> dict[str, np.ndarray]:
