@@ -1,6 +1,7 @@
 """The Python API for a prior over intent (fit_prior / adapt / maxent_irl) on a small
 synthetic family whose goal lives only in the reward."""
 
+import dataclasses
 import re
 
 import chex
@@ -71,6 +72,92 @@ def test_fit_prior_lowers_the_meta_loss_and_adapting_ranks_the_goal_first(family
         scratch.append(_gap(np.asarray(r0), reward > 0))
     assert np.mean(adapted) > 0.5
     assert np.mean(adapted) > np.mean(scratch)
+
+
+def test_validation_keeps_the_best_prior_and_a_callback_can_stop_the_fit(family, tmp_path):
+    train, test = family
+    val = [task for task, _ in test]
+    cfg = P.PriorConfig(meta_steps=12, batch_size=4, inner_steps=1, inner_lr=0.5,
+                        outer_lr=0.05)
+    seen = []
+    p = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False, val_tasks=val,
+                    val_every=5, callback=lambda *a: seen.append(a))
+    # Validated at steps 5 and 10 and after the last (12); each is the mean meta-loss of
+    # the validation tasks at that step's parameters, and the lowest one is kept.
+    np.testing.assert_array_equal(p.val_losses[:, 0], [5, 10, 12])
+    assert [step for step, _, v in seen if v is not None] == [5, 10, 12]
+    assert [step for step, _, _ in seen] == list(range(1, 13))
+    np.testing.assert_array_equal([loss for _, loss, _ in seen], p.losses)
+    assert p.best_step == int(p.val_losses[np.argmin(p.val_losses[:, 1]), 0])
+    at_best = P.fit_prior(train, Linear(), dataclasses.replace(cfg, meta_steps=p.best_step),
+                          jax.random.key(0), progress=False)
+    chex.assert_trees_all_equal(p.params, at_best.params)
+    stack = P._stack(val, 1)
+    want = np.mean([float(P.meta_loss(at_best.params, P._reward_fn(Linear()),
+                                      jax.tree_util.tree_map(lambda x, i=i: x[i], stack), cfg))
+                    for i in range(len(val))])
+    np.testing.assert_allclose(p.val_losses[:, 1].min(), want, rtol=1e-5)
+    # A saved prior keeps its validations.
+    P.save_prior(p, tmp_path / "p.msgpack")
+    back = P.load_prior(tmp_path / "p.msgpack", Linear(), val[0].inputs)
+    np.testing.assert_array_equal(back.val_losses, p.val_losses)
+    assert back.best_step == p.best_step
+    # The callback's True stops the fit there.
+    stopped = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False,
+                          callback=lambda step, loss, v: step == 3)
+    chex.assert_shape(stopped.losses, (3,))
+    assert stopped.best_step is None and stopped.val_losses.shape == (0, 2)
+    with pytest.raises(ValueError, match="val_every must be an int >= 1, got 0"):
+        P.fit_prior(train, Linear(), cfg, jax.random.key(0), val_tasks=val, val_every=0)
+    with pytest.raises(TypeError, match="callback must be callable"):
+        P.fit_prior(train, Linear(), cfg, jax.random.key(0), callback=3)
+    odd = val[0].replace(demos=val[0].demos[:, :4])
+    with pytest.raises(ValueError, match=r"^val_tasks: task 1's demos are \(3, 4\)"):
+        P.fit_prior(train, Linear(), cfg, jax.random.key(0), val_tasks=[odd, val[1]])
+
+
+def test_evaluate_scores_the_prior_beside_scratch_and_the_zero_reward(family):
+    from jmandril import irl
+
+    train, test = family
+    cfg = P.PriorConfig(meta_steps=60, batch_size=4, inner_steps=2, inner_lr=0.5,
+                        outer_lr=0.05, train_demos=1)
+    p = P.fit_prior(train, Linear(), cfg, jax.random.key(0), progress=False)
+    tasks = [task for task, _ in test]
+    rewards = np.stack([reward for _, reward in test])
+    ev = P.evaluate(p, tasks, rewards, key=jax.random.key(1), demos=(1, 3), scratch_steps=2,
+                    scratch_lr=0.05)
+    assert ev.demos == (1, 3) and set(ev.evd) == {"mandril", "scratch", "zero"}
+    for x in ev.evd.values():
+        chex.assert_shape(x, (2, len(tasks)))
+        assert (x > -1e-4).all()
+    np.testing.assert_array_equal(ev.evd["zero"][0], ev.evd["zero"][1])
+    # Task 2 at 3 demos, by hand: the adapted reward's optimal policy, valued under the
+    # true reward by policy evaluation, against the true optimum.
+    task, reward = test[2]
+    _, r = P.adapt(p, task, task.demos[:3])
+    _, log_pi = planning.hard_value_iteration(task.mdp, r)
+    best, _ = planning.hard_value_iteration(task.mdp, reward)
+    got = planning.policy_evaluation(task.mdp, reward, log_pi)
+    by_hand = float(task.mdp.init @ best[0] - task.mdp.init @ got[0])
+    np.testing.assert_allclose(ev.evd["mandril"][1, 2], by_hand, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ev.evd["zero"][0, 2], float(irl.evd_of_reward(
+        task.mdp, reward, np.zeros(SIZE * SIZE), soft=True)), rtol=1e-6)
+    # The prior knows that objects are goals: one demo beats the random policy.
+    s = ev.summary()
+    assert s["mandril"][1][0] < s["zero"][1][0]
+    assert s["mandril"][1][1] <= s["mandril"][1][0] <= s["mandril"][1][2]
+    assert "mandril" in str(ev) and len(str(ev).splitlines()) == 3
+    with pytest.raises(ValueError, match=r"true_rewards must be \[N = 8, S = 25\]"):
+        P.evaluate(p, tasks, rewards[:3], key=jax.random.key(1))
+    with pytest.raises(ValueError, match="non-finite"):
+        P.evaluate(p, tasks, rewards * np.nan, key=jax.random.key(1))
+    with pytest.raises(ValueError, match="demos must be demo counts >= 1"):
+        P.evaluate(p, tasks, rewards, key=jax.random.key(1), demos=(0,))
+    with pytest.raises(ValueError, match="task 0 has 3 demos; evaluating at 5"):
+        P.evaluate(p, tasks, rewards, key=jax.random.key(1), demos=(5,))
+    with pytest.raises(ValueError, match="lr must be a finite number"):
+        P.evaluate(p, tasks, rewards, key=jax.random.key(1), scratch_lr=float("nan"))
 
 
 def test_task_families_are_checked_with_clear_errors(family):

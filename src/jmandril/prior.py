@@ -5,6 +5,7 @@ plain functions, parameters in and out.
   p = prior.fit_prior(tasks, reward_net, prior.PriorConfig(), key)   # MandRIL
   params, reward = prior.adapt(p, new_task, demos, steps=5)          # few-shot IRL
   params, reward = prior.maxent_irl(reward_net, new_task, demos, key)  # from scratch
+  print(prior.evaluate(p, new_tasks, true_rewards, key=key))   # EVD beside both baselines
 
 A task is an MDP, what the reward net reads per state (`inputs` [S, ...]) and its
 demonstrations (states [K, T+1], e.g. from `envs.gym.demo_states`). MandRIL meta-trains
@@ -17,6 +18,7 @@ SpriteWorld and Houses are families of this kind (`envs.*.methods.prior_tasks`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,9 +30,10 @@ from flax import linen as nn
 from flax import struct
 from tqdm.auto import tqdm
 
-from jmandril import maml, parallel
+from jmandril import irl, maml, parallel
 from jmandril.io import DataError, atomic_path
 from jmandril.mdp import TabularMDP
+from jmandril.stats import mean_ci
 
 
 @struct.dataclass
@@ -102,7 +105,11 @@ class Prior:
     reward_net: nn.Module
     params: Any
     config: PriorConfig
-    losses: np.ndarray  # [meta_steps] meta-loss per step
+    losses: np.ndarray  # [steps] meta-loss per step taken
+    # [V, 2] (steps taken, mean validation meta-loss) at each validation of `fit_prior`'s
+    # val_tasks; with them, `params` are those of the lowest, taken at `best_step`.
+    val_losses: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    best_step: int | None = None
 
 
 def _make_fns(net: nn.Module):
@@ -214,7 +221,8 @@ def meta_loss(params, reward_fn, task: Task, config: PriorConfig) -> jax.Array:
 
 
 def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
-              key: jax.Array, *, progress: bool = True) -> Prior:
+              key: jax.Array, *, progress: bool = True, val_tasks: Sequence[Task] = (),
+              val_every: int = 50, callback=None) -> Prior:
     """Meta-trains `reward_net`'s initialisation over the task family (MandRIL).
 
     Each meta-step draws `batch_size` tasks; each adapts on its first `train_demos`
@@ -222,11 +230,33 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
     its own other demos (then every task needs train_demos + 1; tasks with more demos
     than the fewest any task has use only that many, so that they stack), or on the
     scored environment's `expert_counts` where tasks give them.
+
+    Args:
+      val_tasks: held-out tasks of the same family (at least 2). Every `val_every`
+        steps and after the last, their mean meta-loss (the same adaptation and
+        score, no update) is recorded in `Prior.val_losses`, and the prior returned is
+        the parameters of the lowest (`Prior.best_step`): the checkpoint rule of
+        `jmandril train`.
+      callback: called after every step as callback(step, loss, val_loss), step the
+        steps taken, val_loss None where no validation ran; returning True stops the
+        fitting there (the prior is then picked among the validations so far, or is
+        the last parameters without val_tasks).
     """
+    if isinstance(val_every, bool) or not isinstance(val_every, int) or val_every < 1:
+        raise ValueError(f"val_every must be an int >= 1, got {val_every!r}.")
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback must be callable, got a {type(callback).__name__}.")
     scored = tasks[0] if tasks[0].test is None else tasks[0].test
-    family = _stack(tasks, config.train_demos + (
-        tasks[0].test is None and scored.expert_counts is None))
+    need = config.train_demos + (tasks[0].test is None and scored.expert_counts is None)
+    family = _stack(tasks, need)
     N = family.demos.shape[0]
+    val_family = None
+    if len(val_tasks):
+        try:
+            _stack([tasks[0], *val_tasks], need)  # shaped like the training tasks
+            val_family = _stack(val_tasks, need)
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"val_tasks: {err}") from None
     key_init, key_steps = jax.random.split(key)
     params = reward_net.init(key_init, tasks[0].inputs)
     reward_fn = _reward_fn(reward_net)
@@ -243,6 +273,11 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
         return meta_loss(params, reward_fn, t, config)
 
     @jax.jit
+    def val_loss(params):
+        return jnp.mean(parallel.map_tasks(lambda t: task_loss(params, t), val_family,
+                                           config.task_map))
+
+    @jax.jit
     def step(params, opt_state, key):
         idx = jax.random.choice(key, N, (min(config.batch_size, N),), replace=False)
         batch = jax.tree_util.tree_map(lambda x: x[idx], family)
@@ -251,15 +286,32 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    losses = []
-    for i in tqdm(range(config.meta_steps), desc="fitting the prior", disable=not progress):
+    losses, validations, best = [], [], (float("inf"), None, None)  # (loss, step, params)
+    bar = tqdm(range(config.meta_steps), desc="fitting the prior", disable=not progress)
+    for i in bar:
         params, opt_state, loss = step(params, opt_state, jax.random.fold_in(key_steps, i))
         losses.append(float(loss))
         if not np.isfinite(losses[-1]):
             raise FloatingPointError(f"the meta-loss is {losses[-1]} at step {i}; lower "
                                      "inner_lr or outer_lr.")
+        done, val = i + 1, None
+        if val_family is not None and (done % val_every == 0 or done == config.meta_steps):
+            val = float(val_loss(params))
+            validations.append((done, val))
+            if val < best[0]:  # a non-finite validation is never the best
+                best = (val, done, params)
+            bar.set_postfix(val=f"{val:.4g}")
+        if callback is not None and callback(done, losses[-1], val) is True:
+            break
+    if val_family is not None and best[2] is None and validations:
+        raise FloatingPointError("every validation meta-loss is non-finite; lower inner_lr "
+                                 "or outer_lr.")
+    if best[2] is not None:
+        params = best[2]
     return Prior(reward_net=reward_net, params=params, config=config,
-                 losses=np.asarray(losses))
+                 losses=np.asarray(losses), val_losses=np.asarray(validations,
+                                                                  np.float64).reshape(-1, 2),
+                 best_step=best[1])
 
 
 def check_demos(mdp: TabularMDP, demos, name: str = "demos") -> np.ndarray:
@@ -363,6 +415,99 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     return _fit(params, reward_net, task, demos, int(steps), optax.adam(lr), trace, on)
 
 
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """EVDs of few-shot IRL on held-out tasks (lower is better; 0: the expert's return).
+
+    Attributes:
+      demos: the demo counts, D of them.
+      evd: method -> [D, N] per-task EVD: "mandril" (the prior adapted), "scratch"
+        (MaxEnt IRL from the net's own init) and "zero" (the zero reward: a uniformly
+        random policy, the same at every demo count).
+    """
+
+    demos: tuple[int, ...]
+    evd: dict[str, np.ndarray]
+
+    def summary(self) -> dict[str, dict[int, tuple[float, float, float]]]:
+        """method -> demo count -> (mean, low, high), the 95% interval over tasks."""
+        out = {}
+        for method, x in self.evd.items():
+            out[method] = {}
+            for n, row in zip(self.demos, x, strict=True):
+                mean, half = mean_ci(row)
+                out[method][n] = (mean, mean - half, mean + half)
+        return out
+
+    def __str__(self) -> str:
+        rows = [f"{'demos':>6} " + " ".join(f"{m:>24}" for m in self.evd)]
+        summary = self.summary()
+        for n in self.demos:
+            cells = (f"{a:8.3f} [{b:6.3f}, {c:6.3f}]" for a, b, c in
+                     (summary[m][n] for m in self.evd))
+            rows.append(f"{n:>6} " + " ".join(f"{c:>24}" for c in cells))
+        return "\n".join(rows)
+
+
+def evaluate(prior: Prior, tasks: Sequence[Task], true_rewards, *, key: jax.Array,
+             demos: Sequence[int] = (1, 5), steps: int | None = None, lr: float | None = None,
+             scratch_steps: int = 100, scratch_lr: float = 1e-2,
+             soft: bool = False) -> Evaluation:
+    """Few-shot IRL on held-out tasks, scored by EVD beside learning from scratch and the
+    zero reward.
+
+    For each demo count n, each task's first n demos adapt the prior (`adapt`, with
+    `steps` and `lr`) and, separately, a fresh net (`maxent_irl`, `scratch_steps` of Adam
+    at `scratch_lr`, its init keyed by `key` and the task); the learned reward is scored
+    where the task is scored: on its `test` environment when it has one (the reward read
+    there, in that environment's MDP), else on itself. EVD is the true reward's optimal
+    return minus that of the learned reward's optimal policy (`soft`: its MaxEnt policy).
+
+    Args:
+      true_rewards: [N, S] the true reward of each task's scored environment.
+    """
+    tasks = list(tasks)
+    r_true = np.asarray(true_rewards)
+    demos = tuple(demos)
+    if not tasks:
+        raise ValueError("evaluate needs at least one task.")
+    S = tasks[0].mdp.num_states
+    if r_true.shape != (len(tasks), S):
+        raise ValueError(f"true_rewards must be [N = {len(tasks)}, S = {S}], got shape "
+                         f"{r_true.shape}.")
+    if not np.isfinite(r_true).all():
+        raise ValueError("true_rewards hold a non-finite value.")
+    if not demos or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1
+                        for n in demos):
+        raise ValueError(f"demos must be demo counts >= 1, got {demos}.")
+    _check_rule(scratch_steps, scratch_lr)
+    for i, t in enumerate(tasks):
+        if not isinstance(t, Task):
+            raise TypeError(f"task {i} is a {type(t).__name__}, not a prior.Task.")
+        if np.shape(t.demos)[0] < max(demos):
+            raise ValueError(f"task {i} has {np.shape(t.demos)[0]} demos; evaluating at "
+                             f"{max(demos)} needs that many.")
+    evd_of = jax.jit(functools.partial(irl.evd_of_reward, soft=soft))
+    uniform = jax.jit(functools.partial(irl.evd_of_reward, soft=True))
+    zero = np.asarray([float(uniform((t.test or t).mdp, jnp.asarray(r_true[i]), jnp.zeros(S)))
+                       for i, t in enumerate(tasks)])
+    out = {"mandril": [], "scratch": [], "zero": [zero] * len(demos)}
+    for n in demos:
+        rows = {"mandril": [], "scratch": []}
+        for i, t in enumerate(tasks):
+            scored = t.test or t
+            on = None if t.test is None else t.test.inputs
+            _, r = adapt(prior, t, t.demos[:n], steps=steps, lr=lr, on=on)
+            _, r0 = maxent_irl(prior.reward_net, t, t.demos[:n],
+                               key=jax.random.fold_in(key, i), steps=scratch_steps,
+                               lr=scratch_lr, on=on)
+            for name, reward in (("mandril", r), ("scratch", r0)):
+                rows[name].append(float(evd_of(scored.mdp, jnp.asarray(r_true[i]), reward)))
+        for name, row in rows.items():
+            out[name].append(np.asarray(row))
+    return Evaluation(demos=demos, evd={k: np.stack(v) for k, v in out.items()})
+
+
 PRIOR_FORMAT, PRIOR_VERSION = "jmandril-prior", 1
 
 
@@ -374,6 +519,8 @@ def save_prior(prior: Prior, path) -> None:
     blob = {"format": PRIOR_FORMAT, "version": PRIOR_VERSION,
             "config": dataclasses.asdict(prior.config),
             "losses": np.asarray(prior.losses, np.float64),
+            "val_losses": np.asarray(prior.val_losses, np.float64).reshape(-1, 2),
+            "best_step": -1 if prior.best_step is None else int(prior.best_step),
             "params": jax.tree_util.tree_map(np.asarray, prior.params)}
     with atomic_path(path) as tmp:
         tmp.write_bytes(serialization.msgpack_serialize(blob))
@@ -413,9 +560,13 @@ def load_prior(path, reward_net: nn.Module, inputs) -> Prior:
     except (TypeError, ValueError) as err:
         raise DataError(f"{path}: its config is not a PriorConfig ({err}).") from None
     params = jax.tree_util.tree_map(jnp.asarray, got)
+    best = blob.get("best_step", -1)
     return Prior(reward_net=reward_net, params=params, config=config,
-                 losses=np.asarray(blob.get("losses", []), np.float64))
+                 losses=np.asarray(blob.get("losses", []), np.float64),
+                 val_losses=np.asarray(blob.get("val_losses", np.zeros((0, 2))),
+                                       np.float64).reshape(-1, 2),
+                 best_step=None if best is None or int(best) < 0 else int(best))
 
 
 __all__ = ["Task", "PriorConfig", "Prior", "meta_loss", "fit_prior", "adapt", "maxent_irl",
-           "check_demos", "save_prior", "load_prior"]
+           "check_demos", "save_prior", "load_prior", "Evaluation", "evaluate"]
