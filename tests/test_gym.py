@@ -201,3 +201,49 @@ def test_the_reward_comes_in_the_mdps_dtype():
     for g in (G.from_toy_text("FrozenLake-v1", horizon=5),
               G.from_minigrid("MiniGrid-Empty-5x5-v0", horizon=5)):
         assert g.reward.dtype == g.mdp.init.dtype  # float32 unless x64 is on (as in tests)
+
+
+def test_a_rewards_policy_predicts_in_the_real_environment_and_bad_inputs_are_named():
+    # The true reward's hard-optimal policy walks CliffWalking to its goal along the cliff.
+    env = gymnasium.make("CliffWalking-v1")
+    g = G.from_toy_text(env, horizon=20)
+    pi = G.policy(g, g.reward, soft=False)
+    obs, _ = env.reset(seed=0)
+    state, total, steps = None, 0.0, 0
+    for _ in range(20):
+        action, state = pi.predict(obs, state, deterministic=True)
+        obs, r, terminated, _, _ = env.step(action)
+        total, steps = total + r, steps + 1
+        if terminated:
+            break
+    assert terminated and steps == 13 and total == -13.0 and state == 13
+    assert g.current_state(env) == obs  # toy-text's own state, through the wrappers
+    # Soft: sampled, seeded, and the probabilities are the planner's.
+    soft = G.policy(g, g.reward, seed=3)
+    _, log_pi = planning.soft_value_iteration(g.mdp, g.reward)
+    np.testing.assert_allclose(soft.probabilities(36, 2), np.exp(log_pi[2, 36]), rtol=1e-6)
+    np.testing.assert_allclose(soft.probabilities(36, 99), np.exp(log_pi[-1, 36]), rtol=1e-6)
+    draws = [G.policy(g, g.reward, seed=3).predict(36)[0] for _ in range(2)]
+    assert draws[0] == draws[1]
+    # MiniGrid: observations are dicts, so the state is read from the environment.
+    mg = FullyObsWrapper(gymnasium.make("MiniGrid-Empty-5x5-v0"))
+    gm = G.from_minigrid(mg, horizon=8)
+    obs, _ = mg.reset(seed=0)
+    pim = G.policy(gm, gm.reward, soft=False, obs_to_state=lambda o: gm.current_state(mg))
+    state, reward = None, 0.0
+    for _ in range(8):
+        action, state = pim.predict(obs, state, deterministic=True)
+        obs, reward, terminated, _, _ = mg.step(action)
+        if terminated:
+            break
+    assert terminated and reward > 0
+    with pytest.raises(ValueError, match=r"reward must be \[S = 48\] or \[S, A = 48, 4\]"):
+        G.policy(g, np.zeros(5))
+    with pytest.raises(ValueError, match="non-finite"):
+        G.policy(g, np.full(48, np.nan))
+    with pytest.raises(ValueError, match="state 99 is not one of this policy's 48 states"):
+        pi.predict(99)
+    with pytest.raises(TypeError, match="no agent_pos / agent_dir"):
+        gm.current_state(env)
+    with pytest.raises(TypeError, match="no current state `s`"):
+        g.current_state(mg)

@@ -5,6 +5,12 @@ Every function here is written for one MDP; batch over tasks with `jax.vmap` at 
 call site (e.g. `jax.vmap(soft_value_iteration, in_axes=(None, 0))` for one shared
 dynamics and a batch of rewards). Shape letters are defined in `jmandril.mdp`.
 
+None is jitted: each traces into its caller's `jit`, `grad` or `vmap`, which is how the
+library uses them. Called eagerly, every operation of the T-step scan dispatches on its
+own, which is slow; for repeated calls from Python wrap them once, e.g.
+`jax.jit(soft_value_iteration)` or `jax.jit(sample_trajectories, static_argnames="num")`
+(`envs.gym.policy` and `prior` do).
+
 Conventions (the same as `imitation`'s `mce_partition_fh` / `mce_occupancy_measures`):
   * values [T+1, S]: V_t for t = 0..T, with V_T = 0.
   * Q_t(s, a) = r(s, a) + gamma * E_{s'}[V_{t+1}(s')], for t = 0..T-1.

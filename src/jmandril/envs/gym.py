@@ -7,6 +7,10 @@
   demo_states(g, trajectories)  gymnasium rollouts or imitation `Trajectory`s ->
                                 states [N, T+1], actions [N, T] for the IRL loss
   to_trajectories(g, states, actions)   and back, in imitation's layout
+  policy(g, reward)             a learned reward's MaxEnt (or optimal) policy, with
+                                `predict(obs)` as stable-baselines3 has it
+  g.current_state(env)          the state an environment is in now (MiniGrid's agent
+                                pose, toy-text's `s`): obs_to_state for dict observations
 
 An episode's end is a state property here: a state entered by a terminating
 transition is terminal and absorbing (every action stays, reward 0), so that a
@@ -66,6 +70,26 @@ class GymMDP:
     @property
     def num_states(self) -> int:
         return self.mdp.num_states
+
+    def current_state(self, env: Any) -> int:
+        """The state `env` (an environment of this MDP, wrapped or not) is in now:
+        MiniGrid's agent pose (`agent_pos`, `agent_dir`) or toy-text's `s`. Pass
+        `lambda obs: g.current_state(env)` as obs_to_state where observations (MiniGrid's
+        dicts) do not name the state."""
+        base = getattr(env, "unwrapped", env)
+        if self.poses is not None:
+            if not (hasattr(base, "agent_pos") and hasattr(base, "agent_dir")):
+                raise TypeError(f"{type(base).__name__} has no agent_pos / agent_dir: not a "
+                                f"MiniGrid environment like {self.name}.")
+            return self.state_of(*map(int, base.agent_pos), int(base.agent_dir))
+        if not hasattr(base, "s"):
+            raise TypeError(f"{type(base).__name__} has no current state `s`: not a "
+                            f"toy-text environment like {self.name}.")
+        state = int(base.s)
+        if not 0 <= state < self.num_states:
+            raise TrajectoryError(f"{self.name} is in state {state}, outside its "
+                                  f"{self.num_states} states.")
+        return state
 
     def state_of(self, x: int, y: int, direction: int) -> int:
         """MiniGrid: the state of the agent at cell (x, y) facing `direction`."""
@@ -354,3 +378,64 @@ def to_trajectories(g: GymMDP, states: np.ndarray, actions: np.ndarray) -> list[
         out.append(Trajectory(obs=s[:end + 1].copy(), acts=a[:end].copy(),
                               terminal=bool(hit.size)))
     return out
+
+
+class TabularPolicy:
+    """A finite-horizon policy over an MDP's states, for gymnasium rollouts.
+
+    `predict` follows stable-baselines3's: predict(obs, state=None, episode_start=None,
+    deterministic=False) -> (action, state), where the policy's `state` is the time step
+    (a time-varying policy, like the planners'); pass back the returned state at each
+    step, None (or episode_start True) at an episode's first. After T steps the last
+    step's policy (t = T-1) goes on being used.
+
+    Attributes:
+      log_policy: [T, S, A] log pi_t(a | s).
+      obs_to_state: obs -> state index (default: the observation is the state, or a
+        MiniGrid (x, y, direction) triple; see `GymMDP.current_state` for dicts).
+    """
+
+    def __init__(self, log_policy, obs_to_state: Callable[[Any], int], seed: int = 0):
+        self.log_policy = np.asarray(log_policy, np.float64)
+        if self.log_policy.ndim != 3:
+            raise ValueError(f"log_policy must be [T, S, A], got shape {self.log_policy.shape}.")
+        self.obs_to_state = obs_to_state
+        self._rng = np.random.default_rng(seed)
+
+    def probabilities(self, state: int, t: int = 0) -> np.ndarray:
+        """pi_t(. | state), [A] (t past the horizon: its last step)."""
+        T, S, _ = self.log_policy.shape
+        if not 0 <= state < S:
+            raise ValueError(f"state {state} is not one of this policy's {S} states.")
+        if t < 0:
+            raise ValueError(f"the time step must be >= 0, got {t}.")
+        p = np.exp(self.log_policy[min(t, T - 1), state])
+        return p / p.sum()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = False):
+        """The action for `obs` at time step `state` (None: 0) and the next step."""
+        t = 0 if state is None or (episode_start is not None and np.all(episode_start)) \
+            else int(np.asarray(state).reshape(-1)[0])
+        p = self.probabilities(self.obs_to_state(obs), t)
+        action = int(np.argmax(p)) if deterministic else int(self._rng.choice(p.size, p=p))
+        return action, t + 1
+
+
+def policy(g: GymMDP, reward, *, soft: bool = True,
+           obs_to_state: Callable[[Any], int] | None = None, seed: int = 0) -> TabularPolicy:
+    """The MaxEnt policy of `reward` ([S] or [S, A], e.g. `prior.adapt`'s) in g's MDP
+    (soft value iteration; `soft=False`: the hard-optimal policy), as a TabularPolicy
+    whose sampling is seeded by `seed`."""
+    import jax
+
+    from jmandril import planning
+
+    r = np.asarray(reward)
+    S, A = g.num_states, g.mdp.num_actions
+    if r.shape not in ((S,), (S, A)):
+        raise ValueError(f"reward must be [S = {S}] or [S, A = {S}, {A}], got shape {r.shape}.")
+    if not np.isfinite(r).all():
+        raise ValueError("reward holds a non-finite value; it has no policy.")
+    planner = planning.soft_value_iteration if soft else planning.hard_value_iteration
+    _, log_pi = jax.jit(planner)(g.mdp, jnp.asarray(r, g.reward.dtype))
+    return TabularPolicy(log_pi, obs_to_state or _default_state(g), seed)
