@@ -247,3 +247,30 @@ def test_a_rewards_policy_predicts_in_the_real_environment_and_bad_inputs_are_na
         gm.current_state(env)
     with pytest.raises(TypeError, match="no current state `s`"):
         g.current_state(mg)
+
+
+def test_a_terminal_state_can_allow_one_action_so_soft_planning_credits_it_nothing():
+    for build in (lambda k: G.from_toy_text("FrozenLake-v1", horizon=6, terminal_actions=k),
+                  lambda k: G.from_minigrid("MiniGrid-Empty-5x5-v0", horizon=6,
+                                            terminal_actions=k)):
+        every, one = build("all"), build("one")
+        A = every.mdp.num_actions
+        ends = np.flatnonzero(one.terminal)
+        values_all, _ = planning.soft_value_iteration(every.mdp, every.reward)
+        values_one, log_pi = planning.soft_value_iteration(one.mdp, one.reward)
+        t = np.arange(7)[:, None]
+        # An absorbing state earns log|A| a remaining step with every action, 0 with one.
+        np.testing.assert_allclose(values_all[:, ends], (6 - t) * np.log(A) + 0 * ends,
+                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(values_one[:, ends], 0.0, atol=1e-6)
+        np.testing.assert_allclose(np.exp(log_pi[:, ends, 0]), 1.0, atol=1e-6)
+        live = np.flatnonzero(~one.terminal)
+        np.testing.assert_array_equal(np.asarray(one.mdp.action_mask)[live], True)
+    # A demo that acts in a terminal state with another action is refused there.
+    g = G.from_toy_text("FrozenLake-v1", horizon=6, is_slippery=False, terminal_actions="one")
+    hole = int(np.flatnonzero(g.terminal)[0])
+    with pytest.raises(G.TrajectoryError, match=r"step 0: action 2 is not allowed in "
+                                                 rf"terminal state {hole}"):
+        G.demo_states(g, [([hole, hole], [2])])
+    with pytest.raises(ValueError, match=r"terminal_actions must be one of \('all', 'one'\)"):
+        G.from_toy_text("FrozenLake-v1", horizon=6, terminal_actions="none")

@@ -20,7 +20,12 @@ it log|A| per remaining step, as it does any other state; two terminal states of
 reward (FrozenLake's hole and its goal once entered) then have equal soft values, and a
 soft expert is not pushed away from a hole by anything but the reward it gives. Give the
 terminal states a reward of their own (e.g. a negative one for holes) where that
-matters; the hard planner is unaffected. gymnasium and
+matters, or build the MDP with `terminal_actions="one"`: a terminal state then allows
+action 0 alone, so its soft value is its reward and nothing more (every live state
+still earns up to log|A| a step, so a soft expert then also puts off entering the goal).
+The hard planner is unaffected either way. Rewards are [S, A] (the expected reward of
+each action, e.g. entering the goal); a reward net's [S] output is a state reward. The
+MDP and its reward are float32 unless `dtype` says otherwise. gymnasium and
 minigrid are an optional extra (`pip install 'jmandril[gym]'`), imported only when a
 function needs them.
 """
@@ -118,8 +123,24 @@ def _env_name(env) -> str:
     return getattr(spec, "id", None) or type(getattr(env, "unwrapped", env)).__name__
 
 
+TERMINAL_ACTIONS = ("all", "one")
+
+
+def _terminal_mask(terminal: np.ndarray, num_actions: int, terminal_actions: str):
+    """The action mask [S, A] that leaves a terminal state action 0 alone ("one"), or
+    None (every action allowed everywhere: "all")."""
+    if terminal_actions not in TERMINAL_ACTIONS:
+        raise ValueError(f"terminal_actions must be one of {TERMINAL_ACTIONS}, got "
+                         f"{terminal_actions!r}.")
+    if terminal_actions == "all":
+        return None
+    mask = np.ones((terminal.size, num_actions), bool)
+    mask[terminal, 1:] = False
+    return mask
+
+
 def from_toy_text(env: Any, horizon: int, discount: float = 1.0, *, dtype=None,
-                  **make_kwargs) -> GymMDP:
+                  terminal_actions: str = "all", **make_kwargs) -> GymMDP:
     """A gymnasium environment with a transition table `P` as a TabularMDP.
 
     Args:
@@ -127,11 +148,14 @@ def from_toy_text(env: Any, horizon: int, discount: float = 1.0, *, dtype=None,
         `make_kwargs` go to gymnasium.make (e.g. is_slippery=False).
       horizon: T, the number of steps a demo takes.
       discount: gamma.
+      terminal_actions: "all" (a terminal state allows every action, each staying) or
+        "one" (action 0 alone: no entropy credited there by soft planning).
 
     Returns:
       The MDP with P's probabilities summed per next state (slippery moves kept
       exactly), the environment's start distribution, and its terminal states absorbing.
     """
+    _terminal_mask(np.zeros(0, bool), 1, terminal_actions)  # checked before any work
     env = _make(env, **make_kwargs)
     name, base = _env_name(env), env.unwrapped
     table = getattr(base, "P", None)
@@ -174,8 +198,9 @@ def from_toy_text(env: Any, horizon: int, discount: float = 1.0, *, dtype=None,
     P[ends] = 0.0
     P[np.flatnonzero(ends), :, np.flatnonzero(ends)] = 1.0  # P[e, :, e] = 1
     R[ends] = 0.0
-    mdp = mdp_lib.TabularMDP.from_transitions(P, np.asarray(init, np.float64), horizon,
-                                              discount, dtype=dtype)
+    mdp = mdp_lib.TabularMDP.from_transitions(
+        P, np.asarray(init, np.float64), horizon, discount, dtype=dtype,
+        action_mask=_terminal_mask(ends, A, terminal_actions))
     return GymMDP(mdp=mdp, reward=R.astype(mdp.init.dtype), terminal=ends,
                   inputs=np.eye(S, dtype=np.float32), name=name)
 
@@ -185,7 +210,8 @@ MINIGRID_ACTIONS = ("left", "right", "forward")
 
 
 def from_minigrid(env: Any, horizon: int, discount: float = 1.0, *, seed: int = 0,
-                  init: str = "reset", dtype=None, **make_kwargs) -> GymMDP:
+                  init: str = "reset", dtype=None, terminal_actions: str = "all",
+                  **make_kwargs) -> GymMDP:
     """A MiniGrid environment's layout (after reset(seed=seed)) as a TabularMDP.
 
     The states are the agent's (cell, direction) on every cell it can stand on; the
@@ -196,9 +222,12 @@ def from_minigrid(env: Any, horizon: int, discount: float = 1.0, *, seed: int = 
     Args:
       env: an environment or its id ("MiniGrid-Empty-5x5-v0", ...).
       init: "reset" (the agent's start pose) or "uniform" (every non-terminal pose).
+      terminal_actions: as `from_toy_text`'s ("one": a goal or lava pose allows left
+        alone, action 0).
     """
     if init not in ("reset", "uniform"):
         raise ValueError(f"init must be 'reset' or 'uniform', got {init!r}.")
+    _terminal_mask(np.zeros(0, bool), 1, terminal_actions)
     env = _make(env, **make_kwargs)
     name, base = _env_name(env), env.unwrapped
     if not all(hasattr(base, k) for k in ("grid", "agent_pos", "agent_dir", "actions")):
@@ -240,8 +269,9 @@ def from_minigrid(env: Any, horizon: int, discount: float = 1.0, *, seed: int = 
     inputs = np.repeat(encoded[None], S, 0)
     inputs[np.arange(S), poses[:, 0], poses[:, 1]] = np.stack(
         [np.full(S, OBJECT_TO_IDX["agent"]), np.full(S, COLOR_TO_IDX["red"]), poses[:, 2]], 1)
-    mdp = mdp_lib.TabularMDP.from_next_states(nxt, start, horizon, discount,
-                                              dtype=dtype or jnp.float32)
+    mdp = mdp_lib.TabularMDP.from_next_states(
+        nxt, start, horizon, discount, dtype=dtype or jnp.float32,
+        action_mask=_terminal_mask(terminal, A, terminal_actions))
     return GymMDP(mdp=mdp, reward=R.astype(mdp.init.dtype), terminal=terminal,
                   inputs=inputs.astype(np.uint8), poses=poses, name=name)
 
@@ -314,6 +344,7 @@ def demo_states(g: GymMDP, trajectories: Iterable, *,
     state = obs_to_state or _default_state(g)
     T, S, A = g.mdp.horizon, g.num_states, g.mdp.num_actions
     prob = _probabilities(g)
+    mask = None if g.mdp.action_mask is None else np.asarray(g.mdp.action_mask)
     all_states, all_actions = [], []
     for n, traj in enumerate(trajectories):
         obs, acts = _parts(traj)
@@ -335,6 +366,10 @@ def demo_states(g: GymMDP, trajectories: Iterable, *,
             if not (isinstance(a, int) and 0 <= a < A):
                 raise TrajectoryError(f"{where}, step {t}: action {a!r} is not an action of "
                                       f"{g.name} (0 .. {A - 1}).")
+            if mask is not None and not mask[states[t], a]:
+                raise TrajectoryError(f"{where}, step {t}: action {a} is not allowed in "
+                                      f"terminal state {states[t]} of {g.name} (built with "
+                                      "terminal_actions='one': action 0 alone).")
             if prob(states[t], a, states[t + 1]) <= 0:
                 raise TrajectoryError(f"{where}, step {t}: action {a} cannot take state "
                                       f"{states[t]} to state {states[t + 1]} in {g.name}.")
