@@ -9,7 +9,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "jmandril"
 LAYERS = [
     ("mdp",), ("planning",), ("irl",), ("io", "config", "stats"), ("nets", "parallel", "plotting"),
     ("maml",), ("family", "prior"), ("envs",), ("train", "tuning"), ("evaluate",),
-    ("report", "bench", "demo", "serve"), ("cli",),
+    ("report", "bench", "demo", "serve"), ("cli", "examples"),
 ]
 LEVEL = {name: i for i, names in enumerate(LAYERS) for name in names}
 

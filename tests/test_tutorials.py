@@ -1,9 +1,9 @@
 """The tutorials' commands run end to end (slow tier), at a toy size."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
+
+import numpy as np
 
 import pytest
 
@@ -12,11 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_the_minigrid_tutorial_runs_and_writes_its_results_and_plot(tmp_path):
-    path = ROOT / "experiments" / "tutorials" / "minigrid_prior.py"
-    spec = importlib.util.spec_from_file_location("minigrid_prior", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["minigrid_prior"] = mod  # its flax module is a dataclass: it looks itself up
-    spec.loader.exec_module(mod)
+    from jmandril.examples import minigrid as mod
+
     assert mod.main(["--out", str(tmp_path), "--train-tasks", "6", "--val-tasks", "2",
                      "--test-tasks", "3", "--meta-steps", "3"]) == 0
     results = json.loads((tmp_path / "minigrid.json").read_text())
@@ -32,9 +29,40 @@ def test_the_minigrid_tutorial_runs_and_writes_its_results_and_plot(tmp_path):
     assert mod.main(["--out", str(tmp_path), "--plot", str(tmp_path / "minigrid.json")]) == 0
     assert (tmp_path / "minigrid.png").stat().st_size > 0
     (tmp_path / "other.json").write_text('{"cells": {}}')
-    with pytest.raises(SystemExit, match="is not this tutorial's results"):
+    with pytest.raises(SystemExit, match="is not this example's results"):
         mod.main(["--out", str(tmp_path / "x"), "--plot", str(tmp_path / "other.json")])
     assert not (tmp_path / "x" / "minigrid.png").exists()
     # The doc's command is the one this runs.
     doc = (ROOT / "docs" / "tutorials" / "minigrid.md").read_text()
-    assert "experiments/tutorials/minigrid_prior.py" in doc
+    assert "python -m jmandril.examples.minigrid --train-tasks 300" in doc
+
+
+def test_the_packaged_example_refuses_bad_sizes_and_a_plot_without_a_folder(capsys):
+    from jmandril.examples import minigrid as mod
+
+    with pytest.raises(SystemExit, match="--meta-steps must be >= 1, got 0"):
+        mod.main(["--meta-steps", "0"])
+    with pytest.raises(SystemExit, match="--plot needs --out DIR"):
+        mod.main(["--plot", "results.json"])
+
+
+def test_the_examples_pick_widens_a_grid_whose_edge_it_reaches_in_rate_and_steps():
+    from jmandril.examples import minigrid as mod
+
+    calls = []
+
+    def validate(lr, steps):  # success rises with steps, fastest near lr = 1
+        calls.append((lr, steps))
+        return np.array([(1 - np.exp(-s / 100)) / (1 + abs(np.log10(lr))) for s in steps])
+
+    lr, steps, at_limit, tried = mod.pick(validate, (0.03, 0.1, 0.3), (0, 10, 50))
+    # 0.3 (the top) widens to 1 and 3 (then 1, the best, is interior); 50 steps widen twice.
+    assert tried == [0.03, 0.1, 0.3, 1.0, 3.0] and lr == 1.0
+    assert steps == (0, 10, 50, 100, 200) and at_limit
+    assert max(len(s) for _, s in calls) == 5
+    # Every rate ties: the smallest wins, so the grid widens downward to its limit; the
+    # best step count is interior.
+    lr, steps, at_limit, tried = mod.pick(lambda lr, s: np.array([0.0, 0.5, 0.2][:len(s)]),
+                                          (0.1, 0.3, 1.0), (0, 1, 2))
+    assert (lr, steps, at_limit) == (0.01, (0, 1), True)
+    assert tried == [0.01, 0.03, 0.1, 0.3, 1.0]

@@ -166,6 +166,13 @@ def _bench_batching(args: argparse.Namespace) -> None:
               f"{adapt[1]:>6}")
 
 
+def _default_data(env: str) -> str:
+    """The family's own default data directory (`Family.default_data`)."""
+    from jmandril import family
+
+    return family.get(env).default_data
+
+
 def _train(args: argparse.Namespace) -> None:
     from jmandril import config, parallel
 
@@ -184,7 +191,7 @@ def _train(args: argparse.Namespace) -> None:
                                      f"{overrides['meta_steps']} disagree; give one.")
         overrides["meta_steps"] = args.meta_steps
     cfg = config.load(args.config, **overrides)
-    data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[cfg.env]
+    data = args.data or _default_data(cfg.env)
     summary = train.train(args.method, cfg, data_dir=data, out=args.out,
                           resume=args.resume, config_name=args.config, devices=args.devices)
     if jax_process_index() == 0:
@@ -237,7 +244,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                          f"{args.eval_envs}.")
     out = Path(args.out)  # evaluate_runs checks it before anything loads
     env = _runs_env(args.runs, baseline_cfg)
-    data = args.data or {"houses": "data/houses-cpu", "spriteworld": "data/spriteworld"}[env]
+    data = args.data or _default_data(env)
     results = evaluate.evaluate_runs(
         args.runs, data_dir=data, out=args.out, demos=demos, baselines=not args.no_scratch,
         baseline_config=baseline_cfg, seed=args.seed, eval_limit=args.eval_envs, **rates)

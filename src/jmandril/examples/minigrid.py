@@ -1,7 +1,12 @@
-"""The MiniGrid tutorial (docs/tutorials/minigrid.md): a prior over intent for a
-MiniGrid task family, fitted with `jmandril.prior`, beside MaxEnt IRL from scratch.
+"""A prior over intent for a MiniGrid task family, fitted with `jmandril.prior`, beside
+MaxEnt IRL from scratch: the example of docs/tutorials/minigrid.md.
 
-    .venv/bin/python experiments/tutorials/minigrid_prior.py --out docs/tutorials
+    python -m jmandril.examples.minigrid           # a small family, about 5 minutes on 2 cores
+    python -m jmandril.examples.minigrid --train-tasks 300 --val-tasks 20 --test-tasks 40 \
+        --meta-steps 1000 --out docs/tutorials     # the tutorial's figures
+
+It needs gymnasium and minigrid (`pip install 'jmandril[gym]'`), and matplotlib for the
+plot that --out writes (`pip install 'jmandril[plots]'`).
 
 The family: a 7x7 MiniGrid room (5x5 inside) holding a red ball, a green key and a blue
 box at random cells. A task's goal is one of the three, and it lives only in the
@@ -30,7 +35,8 @@ from flax import linen as nn
 
 from jmandril import planning, prior
 from jmandril.envs import gym as G
-from jmandril.io import atomic_path, write_text
+from jmandril.io import atomic_path, require, write_text
+from jmandril.tuning import next_rate
 
 SIZE = 7  # the room with its walls
 HORIZON = 10
@@ -45,6 +51,7 @@ SCRATCH_LRS = (3e-3, 1e-2, 3e-2)
 
 def make_env(seed: int):
     """The room with the three objects and the agent at random cells (seeded)."""
+    require("minigrid", "gym")
     from minigrid.core.grid import Grid
     from minigrid.core.mission import MissionSpace
     from minigrid.core.world_object import Ball, Box, Key
@@ -154,6 +161,39 @@ def make_tasks(seed: int, n: int, demos: int):
     return out
 
 
+EXTENSIONS = 2  # how often a pick at a grid's edge widens it, per side (rates) and in steps
+
+
+def pick(validate, lrs, steps) -> tuple[float, tuple[int, ...], bool, list[float]]:
+    """The rate and step count of the highest mean validation success (ties: the
+    smaller rate, the fewer steps). Where the pick is the smallest or largest rate tried,
+    the next half-decade rate beyond (1e-2, 3e-2, 1e-1, ...; `tuning.next_rate`) is
+    validated too; where it is the most steps,
+    the step grid goes on to twice that; each at most EXTENSIONS times. Returns (rate,
+    the step counts up to the picked one, whether an extension hit its limit with the
+    pick still at that edge, the rates tried)."""
+    lrs, steps = sorted(lrs), list(steps)
+    scores = {lr: validate(lr, tuple(steps)) for lr in lrs}
+    widened = {"low": 0, "high": 0, "steps": 0}
+    while True:
+        lr = max(lrs, key=lambda r: (scores[r].max(), -r))
+        j = int(np.argmax(scores[lr]))  # first best: fewest steps
+        side = "low" if lr == lrs[0] else "high" if lr == lrs[-1] else None
+        if side and widened[side] < EXTENSIONS:
+            widened[side] += 1
+            new = next_rate(lr, side)
+            lrs = sorted([*lrs, new])
+            scores[new] = validate(new, tuple(steps))
+        elif j == len(steps) - 1 and steps[-1] > 0 and widened["steps"] < EXTENSIONS:
+            widened["steps"] += 1
+            steps.append(2 * steps[-1])
+            scores = {r: validate(r, tuple(steps)) for r in lrs}
+        else:
+            at_limit = bool((side and widened[side] >= EXTENSIONS) or (
+                j == len(steps) - 1 and widened["steps"] >= EXTENSIONS))
+            return lr, tuple(steps[: j + 1]), at_limit, lrs
+
+
 def _reward(net, params, inputs):
     return np.asarray(net.apply(params, inputs))
 
@@ -177,12 +217,14 @@ def curves(method: str, tasks, n: int, lr: float, steps: tuple[int, ...], p, net
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs/tutorials", help="where minigrid.json/.png go")
-    ap.add_argument("--train-tasks", type=int, default=300)
-    ap.add_argument("--val-tasks", type=int, default=20)
-    ap.add_argument("--test-tasks", type=int, default=40)
-    ap.add_argument("--meta-steps", type=int, default=1000)
+    ap = argparse.ArgumentParser(prog="python -m jmandril.examples.minigrid",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--out", help="where minigrid.json and minigrid.png go (default: only "
+                                  "print the table)")
+    ap.add_argument("--train-tasks", type=int, default=100)
+    ap.add_argument("--val-tasks", type=int, default=10)
+    ap.add_argument("--test-tasks", type=int, default=20)
+    ap.add_argument("--meta-steps", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table", metavar="MINIGRID.json",
                     help="only print the table of results written before")
@@ -190,6 +232,8 @@ def main(argv=None) -> int:
                     help="only redraw the plot (minigrid.png in --out) from results written "
                          "before")
     args = ap.parse_args(argv)
+    if args.plot and not args.out:
+        raise SystemExit("minigrid: error: --plot needs --out DIR, where minigrid.png goes.")
     for name in ("table", "plot"):
         given = getattr(args, name)
         if not given:
@@ -202,18 +246,27 @@ def main(argv=None) -> int:
                 Path(args.out).mkdir(parents=True, exist_ok=True)
                 _plot(results, Path(args.out) / "minigrid.png")
                 print(f"wrote {Path(args.out) / 'minigrid.png'}")
+        except ImportError as err:
+            raise SystemExit(f"minigrid: error: {err}") from None
         except (OSError, ValueError, KeyError, TypeError) as err:
-            raise SystemExit(f"minigrid_prior: error: {given} is not this tutorial's "
+            raise SystemExit(f"minigrid: error: {given} is not this example's "
                              f"results ({type(err).__name__}: {err}).") from None
         return 0
     for name in ("train_tasks", "val_tasks", "test_tasks", "meta_steps"):
         if getattr(args, name) < (2 if name == "train_tasks" else 1):
-            raise SystemExit(f"minigrid_prior: error: --{name.replace('_', '-')} must be "
+            raise SystemExit(f"minigrid: error: --{name.replace('_', '-')} must be "
                              f">= {2 if name == 'train_tasks' else 1}, got "
                              f"{getattr(args, name)}.")
+    try:
+        require("minigrid", "gym")
+        if args.out:
+            require("matplotlib", "plots")
+    except ImportError as err:
+        raise SystemExit(f"minigrid: error: {err}") from None
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     print("building the task family ...", flush=True)
     train = make_tasks(args.seed, args.train_tasks, 5)
     val = make_tasks(args.seed + 1, args.val_tasks, max(DEMOS))
@@ -228,16 +281,18 @@ def main(argv=None) -> int:
     for method, lrs, steps in (("mandril", ADAPT_LRS, ADAPT_STEPS),
                                ("scratch", SCRATCH_LRS, SCRATCH_STEPS)):
         for n in DEMOS:
-            scores = {lr: curves(method, val, n, lr, steps, p, net, jax.random.key(1)).mean(0)
-                      for lr in lrs}
-            lr = max(lrs, key=lambda r: (scores[r].max(), -lrs.index(r)))
-            j = int(np.argmax(scores[lr]))  # first best: fewest steps
-            col = curves(method, test, n, lr, steps[: j + 1], p, net, jax.random.key(2))[:, j]
+            def validate(lr, steps, method=method, n=n):
+                return curves(method, val, n, lr, steps, p, net, jax.random.key(1)).mean(0)
+
+            lr, steps_n, at_limit, tried = pick(validate, lrs, steps)
+            col = curves(method, test, n, lr, steps_n, p, net, jax.random.key(2))[:, -1]
             lo, hi = _bootstrap(col)
-            results["cells"][f"{method}/{n}"] = {"lr": lr, "steps": steps[j],
+            results["cells"][f"{method}/{n}"] = {"lr": lr, "steps": steps_n[-1],
                                                  "mean": float(col.mean()), "ci": [lo, hi],
-                                                 "tasks": col.tolist()}
-            print(f"{method:8} {n} demo(s): lr {lr:g}, {steps[j]:3d} steps: success "
+                                                 "tasks": col.tolist(), "lrs_tried": tried,
+                                                 "at_limit": at_limit}
+            print(f"{method:8} {n} demo(s): lr {lr:g}, {steps_n[-1]:3d} steps"
+                  f"{' (at the limit)' if at_limit else ''}: success "
                   f"{col.mean():.3f} [{lo:.3f}, {hi:.3f}]", flush=True)
     prior_col = np.array([success(t["scored"][0], t["scored"][2],
                                   _reward(net, p.params, t["scored"][1])) for t in test])
@@ -246,12 +301,13 @@ def main(argv=None) -> int:
     results["expert"] = {"mean": float(expert.mean())}  # the true reward's own success
     results["losses"] = p.losses.tolist()
     results["seconds"] = time.perf_counter() - t0
-    write_text(out / "minigrid.json", json.dumps(results, indent=1) + "\n")  # atomic
-    _plot(results, out / "minigrid.png")
+    if out is not None:
+        write_text(out / "minigrid.json", json.dumps(results, indent=1) + "\n")  # atomic
+        _plot(results, out / "minigrid.png")
     print(table(results))
+    wrote = "" if out is None else f"; wrote {out / 'minigrid.json'} and {out / 'minigrid.png'}"
     print(f"prior alone: success {prior_col.mean():.3f}; the true reward: "
-          f"{expert.mean():.3f}; took {results['seconds']:.0f} s; "
-          f"wrote {out / 'minigrid.json'} and {out / 'minigrid.png'}")
+          f"{expert.mean():.3f}; took {results['seconds']:.0f} s{wrote}")
     return 0
 
 
@@ -265,7 +321,7 @@ def table(results: dict) -> str:
         diff = np.asarray(m["tasks"]) - np.asarray(sc["tasks"])
         lo, hi = _bootstrap(diff)
         cell = lambda c: (f"{c['mean']:.3f} [{c['ci'][0]:.3f}, {c['ci'][1]:.3f}] "  # noqa: E731
-                          f"({c['lr']:g}, {c['steps']})")
+                          f"({c['lr']:g}, {c['steps']}{', at the limit' * c.get('at_limit', 0)})")
         rows.append(f"| {n} | {cell(m)} | {cell(sc)} | {diff.mean():+.3f} [{lo:+.3f}, "
                     f"{hi:+.3f}] |")
     pr = results["prior"]
