@@ -1,10 +1,10 @@
-"""The tutorials' commands run end to end (slow tier), at a toy size."""
+"""The tutorial's example (`jmandril.examples.minigrid`): its command end to end at a toy
+size and its claim at a small one (slow tier), its pick rule and its errors."""
 
 import json
 from pathlib import Path
 
 import numpy as np
-
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,3 +66,18 @@ def test_the_examples_pick_widens_a_grid_whose_edge_it_reaches_in_rate_and_steps
                                           (0.1, 0.3, 1.0), (0, 1, 2))
     assert (lr, steps, at_limit) == (0.01, (0, 1), True)
     assert tried == [0.01, 0.03, 0.1, 0.3, 1.0]
+
+
+@pytest.mark.slow  # a few minutes: the example's claim, checked at a small size
+def test_the_packaged_example_shows_mandril_beating_scratch_at_one_demo(tmp_path):
+    from jmandril.examples import minigrid as mod
+
+    assert mod.main(["--demos", "1", "--train-tasks", "60", "--val-tasks", "5",
+                     "--test-tasks", "15", "--meta-steps", "200", "--out", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "minigrid.json").read_text())
+    assert results["demos"] == [1] and set(results["cells"]) == {"mandril/1", "scratch/1"}
+    m, s = results["cells"]["mandril/1"], results["cells"]["scratch/1"]
+    diff = np.asarray(m["tasks"]) - np.asarray(s["tasks"])
+    low, _ = mod._bootstrap(diff)
+    assert low > 0, (m["mean"], s["mean"], low)  # paired over the same 15 test tasks
+    assert "| 1 |" in mod.table(results) and "| 5 |" not in mod.table(results)

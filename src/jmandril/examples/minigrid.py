@@ -226,6 +226,8 @@ def main(argv=None) -> int:
     ap.add_argument("--test-tasks", type=int, default=20)
     ap.add_argument("--meta-steps", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--demos", default=",".join(map(str, DEMOS)),
+                    help=f"the demo counts scored, each in 1..{max(DEMOS)}")
     ap.add_argument("--table", metavar="MINIGRID.json",
                     help="only print the table of results written before")
     ap.add_argument("--plot", metavar="MINIGRID.json",
@@ -258,6 +260,13 @@ def main(argv=None) -> int:
                              f">= {2 if name == 'train_tasks' else 1}, got "
                              f"{getattr(args, name)}.")
     try:
+        demos = sorted({int(k) for k in args.demos.split(",")})
+    except ValueError:
+        demos = []
+    if not demos or not all(1 <= k <= max(DEMOS) for k in demos):
+        raise SystemExit(f"minigrid: error: --demos takes demo counts in 1..{max(DEMOS)} "
+                         f"separated by commas, got {args.demos!r}.")
+    try:
         require("minigrid", "gym")
         if args.out:
             require("matplotlib", "plots")
@@ -276,11 +285,11 @@ def main(argv=None) -> int:
                             inner_lr=0.1, outer_lr=3e-3, train_demos=1, clip_norm=10.0)
     key = jax.random.key(args.seed)
     p = prior.fit_prior([t["demo"] for t in train], net, cfg, key)
-    results = {"config": vars(args), "prior_config": cfg.__dict__, "objects": OBJECTS,
-               "horizon": HORIZON, "cells": {}}
+    results = {"config": vars(args), "demos": demos, "prior_config": cfg.__dict__,
+               "objects": OBJECTS, "horizon": HORIZON, "cells": {}}
     for method, lrs, steps in (("mandril", ADAPT_LRS, ADAPT_STEPS),
                                ("scratch", SCRATCH_LRS, SCRATCH_STEPS)):
-        for n in DEMOS:
+        for n in demos:
             def validate(lr, steps, method=method, n=n):
                 return curves(method, val, n, lr, steps, p, net, jax.random.key(1)).mean(0)
 
@@ -316,7 +325,7 @@ def table(results: dict) -> str:
     scratch paired over the same test tasks (mean, 95% bootstrap interval)."""
     rows = ["| demos | MandRIL (rate, steps) | from scratch (rate, steps) | MandRIL - scratch |",
             "|---|---|---|---|"]
-    for n in DEMOS:
+    for n in results.get("demos", DEMOS):
         m, sc = results["cells"][f"mandril/{n}"], results["cells"][f"scratch/{n}"]
         diff = np.asarray(m["tasks"]) - np.asarray(sc["tasks"])
         lo, hi = _bootstrap(diff)
@@ -344,16 +353,17 @@ def _plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.4))
-    x = np.arange(len(DEMOS))
+    demos = results.get("demos", DEMOS)
+    x = np.arange(len(demos))
     for k, (method, label) in enumerate((("mandril", "MandRIL prior, adapted"),
                                          ("scratch", "MaxEnt IRL from scratch"))):
-        cells = [results["cells"][f"{method}/{n}"] for n in DEMOS]
+        cells = [results["cells"][f"{method}/{n}"] for n in demos]
         means = np.array([c["mean"] for c in cells])
         err = np.array([[m - c["ci"][0], c["ci"][1] - m] for m, c in zip(means, cells,
                                                                          strict=True)]).T
         ax.bar(x + (k - 0.5) * 0.38, means, 0.38, yerr=err, capsize=3, label=label)
     ax.axhline(results["prior"]["mean"], color="grey", ls="--", lw=1, label="prior alone")
-    ax.set_xticks(x, [f"{n} demo{'s' * (n > 1)}" for n in DEMOS])
+    ax.set_xticks(x, [f"{n} demo{'s' * (n > 1)}" for n in demos])
     ax.set_ylabel("success on a new layout")
     ax.set_ylim(0, 1)
     # Below the panel, so that it covers no bar.
