@@ -104,6 +104,8 @@ def _bench_houses(args: argparse.Namespace) -> None:
 
 
 def _bench_meta_step(args: argparse.Namespace) -> None:
+    if args.devices is not None and not args.devices.strip():
+        raise ValueError("--devices takes comma-separated counts such as 1,2,4,8, got ''.")
     if args.devices:
         try:
             counts = [int(n) for n in args.devices.split(",")]
@@ -302,6 +304,9 @@ def _runs_env(runs: list[str], baseline_cfg) -> str:
     if len(envs) > 1:
         raise ValueError(f"the runs are of several environments ({', '.join(sorted(envs))}); "
                          "evaluate one environment at a time.")
+    if envs and baseline_cfg is not None and baseline_cfg.env not in envs:
+        raise ValueError(f"--scratch-config is a {baseline_cfg.env} config and the runs are "
+                         f"{envs.pop()} runs; give a config of their environment.")
     return envs.pop() if envs else (baseline_cfg.env if baseline_cfg else "spriteworld")
 
 
@@ -358,15 +363,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _at_least(low: int):
-    """An argparse type: an int >= low, refused in one line that says so."""
+def _at_least(low: int, high: int | None = None):
+    """An argparse type: an int >= low (and <= high), refused in one line that says so."""
+    want = f"an int >= {low}" if high is None else f"an int in [{low}, {high}]"
+
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {value}")
+            raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"must be {want}, got {value}")
         return value
     parse.__name__ = "count"  # argparse names the type in its messages
     return parse
@@ -602,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
         "serve", help="a local page to draw a demo on and see the prior adapt to it")
     sv.add_argument("run", help="a SpriteWorld mandril or pretrain run directory")
     sv.add_argument("--data", default="data/spriteworld", help="its SpriteWorld data set")
-    sv.add_argument("--port", type=_at_least(0), default=8000,
+    sv.add_argument("--port", type=_at_least(0, 65535), default=8000,
                     help="port on 127.0.0.1 (0: any free one)")
     sv.add_argument("--checkpoint", default="best", choices=["best", "latest"],
                     help="which checkpoint to adapt")

@@ -86,14 +86,19 @@ class PriorConfig:
             raise ValueError(f"PriorConfig.task_map must be one of {parallel.TASK_MAPS}, "
                              f"got {self.task_map!r}.")
         for name in ("meta_steps", "batch_size", "inner_steps", "train_demos"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"PriorConfig.{name} must be an int >= 1, got "
                                  f"{getattr(self, name)!r}.")
-        if self.clip_norm is not None and not 0 < self.clip_norm < float("inf"):
+        if self.clip_norm is not None and (
+                isinstance(self.clip_norm, bool) or not isinstance(self.clip_norm, (int, float))
+                or not 0 < self.clip_norm < float("inf")):
             raise ValueError(f"PriorConfig.clip_norm must be None or a finite number > 0, "
                              f"got {self.clip_norm!r}.")
         for name in ("inner_lr", "outer_lr"):
-            if not 0 < getattr(self, name) < float("inf"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    0 < value < float("inf")):
                 raise ValueError(f"PriorConfig.{name} must be a finite number > 0, got "
                                  f"{getattr(self, name)!r}.")
 
@@ -184,6 +189,10 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
             raise ValueError(f"task {i} has {S} states and T = {t.mdp.horizon}; task 0 has "
                              f"{first.mdp.num_states} and T = {first.mdp.horizon}: a family "
                              "shares its state space and horizon.")
+        if any(not np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(t.inputs)
+               if np.issubdtype(np.asarray(x).dtype, np.floating)):
+            raise ValueError(f"task {i}'s inputs hold a non-finite value (NaN or inf); the "
+                             "reward net would give NaN rewards.")
         if _shapes(t.inputs) != _shapes(first.inputs):
             raise ValueError(f"task {i}'s inputs are {_shapes(t.inputs)}; they must be "
                              f"shaped like task 0's {_shapes(first.inputs)} (e.g. [S = {S}, "
@@ -246,6 +255,9 @@ def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
         raise ValueError(f"val_every must be an int >= 1, got {val_every!r}.")
     if callback is not None and not callable(callback):
         raise TypeError(f"callback must be callable, got a {type(callback).__name__}.")
+    tasks = list(tasks)
+    if len(tasks) < 2 or not isinstance(tasks[0], Task):
+        _stack(tasks, 1)  # says what is wrong: too few tasks, or not Tasks
     scored = tasks[0] if tasks[0].test is None else tasks[0].test
     need = config.train_demos + (tasks[0].test is None and scored.expert_counts is None)
     family = _stack(tasks, need)

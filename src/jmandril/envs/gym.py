@@ -115,6 +115,9 @@ def _make(env: Any, **kwargs):
         return gymnasium.make(env, **kwargs)
     if kwargs:
         raise TypeError("keyword arguments are for an environment given by its id.")
+    if not hasattr(env, "unwrapped"):
+        raise TypeError(f"env must be a gymnasium environment or its id (a str), got a "
+                        f"{type(env).__name__}.")
     return env
 
 
@@ -401,11 +404,20 @@ def to_trajectories(g: GymMDP, states: np.ndarray, actions: np.ndarray) -> list[
     if states.ndim != 2 or states.shape[1] != T + 1 or actions.shape != (states.shape[0], T):
         raise TrajectoryError(f"states must be [N, T+1] and actions [N, T] with T = {T}, got "
                               f"{states.shape} and {actions.shape}.")
+    for name, x in (("states", states), ("actions", actions)):
+        if not np.issubdtype(x.dtype, np.integer):
+            raise TrajectoryError(f"{name} must hold integers, got dtype {x.dtype}.")
     bad = np.argwhere((states < 0) | (states >= g.num_states))
     if bad.size:
         n, t = bad[0]
         raise TrajectoryError(f"demo {n}, step {t}: state {states[n, t]} is not in "
                               f"[0, {g.num_states}).")
+    A = g.mdp.num_actions
+    bad = np.argwhere((actions < 0) | (actions >= A))
+    if bad.size:
+        n, t = bad[0]
+        raise TrajectoryError(f"demo {n}, step {t}: action {actions[n, t]} is not an action "
+                              f"of {g.name} (0 .. {A - 1}).")
     out = []
     for s, a in zip(states, actions, strict=True):
         hit = np.flatnonzero(g.terminal[s])
