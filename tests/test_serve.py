@@ -111,6 +111,61 @@ def test_bad_requests_get_a_400_that_says_what_is_wrong(server, page):
         assert b"Draw a demonstration" in res.read()
 
 
+def _raw(server, method, path, body=b"", headers=None):
+    """One request with exactly these headers (http.client adds no Origin)."""
+    import http.client
+    from urllib.parse import urlparse
+
+    url = urlparse(server)
+    conn = http.client.HTTPConnection(url.hostname, url.port, timeout=60)
+    conn.request(method, path, body=body or None, headers=headers or {})
+    res = conn.getresponse()
+    out = res.status, json.loads(res.read())  # strict: a NaN would not parse in a browser
+    conn.close()
+    return out
+
+
+def test_the_server_answers_hostile_requests_without_a_500_and_keeps_serving(
+        server, page, capsys):
+    import socket
+    from urllib.parse import urlparse
+
+    demo = page.task(SPLIT, 0)["demos"][0]
+    js = {"Content-Type": "application/json"}
+    deep = b"[" * 20_000 + b"]" * 20_000
+    for body, want in ((b'{"split": []}', "unknown split []"),
+                       (b"{}", "unknown split None"),
+                       (deep, "the request body is nested too deeply."),
+                       (json.dumps({"split": SPLIT, "index": 0, "path": demo,
+                                    "lr": 1e30}).encode(), "not finite")):
+        status, out = _raw(server, "POST", "/api/adapt", body, js)
+        assert status == 400 and want in out["error"], (body[:40], out)
+    status, out = _raw(server, "POST", "/api/adapt", b'{"split": "x"}',
+                       {"Content-Type": "text/plain"})
+    assert status == 415 and "application/json" in out["error"]
+    status, out = _raw(server, "GET", "/api/tasks", headers={"Host": "evil.example"})
+    assert status == 403 and "Host 'evil.example' is not this machine" in out["error"]
+    status, out = _raw(server, "POST", "/api/adapt", b"{}", {
+        **js, "Origin": "http://evil.example"})
+    assert status == 403 and "Origin 'http://evil.example'" in out["error"]
+    status, out = _raw(server, "GET", "/api/tasks")
+    assert status == 200 and "/" not in out["run"]  # no absolute path of this machine
+    # A client that promises a body and never sends it holds up no one else.
+    url = urlparse(server)
+    stalled = socket.create_connection((url.hostname, url.port))
+    stalled.sendall(b"POST /api/adapt HTTP/1.1\r\nHost: %s\r\nContent-Type: "
+                    b"application/json\r\nContent-Length: 100\r\n\r\n" % url.netloc.encode())
+    try:
+        status, _ = _raw(server, "GET", f"/api/task?split={SPLIT}&index=0")
+        assert status == 200
+    finally:
+        stalled.close()
+    # One log line per request, on stderr.
+    _raw(server, "GET", "/api/tasks")
+    lines = [line for line in capsys.readouterr().err.splitlines() if "/api/tasks" in line]
+    assert lines and '"GET /api/tasks HTTP/1.1" 200' in lines[-1]
+
+
 def test_serve_refuses_what_it_cannot_show_in_one_line(run, data_dir, tmp_path, capsys):
     from jmandril import cli
 

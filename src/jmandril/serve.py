@@ -7,16 +7,21 @@ the demo's start, and the EVD before and after, on both of the task's environmen
 (the one drawn on, and the test environment: the same units elsewhere).
 
 `DemoPage` is the whole logic, callable without a server; `serve` puts it behind the
-standard library's HTTP server on 127.0.0.1 only. Every request is validated: a bad
-one gets a 400 whose JSON says, in one line, what is wrong (a cell off the grid, a
-step that is not a move, a path of the wrong length), never a 500.
+standard library's threading HTTP server on 127.0.0.1 only. Every request is validated:
+a bad one gets a 400 whose JSON says, in one line, what is wrong (a cell off the grid, a
+step that is not a move, a path of the wrong length), never a 500. Requests must name
+this machine as their Host (and Origin, where a browser sends one), and POST bodies must
+be `application/json`: another site's page cannot make this one compute, and a DNS
+rebinding cannot read it. A client that stalls is dropped after SOCKET_TIMEOUT seconds,
+without holding up the others. Each request logs one line on stderr.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, HTTPServer
+from http.server import BaseHTTPRequestHandler, HTTPServer, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
@@ -30,6 +35,8 @@ from jmandril.envs.spriteworld import task as task_lib
 
 MAX_STEPS = 50  # adaptation steps one request may ask for
 MAX_BODY = 1 << 16  # bytes of a request body
+SOCKET_TIMEOUT = 10.0  # seconds a client may take to send its request
+LOCAL_HOSTS = ("127.0.0.1", "localhost")
 
 
 class RequestError(ValueError):
@@ -79,7 +86,8 @@ class DemoPage:
     def tasks(self) -> dict:
         """What the page needs first: the splits and their sizes, the grid, the run."""
         return {"splits": {s: int(d.num_tasks) for s, d in self.splits.items()},
-                "grid": task_lib.GRID, "horizon": task_lib.HORIZON, "run": self.run,
+                "grid": task_lib.GRID, "horizon": task_lib.HORIZON,
+                "run": Path(self.run).name,  # not the machine's absolute path
                 "method": self.method, "steps": self.cfg.inner_steps,
                 "lr": self.cfg.inner_lr, "max_steps": MAX_STEPS}
 
@@ -114,6 +122,9 @@ class DemoPage:
             cost, init = data.cost[i, e], data.init[i, e]
             prior = self._reward(self.params, data.image[i, e])
             reward = self._reward(params, data.image[i, e])
+            if not bool(jnp.isfinite(reward).all()):  # finite parameters, overflowing reward
+                raise RequestError(f"the adapted reward is not finite at lr {lr:g}; lower "
+                                   "the rate.")
             evd0, _ = self._judge(prior, cost, init)
             evd, log_policy = self._judge(reward, cost, init)
             out["adapted"].append(self._map(reward))
@@ -148,7 +159,7 @@ class DemoPage:
         return np.asarray(states, np.int32)
 
     def _task_index(self, split, index):
-        if split not in self.splits:
+        if not isinstance(split, str) or split not in self.splits:
             raise RequestError(f"unknown split {split!r}; choose one of "
                                f"{', '.join(self.splits)}.")
         data = self.splits[split]
@@ -200,31 +211,58 @@ def make_handler(page: DemoPage):
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "jmandril-serve"
+        timeout = SOCKET_TIMEOUT  # StreamRequestHandler: the socket's own timeout
 
-        def log_message(self, fmt, *args):  # one quiet line per request, not the default
-            pass
+        def log_message(self, fmt, *args):  # one line per request, on stderr
+            sys.stderr.write(f"{self.address_string()} {fmt % args}\n")
+
+        def log_error(self, fmt, *args):  # a malformed or stalled request: one line too
+            self.log_message(fmt, *args)
 
         def _send(self, status: int, body: bytes, kind: str) -> None:
-            self.send_response(status)
-            self.send_header("Content-Type", kind)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            self.end_headers()
-            self.wfile.write(body)
+            try:
+                self.send_response(status)
+                self.send_header("Content-Type", kind)
+                self.send_header("Content-Length", str(len(body)))
+                self.send_header("Cache-Control", "no-store")
+                self.end_headers()
+                self.wfile.write(body)
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                self.close_connection = True  # the client left: nothing to tell it
 
         def _json(self, status: int, obj) -> None:
-            self._send(status, json.dumps(obj).encode(), "application/json")
+            self._send(status, json.dumps(obj, allow_nan=False).encode(), "application/json")
 
         def _answer(self, fn) -> None:
             try:
                 self._json(HTTPStatus.OK, fn())
             except RequestError as err:
                 self._json(HTTPStatus.BAD_REQUEST, {"error": str(err)})
+            except (ValueError, TypeError, RecursionError) as err:  # a body no check foresaw
+                self._json(HTTPStatus.BAD_REQUEST,
+                           {"error": f"bad request: {type(err).__name__}: {err}"[:300]})
             except Exception as err:  # noqa: BLE001  a bug still answers in one line
                 self._json(HTTPStatus.INTERNAL_SERVER_ERROR,
-                           {"error": f"internal error: {type(err).__name__}: {err}"})
+                           {"error": f"internal error: {type(err).__name__}: {err}"[:300]})
+
+        def _local(self) -> bool:
+            """Host (and Origin, if sent) name this machine; else a 403, answered here."""
+            port = self.server.server_address[1]
+            allowed = {f"{h}:{port}" for h in LOCAL_HOSTS}
+            host = self.headers.get("Host", "")
+            origin = self.headers.get("Origin")
+            if host not in allowed:
+                why = f"Host {host!r} is not this machine (127.0.0.1:{port})."
+            elif origin is not None and origin not in {f"http://{a}" for a in allowed}:
+                why = f"Origin {origin!r} is not this page's."
+            else:
+                return True
+            self._json(HTTPStatus.FORBIDDEN, {"error": why[:300]})
+            return False
 
         def do_GET(self):  # noqa: N802  (http.server's name)
+            if not self._local():
+                return
             url = urlparse(self.path)
             query = {k: v[0] for k, v in parse_qs(url.query).items()}
             if url.path in ("/", "/index.html"):
@@ -237,6 +275,13 @@ def make_handler(page: DemoPage):
                 self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {url.path}"})
 
         def do_POST(self):  # noqa: N802
+            if not self._local():
+                return
+            kind = self.headers.get("Content-Type", "").split(";")[0].strip().lower()
+            if kind != "application/json":
+                self._json(HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
+                           {"error": f"POST bodies must be application/json, got {kind!r}."})
+                return
             if urlparse(self.path).path != "/api/adapt":
                 self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {self.path}"})
                 return
@@ -253,6 +298,8 @@ def make_handler(page: DemoPage):
                 body = json.loads(self.rfile.read(length))
             except (ValueError, UnicodeDecodeError):
                 raise RequestError("the request body is not JSON.") from None
+            except RecursionError:
+                raise RequestError("the request body is nested too deeply.") from None
             if not isinstance(body, dict):
                 raise RequestError("the request body must be a JSON object.")
             unknown = sorted(set(body) - {"split", "index", "path", "steps", "lr"})
@@ -265,9 +312,19 @@ def make_handler(page: DemoPage):
     return Handler
 
 
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True  # a stalled client's thread does not keep the program alive
+
+    def handle_error(self, request, client_address):
+        # The handler answers every error it can; what is left (a client gone mid-read)
+        # is one line, not socketserver's traceback.
+        err = sys.exc_info()[1]
+        sys.stderr.write(f"{client_address[0]} dropped: {type(err).__name__}: {err}\n")
+
+
 def make_server(page: DemoPage, port: int = 8000) -> HTTPServer:
-    """An HTTP server for `page` on 127.0.0.1:`port` (0: any free port)."""
-    return HTTPServer(("127.0.0.1", port), make_handler(page))
+    """A threading HTTP server for `page` on 127.0.0.1:`port` (0: any free port)."""
+    return _Server(("127.0.0.1", port), make_handler(page))
 
 
 def serve(run: str, data_dir: str, *, port: int = 8000, which: str = "best") -> None:
