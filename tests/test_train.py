@@ -135,6 +135,23 @@ def test_the_paper_config_trains_unchanged_on_a_cpu(tmp_path):
     assert summary["finished_step"] == 1 and np.isfinite(summary["best_val_evd_test_hard"])
 
 
+def test_resuming_over_a_damaged_latest_checkpoint_is_one_clear_error(data_dir, tmp_path):
+    cfg = _cfg()
+    out = tmp_path / "run"
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(out), progress=False,
+                stop_after=2)
+    chunks = [f for f in (out / "checkpoints" / "latest").rglob("*")
+              if f.is_file() and "ocdbt" in str(f)]
+    assert chunks
+    for f in chunks:
+        f.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match=r"the latest checkpoint \(step 2\) cannot be "
+                                         r"resumed .*damaged or of another net") as info:
+        train.train("mandril", cfg, data_dir=str(data_dir), out=str(out), progress=False,
+                    resume=True)
+    assert "\n" not in str(info.value) and len(str(info.value)) < 500
+
+
 def test_a_resumed_run_equals_an_uninterrupted_one(data_dir, tmp_path):
     cfg = _cfg()
     train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "a"), progress=False)

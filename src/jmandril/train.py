@@ -230,8 +230,18 @@ def train(
         start = latest.latest_step()
         # The target's shardings (this run's mesh) say where to restore: a run saved
         # on any number of devices resumes on any other.
-        saved = latest.restore(start, args=ocp.args.StandardRestore(
-            _saved(state, best_val, mesh)))
+        try:
+            saved = latest.restore(start, args=ocp.args.StandardRestore(
+                _saved(state, best_val, mesh)))
+        except Exception as err:  # orbax and tensorstore raise many kinds on damaged files
+            text = str(err).strip()
+            first = text.splitlines()[0][:160] if text else type(err).__name__
+            latest.close()
+            best.close()  # a failed restore leaves orbax's threads, which print at exit
+            raise ValueError(
+                f"{out}: the latest checkpoint (step {start}) cannot be resumed ({first}); "
+                "it is damaged or of another net. Remove the run to train it again, or "
+                "evaluate its best checkpoint if that one is intact.") from None
         state = TrainState(step=jnp.asarray(start, jnp.int32), params=saved["params"],
                            opt_state=saved["opt_state"])
         best_val = float(parallel.to_host(saved["best_evd"]))
