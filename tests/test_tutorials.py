@@ -68,12 +68,11 @@ def test_the_examples_pick_widens_a_grid_whose_edge_it_reaches_in_rate_and_steps
     assert tried == [0.01, 0.03, 0.1, 0.3, 1.0]
 
 
-@pytest.mark.slow  # a few minutes: the example's claim, checked at a small size
+@pytest.mark.slow  # a minute or two: the example's claim at its own default size
 def test_the_packaged_example_shows_mandril_beating_scratch_at_one_demo(tmp_path):
     from jmandril.examples import minigrid as mod
 
-    assert mod.main(["--demos", "1", "--train-tasks", "60", "--val-tasks", "5",
-                     "--test-tasks", "15", "--meta-steps", "200", "--out", str(tmp_path)]) == 0
+    assert mod.main(["--demos", "1", "--out", str(tmp_path)]) == 0  # the default family
     results = json.loads((tmp_path / "minigrid.json").read_text())
     assert results["demos"] == [1] and set(results["cells"]) == {"mandril/1", "scratch/1"}
     m, s = results["cells"]["mandril/1"], results["cells"]["scratch/1"]

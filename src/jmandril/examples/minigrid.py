@@ -1,7 +1,7 @@
 """A prior over intent for a MiniGrid task family, fitted with `jmandril.prior`, beside
 MaxEnt IRL from scratch: the example of docs/tutorials/minigrid.md.
 
-    python -m jmandril.examples.minigrid           # a small family, about 5 minutes on 2 cores
+    python -m jmandril.examples.minigrid           # a 60-task family, about 7 minutes on 2 cores
     python -m jmandril.examples.minigrid --train-tasks 300 --val-tasks 20 --test-tasks 40 \
         --meta-steps 1000 --out docs/tutorials     # the tutorial's figures
 
@@ -221,10 +221,10 @@ def main(argv=None) -> int:
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--out", help="where minigrid.json and minigrid.png go (default: only "
                                   "print the table)")
-    ap.add_argument("--train-tasks", type=int, default=100)
-    ap.add_argument("--val-tasks", type=int, default=10)
-    ap.add_argument("--test-tasks", type=int, default=20)
-    ap.add_argument("--meta-steps", type=int, default=300)
+    ap.add_argument("--train-tasks", type=int, default=60)
+    ap.add_argument("--val-tasks", type=int, default=5)
+    ap.add_argument("--test-tasks", type=int, default=15)
+    ap.add_argument("--meta-steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--demos", default=",".join(map(str, DEMOS)),
                     help=f"the demo counts scored, each in 1..{max(DEMOS)}")
