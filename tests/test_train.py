@@ -1528,7 +1528,9 @@ def test_protocol_v2_keeps_a_rate_where_a_task_diverged_and_extends_rates_and_st
     def adapt(method, cfg, params, data, *, num_demos, lr, score_steps=None, seed=0,
               split_index=0, test_only=False, resume=None):
         seen.append((lr, cfg.adapt_steps, split_index))
-        if split_index < 0:  # one state dict per step size, handed on to each doubling
+        if split_index < 0 and not cfg.step_extensions:
+            assert resume is None  # no cap can double (v1): no states kept
+        elif split_index < 0:  # one state dict per step size, handed on to each doubling
             assert resume.setdefault("lr", lr) == lr
             resume.setdefault("caps", []).append(cfg.adapt_steps)
             assert resume["caps"] == [20, 40, 80][:len(resume["caps"])]

@@ -387,8 +387,10 @@ def _pick_on_validation(sc, e: Entry, val, n: int, rates: list, edges: dict, hom
     exclude = e.cfg.exclude_diverged
     cfg, doublings, rates = e.cfg, 0, list(rates)
     # Each step size's adaptation state, kept across the cap's doublings so that a
-    # doubled cap continues from the last one's steps (bitwise the same scores).
-    states: dict[float, dict] = {}
+    # doubled cap continues from the last one's steps (bitwise the same scores). Only
+    # where the cap may double: the states hold every task's parameters for every rate
+    # (Houses v2: 24 environments x 3.2M parameters and their momentum, per rate).
+    states: dict[float, dict] | None = {} if edges.get("steps", 0) > 0 else None
     while True:
         # Only the picking metrics are needed on validation, at the family's step
         # counts (None: every step).
@@ -398,7 +400,7 @@ def _pick_on_validation(sc, e: Entry, val, n: int, rates: list, edges: dict, hom
         def validate_at(lr, cfg=cfg, grid=grid, suffix=f"-cap{cap}" if doublings else ""):
             return _validate(sc, dataclasses.replace(e, cfg=cfg), val, n, grid, homes, per,
                              seed, demos, eval_limit, lr, suffix=suffix,
-                             resume=states.setdefault(lr, {}))
+                             resume=None if states is None else states.setdefault(lr, {}))
 
         curves = {lr: validate_at(lr) for lr in rates}
         if edges["extend"]:
