@@ -170,8 +170,10 @@ def test_serve_refuses_what_it_cannot_show_in_one_line(run, data_dir, tmp_path, 
     from jmandril import cli
 
     assert cli.main(["serve", str(tmp_path), "--data", str(data_dir)]) == 2
-    err = capsys.readouterr().err
-    assert "is not a jmandril run directory" in err and err.count("\n") == 1
+    # The module's server thread may log a request line meanwhile; the CLI's is one line.
+    err = [line for line in capsys.readouterr().err.splitlines()
+           if not line.startswith("127.0.0.1 ")]
+    assert len(err) == 1 and "is not a jmandril run directory" in err[0]
     assert cli.main(["serve", str(run), "--data", str(tmp_path / "none")]) == 2
     assert "Traceback" not in capsys.readouterr().err
 
