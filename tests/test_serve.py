@@ -4,6 +4,7 @@ driven in headless Chromium."""
 import json
 import shutil
 import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -160,9 +161,16 @@ def test_the_server_answers_hostile_requests_without_a_500_and_keeps_serving(
         assert status == 200
     finally:
         stalled.close()
-    # One log line per request, on stderr.
+    # One log line per request, on stderr; the stalled request's own (a 400 once its
+    # client left) is waited for here, so that it lands in no other test's output.
     _raw(server, "GET", "/api/tasks")
-    lines = [line for line in capsys.readouterr().err.splitlines() if "/api/tasks" in line]
+    err = ""
+    for _ in range(150):
+        err += capsys.readouterr().err
+        if '"POST /api/adapt HTTP/1.1" 400' in err.split('"GET /api/task?')[-1]:
+            break
+        time.sleep(0.1)
+    lines = [line for line in err.splitlines() if "/api/tasks" in line]
     assert lines and '"GET /api/tasks HTTP/1.1" 200' in lines[-1]
 
 
