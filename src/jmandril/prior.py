@@ -427,6 +427,11 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     return _fit(params, reward_net, task, demos, int(steps), optax.adam(lr), trace, on)
 
 
+# EVD of the hard- (False) and soft-optimal (True) policy, compiled once per process.
+_EVD = {soft: jax.jit(functools.partial(irl.evd_of_reward, soft=soft))
+        for soft in (False, True)}
+
+
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
     """EVDs of few-shot IRL on held-out tasks (lower is better; 0: the expert's return).
@@ -499,10 +504,9 @@ def evaluate(prior: Prior, tasks: Sequence[Task], true_rewards, *, key: jax.Arra
         if np.shape(t.demos)[0] < max(demos):
             raise ValueError(f"task {i} has {np.shape(t.demos)[0]} demos; evaluating at "
                              f"{max(demos)} needs that many.")
-    evd_of = jax.jit(functools.partial(irl.evd_of_reward, soft=soft))
-    uniform = jax.jit(functools.partial(irl.evd_of_reward, soft=True))
-    zero = np.asarray([float(uniform((t.test or t).mdp, jnp.asarray(r_true[i]), jnp.zeros(S)))
-                       for i, t in enumerate(tasks)])
+    evd_of = _EVD[soft]
+    zero = np.asarray([float(_EVD[True]((t.test or t).mdp, jnp.asarray(r_true[i]),
+                                        jnp.zeros(S))) for i, t in enumerate(tasks)])
     out = {"mandril": [], "scratch": [], "zero": [zero] * len(demos)}
     for n in demos:
         rows = {"mandril": [], "scratch": []}

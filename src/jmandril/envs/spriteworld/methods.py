@@ -395,7 +395,7 @@ def adapt_and_score(
         if keep_rewards:
             history["reward_test"].append(np.asarray(compiled.test_rewards(params, data)))
     if resume is not None:
-        resume["state"] = {"rule": rule, "t": at[-1], "scored": [s for s in at],
+        resume["state"] = {"rule": rule, "t": at[-1], "scored": list(at),
                            "carry": (params, opt_state, diverged),
                            "history": {k: list(v) for k, v in history.items()}}
     return _last_finite({k: np.stack(v, axis=1) for k, v in history.items()}, metrics)
