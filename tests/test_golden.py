@@ -95,3 +95,21 @@ def test_houses_adaptation_matches_the_golden_file(houses_data):
     values["mandril/success"] = houses.adapt("mandril", cfg, params, data, num_demos=2,
                                              lr=1e-3, seed=0)["success"]
     _check("houses", values)
+
+
+def test_the_minigrid_prior_matches_the_golden_file():
+    from jmandril import prior
+    from jmandril.examples import minigrid as ex
+
+    tasks = ex.make_tasks(0, 4, 3)
+    net = ex.RewardNet(features=4)
+    cfg = prior.PriorConfig(meta_steps=2, batch_size=2, inner_steps=1, inner_lr=0.1,
+                            outer_lr=3e-3, train_demos=1, clip_norm=10.0)
+    p = prior.fit_prior([t["demo"] for t in tasks], net, cfg, jax.random.key(0),
+                        progress=False)
+    task = tasks[0]["demo"]
+    _, sgd = prior.adapt(p, task, task.demos[:2], steps=3, lr=0.1, trace=True,
+                         on=tasks[0]["scored"][1])
+    _, adam = prior.maxent_irl(net, task, task.demos[:1], key=jax.random.key(1), steps=3,
+                               lr=1e-2, trace=True)
+    _check("minigrid_prior", {"losses": p.losses, "adapt_sgd": sgd, "scratch_adam": adam})
