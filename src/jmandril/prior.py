@@ -126,6 +126,14 @@ def _make_fns(net: nn.Module):
     return reward_fn, jax.jit(reward_fn), grad
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _update(make_tx, grads, state, params, lr):
+    """One optimiser step of `make_tx(lr)` (optax.sgd, optax.adam), compiled: eager optax
+    runs a dispatch per leaf and per op, most of a small net's adaptation time."""
+    updates, state = make_tx(lr).update(grads, state, params)
+    return optax.apply_updates(params, updates), state
+
+
 _FNS: dict = {}  # net (or its id, where a field does not hash) -> (net, compiled set)
 _FNS_MAX = 32  # bounded: a program that makes many nets does not keep every compilation
 
@@ -370,8 +378,8 @@ def _check_rule(steps, lr) -> None:
         raise ValueError(f"lr must be a finite number > 0, got {lr!r}.")
 
 
-def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool = False,
-         on=None):
+def _fit(params, net: nn.Module, task: Task, demos, steps: int, make_tx, lr: float,
+         trace: bool = False, on=None):
     _, reward_fn, grad = _fns(net)
     S = task.mdp.num_states
     r = jax.eval_shape(reward_fn, params, task.inputs)
@@ -390,11 +398,11 @@ def _fit(params, net: nn.Module, task: Task, demos, steps: int, tx, trace: bool 
     scored = task.inputs if on is None else on
     demos = check_demos(task.mdp, task.demos if demos is None else demos)
     target = maml.demo_target(task.mdp, task.inputs, jnp.asarray(demos))
-    state = tx.init(params)
+    state = make_tx(lr).init(params)
+    lr = jnp.float32(lr)
     rewards = [reward_fn(params, scored)] if trace else []
     for _ in range(steps):
-        updates, state = tx.update(grad(params, task.mdp, target), state, params)
-        params = optax.apply_updates(params, updates)
+        params, state = _update(make_tx, grad(params, task.mdp, target), state, params, lr)
         if trace:
             rewards.append(reward_fn(params, scored))
     return params, (jnp.stack(rewards) if trace else reward_fn(params, scored))
@@ -413,8 +421,8 @@ def adapt(prior: Prior, task: Task, demos=None, *, steps: int | None = None,
     steps = cfg.inner_steps if steps is None else steps
     lr = cfg.inner_lr if lr is None else lr
     _check_rule(steps, lr)
-    return _fit(prior.params, prior.reward_net, task, demos, int(steps), maml.inner_sgd(lr),
-                trace, on)
+    return _fit(prior.params, prior.reward_net, task, demos, int(steps), maml.inner_sgd,
+                lr, trace, on)
 
 
 def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
@@ -424,7 +432,7 @@ def maxent_irl(reward_net: nn.Module, task: Task, demos=None, *, key: jax.Array,
     `on`, of those inputs, as in `adapt`)."""
     _check_rule(steps, lr)
     params = reward_net.init(key, task.inputs)
-    return _fit(params, reward_net, task, demos, int(steps), optax.adam(lr), trace, on)
+    return _fit(params, reward_net, task, demos, int(steps), optax.adam, lr, trace, on)
 
 
 # EVD of the hard- (False) and soft-optimal (True) policy, compiled once per process.

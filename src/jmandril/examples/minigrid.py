@@ -1,7 +1,7 @@
 """A prior over intent for a MiniGrid task family, fitted with `jmandril.prior`, beside
 MaxEnt IRL from scratch: the example of docs/tutorials/minigrid.md.
 
-    python -m jmandril.examples.minigrid           # a 60-task family, about 7 minutes on 2 cores
+    python -m jmandril.examples.minigrid           # a 60-task family, about 3.5 minutes on 2 cores
     python -m jmandril.examples.minigrid --train-tasks 300 --val-tasks 20 --test-tasks 40 \
         --meta-steps 1000 --out docs/tutorials     # the tutorial's figures
 
