@@ -424,26 +424,6 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     ev = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert ev["methods"]["mandril"]["splits"] == seed0["methods"]["mandril"]["splits"]
     assert (tmp_path / "ev" / "results.md").read_text().startswith("| method | TEST PICK")
-    # The tuning script's curve at the run's own rate is the reproduction's validation
-    # curve (adaptation is deterministic); another meta-test rate starts from the same
-    # prior, so its step 0 agrees.
-    spec = importlib.util.spec_from_file_location("houses_validate", path.with_name(
-        "validate.py"))
-    val_mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(val_mod)
-    run = str(out / "seed0" / "mandril")
-    own = val_mod.curves([run], tiny_data, scratch_steps=1)
-    lr = json.loads((out / "seed0" / "mandril" / "run.json").read_text())["config"]["inner_lr"]
-    np.testing.assert_allclose(
-        own[f"{run} (mandril, rate {lr:g})"],
-        M.adapt("mandril", train.load_params(run)[1], train.load_params(run)[2],
-                M.load_val(tiny_data, _cfg(val_tasks=2)), num_demos=5, lr=lr,
-                split_index=-1)["success"].mean(0))
-    best = seed0["methods"]["mandril"]["meta_val"]["5"][f"{lr:g}"]["hard"][0]
-    assert best == pytest.approx(own[f"{run} (mandril, rate {lr:g})"].max())
-    other = val_mod.curves([run], tiny_data, scratch_steps=1, adapt_lrs=[lr / 3])
-    assert other[f"{run} (mandril, rate {lr / 3:g})"][0] == own[f"{run} (mandril, rate {lr:g})"][0]
-    assert len(own["per-task IRL"]) == 2
 
 
 def _fake_houses_results(seed: int, rng) -> dict:

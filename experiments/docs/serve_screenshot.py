@@ -1,7 +1,7 @@
 """The README's picture of `jmandril serve`: the page in headless Chromium after one
 sampled demo, adapted, on a trained run.
 
-    .venv/bin/python experiments/serve_screenshot.py RUN --data data/spriteworld \
+    .venv/bin/python experiments/docs/serve_screenshot.py RUN --data data/spriteworld \
         --out docs/serve.png
 
 Needs Debian's chromium and chromium-driver, and selenium (the dev extra).

@@ -6,7 +6,7 @@ conditioned on 1, 5 and 20 of each task's own demos, on 20 demos of *another* ta
 demos scores better with its own task's demos than with another's, and better with
 more of them:
 
-  .venv/bin/python experiments/spriteworld/cond_demo_use.py RUN [RUN ...] [--data DIR]
+  .venv/bin/python experiments/findings/cond_demo_use.py RUN [RUN ...] [--data DIR]
 """
 
 import argparse

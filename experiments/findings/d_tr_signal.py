@@ -7,7 +7,7 @@ is an estimate of it. At the zero reward (the planner's uniform policy, where a 
 adaptation starts from a flat reward) this prints, over meta-train tasks, the cosine
 between the n-demo gradient and the expert's and the ratio of their norms:
 
-  .venv/bin/python experiments/spriteworld/d_tr_signal.py [--data DIR] [--tasks 200]
+  .venv/bin/python experiments/findings/d_tr_signal.py [--data DIR] [--tasks 200]
 """
 
 import argparse

@@ -1,6 +1,6 @@
 """Is T = 40 tight for the Houses v4 layouts? Shortest paths from the starts to the goal.
 
-  .venv/bin/python experiments/houses/horizon.py [--size 12] [--envs 40] [--seed 5]
+  .venv/bin/python experiments/findings/houses_horizon.py [--size 12] [--envs 40] [--seed 5]
 
 Draws houses and one environment each (PICK and NAV in turn, as `dataset.generate`
 does) and prints, per kind, the expert's success from the spread-out starts, the zero
