@@ -176,3 +176,15 @@ def json_mutations(manifest: dict, shape_fields: set[str] = frozenset(),
         if path[-1] == "format":
             out.append(("foreign format", lambda m: m.update(format="something-else")))
     return out
+
+
+@pytest.fixture
+def footers(monkeypatch):
+    """The footers `plotting.save_png` is given, in order; it still writes the file."""
+    from jmandril import plotting
+
+    seen = []
+    real = plotting.save_png
+    monkeypatch.setattr(plotting, "save_png", lambda fig, out, dpi=110, footer=None: (
+        seen.append(footer), real(fig, out, dpi, footer)))
+    return seen

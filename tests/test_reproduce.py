@@ -1,0 +1,242 @@
+"""The multi-seed experiment (`evaluate.train_runs`, `experiments/spriteworld/reproduce.py`):
+tuning, kept seeds, packs."""
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jmandril import config, evaluate, train
+from jmandril.envs.spriteworld import methods
+from spriteworld_helpers import fake_results, leaves, tiny_cfg
+
+
+def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
+        tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        calls.append((method, cfg.seed, cfg.outer_lr, cfg.spriteworld.d_tr, out))
+        return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    base = config.load("cpu")
+    specs = methods.run_specs(base)
+    assert [s.name for s in specs] == ["mandril_expert", "mandril_demos", "pretrain",
+                                       "democond", "lstm"]
+    runs = evaluate.train_runs(base, specs, [1, 2], data_dir="d", out=str(tmp_path))
+    # Tuned at the config's first seed (0) even when the seeds asked for are 1 and 2.
+    tuned = [c for c in calls if c[1] == 0]
+    assert sorted((c[0], c[2]) for c in tuned) == [("democond", 5e-4), ("democond", 1.5e-3),
+                                                   ("lstm", 5e-4), ("lstm", 1.5e-3)]
+    tuning = json.loads((tmp_path / "tuning.json").read_text())
+    assert tuning["democond"]["picked"] == 1.5e-3 and tuning["lstm"]["seed"] == 0
+    assert [Path(r).name for r in runs[2]] == ["mandril_expert", "mandril_demos", "pretrain",
+                                               "democond-lr0.0015", "lstm-lr0.0015"]
+    by_run = {Path(c[4]).relative_to(tmp_path).as_posix(): c for c in calls}
+    assert by_run["seed1/mandril_demos"][3] == "demos"
+    assert by_run["seed1/mandril_expert"][3] == by_run["seed1/pretrain"][3] == "expert"
+    assert by_run["seed2/lstm-lr0.0015"][1:3] == (2, 1.5e-3)
+    # Which form the tables call "mandril" is the config's D_tr; no run depends on it.
+    assert methods.headline_names(base) == {"mandril_expert": "mandril"}
+    flipped = base.replace(spriteworld=dataclasses.replace(base.spriteworld, d_tr="demos"))
+    assert [(s.name, s.overrides) for s in methods.run_specs(flipped)] == \
+        [(s.name, s.overrides) for s in specs]
+
+
+def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
+    trained, evaluated = [], []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        trained.append((cfg.seed, Path(out).name))
+        return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
+
+    def fake_evaluate(runs, *, seed, **kw):
+        evaluated.append(seed)
+        return {**fake_results(seed, shift=1.0), "runs": runs}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(evaluate, "evaluate_runs", fake_evaluate)
+    base = config.load("cpu")
+    specs = methods.run_specs(base)
+    keep = tmp_path / "keep"
+    kw = dict(data_dir="d", specs=specs, demos=[1, 2], keep=str(keep), progress=False)
+    # Part 1, on one machine: seed 0 (with the tuning runs) is kept.
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], **kw)
+    assert [r["seed"] for r in got] == [0] and evaluated == [0]
+    assert {s for s, _ in trained} == {0} and len(set(trained)) == 7  # + 2 unpicked rates
+    assert json.loads((keep / "tuning.json").read_text())["lstm"]["picked"] == 1.5e-3
+    assert json.loads((keep / "seed0.json").read_text())["protocol"]["demos"] == [1, 2]
+    # Part 2, elsewhere (a fresh OUT): seed 1 takes the kept picks, seed 0 is reused,
+    # and the seeds returned (pooled) are both.
+    trained.clear()
+    got = evaluate.reproduce("cpu", out=str(tmp_path / "b"), seeds=[1], **kw)
+    assert [r["seed"] for r in got] == [0, 1] and evaluated == [0, 1]
+    assert trained == [(1, "mandril_expert"), (1, "mandril_demos"), (1, "pretrain"),
+                       (1, "democond-lr0.0015"), (1, "lstm-lr0.0015")]
+    pooled = evaluate.pool_seeds(got)
+    assert pooled["seeds"] == [0, 1]
+    # Asking for a kept seed again recomputes nothing.
+    trained.clear()
+    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0, 1], **kw)
+    assert trained == [] and evaluated == [0, 1]
+    # Kept results made otherwise are refused in one line, before any work.
+    with pytest.raises(ValueError, match=r"seed0.json was made with another protocol "
+                                         r"\(demos differ\)"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **{**kw, "demos": [1]})
+    # A key added to the config since a seed was kept, at its default, changes nothing;
+    # a kept seed made with another value of a key is refused, the key named.
+    kept0 = json.loads((keep / "seed0.json").read_text())
+    del kept0["protocol"]["config"]["spriteworld"]["lstm_hidden"]
+    del kept0["protocol"]["config"]["l2"]
+    del kept0["protocol"]["config"]["tune_inner_lrs"]  # a list-valued key, default []
+    (keep / "seed0.json").write_text(json.dumps(kept0))
+    evaluated.clear()
+    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0], **kw)
+    assert evaluated == [] and trained == []  # reused, not recomputed
+    kept0["protocol"]["config"]["inner_lr"] = 0.5
+    (keep / "seed0.json").write_text(json.dumps(kept0))
+    with pytest.raises(ValueError, match=r"another protocol \(config.inner_lr differ\)"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **kw)
+    kept0["protocol"]["config"]["inner_lr"] = base.inner_lr
+    (keep / "seed0.json").write_text(json.dumps(kept0))
+    (keep / "seed1.json").write_text("{not json")
+    with pytest.raises(ValueError, match="seed1.json is not a kept seed's results"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    tuning = json.loads((keep / "tuning.json").read_text())
+    tuning["lstm"]["picked"] = 0.1
+    (keep / "tuning.json").write_text(json.dumps(tuning))
+    (keep / "seed1.json").unlink()
+    with pytest.raises(ValueError, match="holds no pick of 'lstm'"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    assert trained == []
+    # Damaged files are refused in one line too: the tuning, a seed's saved evaluation.
+    (keep / "tuning.json").write_text("{not json")
+    with pytest.raises(ValueError, match="tuning.json is not readable JSON; remove it to "
+                                         "tune again"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    (keep / "tuning.json").write_text(json.dumps({**tuning, "lstm": {
+        **tuning["lstm"], "picked": 1.5e-3}}))
+    saved = tmp_path / "f" / "seed1" / "eval" / "results.json"
+    saved.parent.mkdir(parents=True)
+    saved.write_text("[1, 2")
+    with pytest.raises(ValueError, match="results.json is not readable JSON; remove it to "
+                                         "evaluate that seed again"):
+        evaluate.reproduce("cpu", out=str(tmp_path / "f"), seeds=[1], **kw)
+
+
+@pytest.mark.slow
+def test_the_spriteworld_reproduce_command_trains_every_seed_pools_and_resumes(
+        data_dir, tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "spriteworld" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("sw_reproduce", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "repro"
+    sets = ["meta_steps=2", "batch_size=4", "val_tasks=2", "eval_every=2", "checkpoint_every=2",
+            "adapt_steps=1", "scratch_steps=2", "scratch_score_steps=[0,1,2]", "task_chunk=2",
+            "adapt_lrs=[0.001]", "scratch_lrs=[0.01]", "spriteworld.widths=[4,4,4,4]",
+            "spriteworld.cond_demos=[1,2]", "spriteworld.lstm_hidden=4",
+            "spriteworld.lstm_embedding=4", "spriteworld.cond_embedding=4"]
+    argv = ["--data", str(data_dir), "--out", str(out), "--seeds", "0,1", "--demos", "1,2",
+            "--keep", str(tmp_path / "keep"), "--page", str(tmp_path / "page.md")]
+    argv += [x for item in sets for x in ("--set", item)]
+    assert mod.main(argv) == 0
+    assert sorted(p.name for p in (tmp_path / "keep").iterdir()) == [
+        "seed0.json", "seed1.json", "tuning.json"]
+    assert "[2] still to run" in (tmp_path / "page.md").read_text()  # the config has 0, 1, 2
+    printed = capsys.readouterr().out
+    assert "reproduce took" in printed and "the default is" in printed
+    pooled = json.loads((out / "eval-all" / "results.json").read_text())
+    assert pooled["seeds"] == [0, 1]
+    assert set(pooled["methods"]) == {"mandril", "mandril_demos", "pretrain", "democond",
+                                      "lstm", "scratch"}
+    cell = pooled["methods"]["scratch"]["splits"]["test_new_positions"]["2"]
+    assert len(cell["per_seed_evd_test_hard"]) == 2 and len(cell["tasks_evd_test_hard"]) == 2
+    assert json.loads((out / "tuning.json").read_text())["lstm"]["seed"] == 0
+    assert (out / "seed1" / "democond-lr0.0015").is_dir() != \
+        (out / "seed1" / "democond-lr0.0005").is_dir()  # only the picked rate at seed 1
+    for name in ("evd_test_env.png", "rewards.png"):
+        assert (out / "eval-all" / name).stat().st_size > 0
+    # A rerun reuses every run and every seed's evaluation, and gives the same pool.
+    assert mod.main(argv) == 0
+    rerun = capsys.readouterr().out
+    assert not any(line.startswith("training ") for line in rerun.splitlines())  # none
+    assert json.loads((out / "eval-all" / "results.json").read_text())["methods"] == \
+        pooled["methods"]
+
+
+def test_train_runs_trains_every_seed_with_the_v2_picks_and_reuses_the_first_seeds_run(
+        tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+        calls.append((Path(out).relative_to(tmp_path).as_posix(), cfg.seed, cfg.inner_lr,
+                      cfg.inner_steps, cfg.outer_lr))
+        return {f"best_{methods.VAL_KEY}": 1.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    base = config.load("cpu_v2")
+    specs = [s for s in methods.run_specs(base) if s.name.startswith("mandril")]
+    picks = {"mandril_demos": {"picked": {"inner_lr": 3e-3, "inner_steps": 3, "outer_lr": 1.5e-3},
+                               "run": str(tmp_path / "tune" / "r2-pick")}}
+    evaluate.train_runs(base, specs, [0, 1], data_dir="d", out=str(tmp_path), picks=picks)
+    assert calls == [("seed0/mandril_expert", 0, base.inner_lr, 1, base.outer_lr),
+                     ("tune/r2-pick", 0, 3e-3, 3, 1.5e-3),  # the pick's own rung-2 run
+                     ("seed1/mandril_expert", 1, base.inner_lr, 1, base.outer_lr),
+                     ("seed1/mandril_demos", 1, 3e-3, 3, 1.5e-3)]
+    # The v2 config tunes both MandRIL forms on one grid and every other run's outer rate.
+    grids = methods.tuning_grids(base)
+    assert grids["mandril_demos"] == grids["mandril_expert"] == {
+        "inner_lr": (3e-4, 1e-3, 3e-3), "inner_steps": (1, 3), "outer_lr": (5e-4, 1.5e-3)}
+    assert sorted(grids) == sorted(s.name for s in methods.run_specs(base))
+    assert grids["lstm_paper"] == {"outer_lr": (1e-4, 3e-4, 1e-3, 3e-3)}
+    assert methods.tuning_grids(config.load("cpu")) == {}  # v1 tunes nothing this way
+
+
+def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp_path):
+    cfg = tiny_cfg()
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "a" / "m"),
+                progress=False)
+    out = tmp_path / "b"
+    train.train("mandril", cfg, data_dir=str(data_dir), out=str(out / "seed0" / "m"),
+                progress=False, stop_after=3)
+    packed = evaluate.pack_runs(str(out), str(tmp_path / "carried"))
+    assert [p.relative_to(tmp_path).as_posix() for p in packed] == [
+        "carried/seed0/m.tar.gz"]
+    shutil.rmtree(out)  # the other machine has the pack alone
+    carry = evaluate.Carry(out, tmp_path / "carried")
+    evaluate._train_one("mandril", cfg, out / "seed0" / "m", str(data_dir), "", False, carry)
+    _, _, pa = train.load_params(str(tmp_path / "a" / "m"), "latest")
+    _, _, pb = train.load_params(str(out / "seed0" / "m"), "latest")
+    for x, y in zip(leaves(pa), leaves(pb), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # Finished now: packed only when asked for finished runs too, and the unfinished
+    # state packed before is replaced by the finished run.
+    assert evaluate.pack_runs(str(out), str(tmp_path / "c")) == []
+    assert not evaluate._packed_finished(packed[0])
+    assert evaluate.pack_runs(str(out), str(tmp_path / "carried"), finished=True) == packed
+    assert evaluate._packed_finished(packed[0])
+    assert len(evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
+    assert evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
+    # A damaged or hostile pack is refused in one line, naming it.
+    from jmandril.io import DataError, unpack_dir
+
+    bad = tmp_path / "bad.tar.gz"
+    bad.write_bytes(b"not a tar")
+    with pytest.raises(DataError, match="bad.tar.gz is not a packed run"):
+        unpack_dir(bad, tmp_path / "x")
+    import tarfile
+
+    evil = tmp_path / "evil.tar.gz"
+    with tarfile.open(evil, "w:gz") as tar:
+        tar.add(tmp_path / "bad.tar.gz", arcname="../escape")
+    with pytest.raises(DataError, match="members outside the run"):
+        unpack_dir(evil, tmp_path / "y")
+    assert not (tmp_path / "escape").exists() and not (tmp_path / "y").exists()
+
