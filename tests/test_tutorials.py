@@ -80,3 +80,11 @@ def test_the_packaged_example_shows_mandril_beating_scratch_at_one_demo(tmp_path
     low, _ = mod._bootstrap(diff)
     assert low > 0, (m["mean"], s["mean"], low)  # paired over the same 15 test tasks
     assert "| 1 |" in mod.table(results) and "| 5 |" not in mod.table(results)
+
+
+def test_the_tutorial_page_shows_the_table_of_its_results_file():
+    from jmandril.examples import minigrid as mod
+
+    results = json.loads((ROOT / "docs" / "tutorials" / "minigrid.json").read_text())
+    doc = (ROOT / "docs" / "tutorials" / "minigrid.md").read_text()
+    assert mod.table(results) in doc, "docs/tutorials/minigrid.md's table is not its json's"
