@@ -82,11 +82,13 @@ def test_bad_requests_get_a_400_that_says_what_is_wrong(server, page):
     cases = {
         "step 3: cell (": {"split": SPLIT, "index": 0, "path": off},
         "step 5: (": {"split": SPLIT, "index": 0, "path": jump},
-        "a demo has T+1 = 16 cells; this path has 4": {"split": SPLIT, "index": 0,
+        "path must have T+1 = 16 cells (a demo's); it has 4": {"split": SPLIT, "index": 0,
                                                         "path": demo[:4]},
-        "step 0: 'x' is not a [row, col] pair": {"split": SPLIT, "index": 0, "path": ["x"]},
+        "path step 0: 'x' is not a [row, col] pair": {"split": SPLIT, "index": 0,
+                                                      "path": ["x"]},
         "unknown split 'nope'": {"split": "nope", "index": 0, "path": demo},
         "index must be an int in [0, 3], got 9": {"split": SPLIT, "index": 9, "path": demo},
+        "index must be an int in [0, 3], got '3'": {"split": SPLIT, "index": "3", "path": demo},
         "steps must be an int in [0, 50]": {"split": SPLIT, "index": 0, "path": demo,
                                             "steps": 1000},
         "lr must be a finite number > 0": {"split": SPLIT, "index": 0, "path": demo,
@@ -244,3 +246,58 @@ def test_the_page_draws_a_demo_and_shows_the_adapted_map_in_headless_chromium(
         assert "is not a move" in driver.find_element(By.ID, "error").text
     finally:
         driver.quit()
+
+
+def _random_json(rng, depth=0):
+    """A random JSON value: the seeded part of the page's corpus of bad bodies."""
+    kind = rng.integers(7 if depth < 3 else 5)
+    if kind == 0:
+        return None
+    if kind == 1:
+        return bool(rng.integers(2))
+    if kind == 2:
+        return int(rng.choice([-(2**63), -1, 0, 1, 19, 20, 10**6, 2**70]))
+    if kind == 3:
+        return float(rng.choice([-1e300, -0.5, 0.0, 1e-30, 0.05, 7.5, 1e308]))
+    if kind == 4:
+        return "".join(rng.choice(list("ab\u00e9\u2603 {}[]\"\\\n"), size=rng.integers(4)))
+    if kind == 5:
+        return [_random_json(rng, depth + 1) for _ in range(rng.integers(4))]
+    return {str(_random_json(rng, 3)): _random_json(rng, depth + 1)
+            for _ in range(rng.integers(3))}
+
+
+def test_a_seeded_corpus_of_bad_bodies_gets_one_line_400s_that_name_the_field(
+        server, page):
+    from conftest import json_mutations
+
+    rng = np.random.default_rng(0)
+    demo = page.task(SPLIT, 0)["demos"][0]
+    good = {"split": SPLIT, "index": 0, "path": demo, "steps": 1, "lr": 0.05}
+    cases = [(name, mutate, name.split()[-1] if name.startswith("drop ")
+              else name.split(" = ")[0]) for name, mutate in json_mutations(good)]
+    for k in range(20):  # one cell of the path made bad: named by its step
+        t, bad = int(rng.integers(len(demo))), _random_json(rng, 2)
+        cases.append((f"path cell {k}", lambda b, t=t, v=bad: b["path"].__setitem__(t, v),
+                      "path step"))
+    for k in range(20):  # one field replaced by a random JSON value
+        key, bad = str(rng.choice(list(good))), _random_json(rng)
+        cases.append((f"random value {k}", lambda b, k=key, v=bad: b.__setitem__(k, v), None))
+    answered = {200: 0, 400: 0}
+    for name, mutate, field in cases:
+        body = json.loads(json.dumps(good))
+        mutate(body)
+        status, out = _raw(server, "POST", "/api/adapt", json.dumps(body).encode(),
+                           {"Content-Type": "application/json"})
+        assert status in answered, (name, status, out)
+        answered[status] += 1
+        if status == 400:
+            assert "\n" not in out["error"] and len(out["error"]) < 300, (name, out)
+            if field is not None:
+                assert field in out["error"], (name, out["error"])
+        else:
+            assert np.isfinite(out["evd_adapted"]).all(), name
+    assert answered[400] >= 40, answered  # most of the corpus is refused, not all valid
+    status, out = _raw(server, "POST", "/api/adapt", json.dumps(good).encode(),
+                       {"Content-Type": "application/json"})
+    assert status == 200  # and the server still serves

@@ -145,17 +145,19 @@ class DemoPage:
         for t, cell in enumerate(path):
             if (not isinstance(cell, list) or len(cell) != 2
                     or not all(isinstance(c, int) and not isinstance(c, bool) for c in cell)):
-                raise RequestError(f"step {t}: {cell!r} is not a [row, col] pair of ints.")
+                raise RequestError(f"path step {t}: {cell!r} is not a [row, col] pair of ints.")
             row, col = cell
             if not (0 <= row < G and 0 <= col < G):
-                raise RequestError(f"step {t}: cell ({row}, {col}) is off the {G}x{G} grid.")
+                raise RequestError(f"path step {t}: cell ({row}, {col}) is off the {G}x{G} "
+                                   "grid.")
             states.append(row * G + col)
             if t and states[-1] not in self._next[states[-2]]:
                 r0, c0 = path[t - 1]
-                raise RequestError(f"step {t}: ({r0}, {c0}) -> ({row}, {col}) is not a move "
+                raise RequestError(f"path step {t}: ({r0}, {c0}) -> ({row}, {col}) is not a move "
                                    "(each step goes to one of the 8 neighbouring cells).")
         if len(states) != T + 1:
-            raise RequestError(f"a demo has T+1 = {T + 1} cells; this path has {len(states)}.")
+            raise RequestError(f"path must have T+1 = {T + 1} cells (a demo's); it has "
+                               f"{len(states)}.")
         return np.asarray(states, np.int32)
 
     def _task_index(self, split, index):
@@ -185,15 +187,22 @@ class DemoPage:
 
 
 def _int(value, name: str, low: int, high: int) -> int:
-    try:
-        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-            raise ValueError
-        out = int(value)
-    except (TypeError, ValueError):
-        raise RequestError(f"{name} must be an int in [{low}, {high}], got {value!r}.") from None
+    """A JSON int in [low, high] (a str, even "3", is not one)."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise RequestError(f"{name} must be an int in [{low}, {high}], got {value!r}.")
+    out = value
     if not low <= out <= high:
         raise RequestError(f"{name} must be an int in [{low}, {high}], got {out}.")
     return out
+
+
+def _query_int(query: dict, name: str):
+    """A query string's field as an int where it is decimal text, else as given (then
+    `_int` names it)."""
+    text = query.get(name)
+    if isinstance(text, str) and text.isascii() and text.lstrip("-").isdecimal():
+        return int(text)
+    return text
 
 
 def _rate(value) -> float:
@@ -270,7 +279,7 @@ def make_handler(page: DemoPage):
             elif url.path == "/api/tasks":
                 self._answer(page.tasks)
             elif url.path == "/api/task":
-                self._answer(lambda: page.task(query.get("split"), query.get("index")))
+                self._answer(lambda: page.task(query.get("split"), _query_int(query, "index")))
             else:
                 self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {url.path}"})
 
