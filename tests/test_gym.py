@@ -241,7 +241,7 @@ def test_a_rewards_policy_predicts_in_the_real_environment_and_bad_inputs_are_na
         G.policy(g, np.zeros(5))
     with pytest.raises(ValueError, match="non-finite"):
         G.policy(g, np.full(48, np.nan))
-    with pytest.raises(ValueError, match="state 99 is not one of this policy's 48 states"):
+    with pytest.raises(ValueError, match="obs 99 is state 99, not one of this policy's 48 states"):
         pi.predict(99)
     with pytest.raises(TypeError, match="no agent_pos / agent_dir"):
         gm.current_state(env)

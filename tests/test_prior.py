@@ -112,7 +112,8 @@ def test_validation_keeps_the_best_prior_and_a_callback_can_stop_the_fit(family,
     with pytest.raises(TypeError, match="callback must be callable"):
         P.fit_prior(train, Linear(), cfg, jax.random.key(0), callback=3)
     odd = val[0].replace(demos=val[0].demos[:, :4])
-    with pytest.raises(ValueError, match=r"^val_tasks: task 1's demos are \(3, 4\)"):
+    with pytest.raises(ValueError, match=r"^val_tasks: task 1's demos must be \[K, T\+1 = 9\] "
+                                         r"states .*got shape \(3, 4\)"):
         P.fit_prior(train, Linear(), cfg, jax.random.key(0), val_tasks=[odd, val[1]])
 
 

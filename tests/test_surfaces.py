@@ -72,3 +72,91 @@ def test_cli_options_out_of_range_are_one_line_errors(tmp_path, capsys):
     assert err == ["jmandril evaluate: error: --scratch-config is a houses config and the "
                    "runs are spriteworld runs; give a config of their environment."]
     assert not (tmp_path / "eval" / "results.json").exists()
+
+
+def _bad_counts():
+    return [-1, -(2**40), 1.5, "3", None, True, float("nan"), float("inf"), [1],
+            np.float32(2.0)]
+
+
+def _bad_rates():
+    return [0, 0.0, -0.1, float("nan"), float("inf"), "0.1", None, True, [0.1]]
+
+
+def _bad_demos(mdp, demos, rng) -> list[tuple[str, object]]:
+    """Demos [K, T+1] made bad: whole-array kinds, then seeded states out of range and
+    seeded moves that no action makes."""
+    out = [("float", demos.astype(np.float32)), ("bool", demos.astype(bool)),
+           ("1-D", demos[0]), ("3-D", demos[None]), ("str", "x"), ("empty", demos[:0]),
+           ("short", demos[:, :-1]), ("long", np.concatenate([demos, demos[:, :1]], 1)),
+           ("nan", np.where(demos == 0, np.nan, demos)), ("ragged", [list(demos[0]), [4]])]
+    K, T1 = demos.shape
+    S = mdp.num_states
+    nxt = np.asarray(mdp.next_state)
+    for k in range(8):
+        d = demos.copy()
+        d[rng.integers(K), rng.integers(T1)] = rng.choice([-1, S, 99, -(2**31), 2**31 - 1])
+        out.append((f"state out of range {k}", d))
+    for k in range(8):
+        d = demos.copy()
+        i, t = rng.integers(K), 1 + rng.integers(T1 - 1)
+        d[i, t] = rng.choice(np.setdiff1d(np.arange(S), nxt[d[i, t - 1]]))
+        out.append((f"impossible move {k}", d))
+    return out
+
+
+def _refused(call, name: str) -> str:
+    try:
+        call()
+    except (ValueError, TypeError) as err:
+        return "" if "\n" not in str(err) and name in str(err) else f"{type(err).__name__}: {err}"
+    return "accepted"
+
+
+def test_a_seeded_corpus_of_bad_python_calls_is_refused_in_one_line_naming_the_argument():
+    from flax import linen as nn
+
+    from jmandril import mdp as mdp_lib
+
+    rng = np.random.default_rng(0)
+    mdp = mdp_lib.grid_mdp(3, 3, moves=4, horizon=2, stay=True, init=np.full(9, 1 / 9),
+                           dtype=np.float32)
+    inputs, demos, net = np.eye(9, dtype=np.float32), np.array([[0, 1, 2], [4, 4, 5]]), \
+        nn.Dense(1)
+    task = P.Task(mdp, inputs, demos)
+    prior = P.Prior(reward_net=net, params=net.init(jax.random.key(0), inputs),
+                    config=P.PriorConfig(), losses=np.zeros(0))
+    one = P.PriorConfig(meta_steps=1, batch_size=2, train_demos=1)
+    key = jax.random.key(0)
+    calls = []
+    for v in _bad_counts():
+        calls.append((f"maxent_irl steps={v!r}", "steps",
+                      lambda v=v: P.maxent_irl(net, task, key=key, steps=v)))
+        if v is not None:  # adapt's None is its default, the prior's inner steps
+            calls.append((f"adapt steps={v!r}", "steps",
+                          lambda v=v: P.adapt(prior, task, steps=v)))
+        calls += [(f"PriorConfig {f}={v!r}", f, lambda f=f, v=v: P.PriorConfig(**{f: v}))
+                  for f in ("meta_steps", "batch_size", "inner_steps", "train_demos")]
+        calls.append((f"from_toy_text horizon={v!r}", "horizon",
+                      lambda v=v: G.from_toy_text("FrozenLake-v1", horizon=v)))
+    for v in _bad_rates():
+        calls.append((f"maxent_irl lr={v!r}", "lr",
+                      lambda v=v: P.maxent_irl(net, task, key=key, lr=v)))
+        if v is not None:
+            calls.append((f"adapt lr={v!r}", "lr", lambda v=v: P.adapt(prior, task, lr=v)))
+        calls += [(f"PriorConfig {f}={v!r}", f, lambda f=f, v=v: P.PriorConfig(**{f: v}))
+                  for f in ("inner_lr", "outer_lr")]
+    for what, d in _bad_demos(mdp, demos, rng):
+        calls += [(f"adapt demos {what}", "demos", lambda d=d: P.adapt(prior, task, d)),
+                  (f"fit_prior demos {what}", "task 1's demos", lambda d=d: P.fit_prior(
+                      [task, P.Task(mdp, inputs, d)], net, one, key, progress=False))]
+    g = G.from_toy_text("FrozenLake-v1", horizon=5)
+    policy = G.policy(g, np.zeros(g.num_states, np.float32))
+    for v in (-1, g.num_states, 1.5, "3", None, True, [0, 1], np.array([[0]])):
+        calls.append((f"predict obs={v!r}", "obs", lambda v=v: policy.predict(v)))
+    for v in (np.zeros(3), np.full(g.num_states, np.nan), "x", None,
+              np.zeros((g.num_states, 9))):
+        calls.append((f"policy reward {np.shape(v)}", "reward", lambda v=v: G.policy(g, v)))
+    bad = {what: why for what, name, call in calls if (why := _refused(call, name))}
+    assert not bad, bad
+    assert len(calls) > 150

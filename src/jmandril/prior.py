@@ -38,7 +38,8 @@ from jmandril.stats import mean_ci
 
 @struct.dataclass
 class Task:
-    """One task of a family.
+    """One task of a family. A pytree (batching maps over its leaves), so it is checked
+    where it is used (`fit_prior`, `adapt`, `evaluate`), not when it is made.
 
     Attributes:
       mdp: its MDP (S states, horizon T).
@@ -208,11 +209,11 @@ def _stack(tasks: Sequence[Task], need_demos: int) -> Task:
         if t.expert_counts is not None and np.shape(t.expert_counts) != (S,):
             raise ValueError(f"task {i}'s expert_counts are {np.shape(t.expert_counts)}; "
                              f"they must be [S = {S}].")
-        if np.ndim(t.demos) != 2 or np.shape(t.demos)[1] != t.mdp.horizon + 1 or \
-                np.shape(t.demos)[0] < need_demos:
-            raise ValueError(f"task {i}'s demos are {np.shape(t.demos)}; they must be [K, "
+        # Shape and dtype, states in range, moves possible; then enough of them.
+        demos = check_demos(t.mdp, t.demos, f"task {i}'s demos")
+        if demos.shape[0] < need_demos:
+            raise ValueError(f"task {i}'s demos are {demos.shape}; they must be [K, "
                              f"T+1 = {t.mdp.horizon + 1}] with K >= {need_demos}.")
-        check_demos(t.mdp, t.demos, f"task {i}'s demos")  # states in range, moves possible
     K = min(np.shape(t.demos)[0] for t in tasks)
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x),
                                   *[t.replace(demos=jnp.asarray(t.demos[:K])) for t in tasks])
@@ -341,8 +342,12 @@ def check_demos(mdp: TabularMDP, demos, name: str = "demos") -> np.ndarray:
     positive probability). Raises ValueError naming `name` and what it takes."""
     if isinstance(demos, tuple) and len(demos) == 2:
         demos = demos[0]  # (states, actions): the states are what the loss reads
-    arr = np.asarray(demos)
     T1, S = mdp.horizon + 1, mdp.num_states
+    try:
+        arr = np.asarray(demos)
+    except ValueError:  # ragged nested lists
+        raise ValueError(f"{name} must be [K, T+1 = {T1}] states; got rows of different "
+                         "lengths.") from None
     if arr.ndim != 2 or arr.shape[1] != T1:
         raise ValueError(f"{name} must be [K, T+1 = {T1}] states (or the (states, actions) "
                          f"pair of envs.gym.demo_states), got shape {arr.shape}.")

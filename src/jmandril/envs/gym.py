@@ -463,7 +463,11 @@ class TabularPolicy:
         """The action for `obs` at time step `state` (None: 0) and the next step."""
         t = 0 if state is None or (episode_start is not None and np.all(episode_start)) \
             else int(np.asarray(state).reshape(-1)[0])
-        p = self.probabilities(self.obs_to_state(obs), t)
+        s = self.obs_to_state(obs)
+        if not 0 <= s < self.log_policy.shape[1]:
+            raise ValueError(f"obs {obs!r} is state {s}, not one of this policy's "
+                             f"{self.log_policy.shape[1]} states.")
+        p = self.probabilities(s, t)
         action = int(np.argmax(p)) if deterministic else int(self._rng.choice(p.size, p=p))
         return action, t + 1
 
