@@ -87,3 +87,52 @@ def test_every_option_with_a_default_shows_it_zero_included():
     flag = argparse.Action(["--f"], "f", default=False, help="a flag")
     assert fmt._get_help_string(flag) == "a flag"
 
+
+
+def _leaf_parsers(parser, path=()):
+    """(subcommand path, parser) of every command that takes options."""
+    import argparse
+
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield path, parser
+    for action in subs:
+        for name, sub in action.choices.items():
+            yield from _leaf_parsers(sub, (*path, name))
+
+
+def test_a_seeded_corpus_of_bad_option_values_is_refused_in_one_line_naming_the_option(capsys):
+    import numpy as np
+
+    from jmandril import cli
+
+    rng = np.random.default_rng(0)
+    junk = ["x", "", "1,x", "nan", "inf", "1.5", "-1", "0x10", str(2**31), str(10**20),
+            "１", "1e3"]
+    tried = 0
+    for path, parser in _leaf_parsers(cli.build_parser()):
+        argv = list(path)  # every positional and required option given a placeholder
+        for a in parser._actions:
+            if not a.option_strings and a.dest != "help":
+                argv.append("x")
+            elif a.required:
+                argv += [a.option_strings[0], list(a.choices)[0] if a.choices else "x"]
+        for a in parser._actions:
+            if not a.option_strings or (a.type is None and a.choices is None):
+                continue  # a free string (a path, a name): checked by the command itself
+            for bad in [*rng.choice(junk, 6, replace=False),
+                        "".join(rng.choice(list("0123456789,-.e x"), 5))]:
+                try:
+                    value = cli.build_parser().parse_args([*argv, a.option_strings[-1], bad])
+                except SystemExit as err:
+                    tried += 1
+                    msg = capsys.readouterr().err
+                    assert err.code == 2 and msg.count("\n") == 1, (path, bad, msg)
+                    assert a.option_strings[-1] in msg or a.dest in msg, (path, bad, msg)
+                    continue
+                # Accepted: only a value the option's own type or choices call valid.
+                got = getattr(value, a.dest)
+                assert a.choices is None or got in a.choices, (path, a.dest, bad)
+                assert bad.isascii(), (path, a.dest, bad)  # no other script's digits
+                assert not isinstance(got, int) or abs(got) <= cli.INT32_MAX, (path, bad)
+    assert tried > 200

@@ -363,17 +363,26 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+INT32_MAX = 2**31 - 1  # counts and seeds become int32 arrays and PRNG seeds
+
+
 def _at_least(low: int, high: int | None = None):
-    """An argparse type: an int >= low (and <= high), refused in one line that says so."""
+    """An argparse type: an int >= low (and <= high, else at most INT32_MAX), refused in
+    one line that says so."""
     want = f"an int >= {low}" if high is None else f"an int in [{low}, {high}]"
 
     def parse(text: str) -> int:
         try:
+            if not text.isascii():  # int() reads other scripts' digits too
+                raise ValueError
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be {want}, got {text!r}") from None
         if value < low or (high is not None and value > high):
             raise argparse.ArgumentTypeError(f"must be {want}, got {value}")
+        if value > INT32_MAX:
+            raise argparse.ArgumentTypeError(f"must be {want} and at most {INT32_MAX} (32 "
+                                             f"bits), got {value}")
         return value
     parse.__name__ = "count"  # argparse names the type in its messages
     return parse
