@@ -160,3 +160,38 @@ def test_a_seeded_corpus_of_bad_python_calls_is_refused_in_one_line_naming_the_a
     bad = {what: why for what, name, call in calls if (why := _refused(call, name))}
     assert not bad, bad
     assert len(calls) > 150
+
+
+def test_a_seeded_corpus_of_bad_trajectories_is_refused_naming_the_trajectory_and_step():
+    rng = np.random.default_rng(0)
+    g = G.from_toy_text("CliffWalking-v1", horizon=6)
+    P = np.asarray(g.mdp.transition)  # [S, A, S], deterministic here
+    nxt = P.argmax(-1)
+    obs, acts = [36], []  # the start; a walk of moves the dynamics make
+    for _ in range(6):
+        acts.append(int(rng.integers(4)))
+        obs.append(int(nxt[obs[-1], acts[-1]]))
+    G.demo_states(g, [(obs, acts)])  # the walk itself is a demo
+    cases = []
+    for k in range(30):
+        o, a = list(obs), list(acts)
+        t = int(rng.integers(len(a)))
+        kind = k % 6
+        if kind == 0:
+            o[t] = int(rng.choice([-1, g.num_states, 10**6]))
+        elif kind == 1:
+            a[t] = rng.choice([-1, 4, 99, 1.5, float("nan")]).item()
+        elif kind == 2:
+            o[t + 1] = int(rng.choice(np.flatnonzero(P[o[t]].sum(0) == 0)))  # no action
+        elif kind == 3:
+            o = o[: t + 1]  # one observation short of the actions
+        elif kind == 4:
+            o, a = o + o[-1:], a + [0]  # beyond the horizon
+        else:
+            o[t] = ["x", None, 2.5, [1, 2]][rng.integers(4)]
+        cases.append((f"case {k} (kind {kind}, step {t})", o, a))
+    for what, o, a in cases:
+        with pytest.raises(G.TrajectoryError) as info:
+            G.demo_states(g, [(obs, acts), (o, a)])
+        msg = str(info.value)
+        assert msg.startswith("trajectory 1") and "\n" not in msg, (what, msg)
