@@ -301,3 +301,14 @@ def test_a_seeded_corpus_of_bad_bodies_gets_one_line_400s_that_name_the_field(
     status, out = _raw(server, "POST", "/api/adapt", json.dumps(good).encode(),
                        {"Content-Type": "application/json"})
     assert status == 200  # and the server still serves
+
+
+def test_a_bug_answers_a_one_line_500_not_a_400(server, page, monkeypatch, capsys):
+    def broken():
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(page, "tasks", broken)
+    status, out = _raw(server, "GET", "/api/tasks")
+    assert status == 500 and out["error"] == "internal error: ValueError: a bug"
+    monkeypatch.undo()
+    assert _raw(server, "GET", "/api/tasks")[0] == 200

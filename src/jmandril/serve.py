@@ -247,10 +247,11 @@ def make_handler(page: DemoPage):
                 self._json(HTTPStatus.OK, fn())
             except RequestError as err:
                 self._json(HTTPStatus.BAD_REQUEST, {"error": str(err)})
-            except (ValueError, TypeError, RecursionError) as err:  # a body no check foresaw
-                self._json(HTTPStatus.BAD_REQUEST,
-                           {"error": f"bad request: {type(err).__name__}: {err}"[:300]})
             except Exception as err:  # noqa: BLE001  a bug still answers in one line
+                # Every bad request is a RequestError (tests/test_serve.py's corpus): what
+                # else is raised is this program's fault, said as such, never a 400.
+                sys.stderr.write(f"internal error on {self.path}: {type(err).__name__}: "
+                                 f"{err}\n")
                 self._json(HTTPStatus.INTERNAL_SERVER_ERROR,
                            {"error": f"internal error: {type(err).__name__}: {err}"[:300]})
 
