@@ -5,8 +5,10 @@ Each case trains or adapts a tiny run of one family and compares what it compute
 settings: float32 (the suite enables float64) and XLA's default code generation (the
 suite turns LLVM's optimisation off, which also turns off the fusion of a multiply and an
 add into one rounding, so that a change can be bitwise neutral there and not in the runs
-the results pages report). On the CPU model the file was written on, the comparison is
-exact; on another CPU, where XLA's float rounding may differ, to a relative 1e-4. A
+the results pages report). On the CPU model and core count the file was written on, the
+comparison is exact; elsewhere to a relative 1e-2: XLA:CPU splits its work by the cores
+it has, which moves float rounding (one core against two: up to 7.7e-4 relative, in
+democond's gradient norm after two steps). A
 change that moves a number on purpose regenerates the files,
 `JMANDRIL_UPDATE_GOLDEN=1 pytest tests/test_golden.py`, and says so in its commit.
 
@@ -129,7 +131,7 @@ def test_the_numbers_match_the_golden_file(name, tmp_path):
     assert sorted(kept["values"]) == sorted(values["values"])
     exact = kept["cpu"] == values["cpu"]
     for k, want in kept["values"].items():
-        np.testing.assert_allclose(values["values"][k], want, rtol=0 if exact else 1e-4,
+        np.testing.assert_allclose(values["values"][k], want, rtol=0 if exact else 1e-2,
                                    atol=0, err_msg=f"{name}: {k} moved (written on "
                                    f"{kept['cpu']}, checked on {values['cpu']})")
 
@@ -144,4 +146,5 @@ if __name__ == "__main__":
     values = {"spriteworld": _spriteworld, "houses": _houses,
               "minigrid_prior": _minigrid_prior}[case](scratch)
     values = {k: np.asarray(v, np.float64).ravel().tolist() for k, v in values.items()}
-    print(json.dumps({"cpu": evaluate._cpu_model(), "values": values}))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(json.dumps({"cpu": f"{evaluate._cpu_model()}, {cores} cores", "values": values}))
