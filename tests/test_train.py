@@ -328,3 +328,38 @@ def test_train_ends_with_a_readable_summary_that_says_how_to_go_on():
         "evaluate it: jmandril evaluate runs/m --data data/spriteworld --out runs/m-eval"]
     assert "{" not in text  # not a dict's repr
 
+
+
+def test_a_run_told_to_stop_at_divergence_ends_there_with_its_best_checkpoint(
+        data_dir, tmp_path, monkeypatch):
+    real = train.make_train_step
+
+    def failing_at_5(*args, **kwargs):
+        step, calls = real(*args, **kwargs), []
+
+        def fn(state, key):
+            calls.append(1)
+            new, metrics = step(state, key)
+            if len(calls) == 5:
+                metrics = dict(metrics, grad_norm=jnp.asarray(jnp.nan))
+            return new, metrics
+        return fn
+
+    monkeypatch.setattr(train, "make_train_step", failing_at_5)
+    run = tmp_path / "div"
+    cfg = tiny_cfg(meta_steps=8, eval_every=2)
+    summary = train.train("mandril", cfg, data_dir=str(data_dir), out=str(run),
+                          progress=False, divergence="stop")
+    assert summary["diverged_at"] == 5 and summary["finished_step"] == 4
+    assert summary["best_step"] in (2, 4) and np.isfinite(summary["best_val_evd_test_hard"])
+    assert json.loads((run / "summary.json").read_text())["diverged_at"] == 5
+    assert [json.loads(r)["step"] for r in (run / "metrics.jsonl").read_text().splitlines()] == [
+        1, 2, 3, 4]
+    # A finished run: resuming it trains nothing more, and its best checkpoint loads.
+    again = train.train("mandril", cfg, data_dir=str(data_dir), out=str(run), resume=True,
+                        progress=False, divergence="stop")
+    assert again == json.loads((run / "summary.json").read_text())
+    assert train.load_params(str(run), "best")[2] is not None
+    with pytest.raises(ValueError, match="divergence must be 'raise' or 'stop'"):
+        train.train("mandril", cfg, data_dir=str(data_dir), out=str(tmp_path / "x"),
+                    divergence="skip")

@@ -833,9 +833,11 @@ def _train_one(method, cfg, run: Path, data_dir, config_name, progress,
         done = (run / "summary.json").is_file()  # train() checks and reuses it
         print(f"{run} is finished; reusing it" if done
               else f"training {method}, seed {cfg.seed} -> {run}", flush=True)
+    # A run that diverges ends there, its best checkpoint standing (protocol v2 rule 4;
+    # no v1 run diverged, so v1's kept runs are the same under this rule).
     return train_lib.train(method, cfg, data_dir=data_dir, out=str(run),
                            resume=(run / "run.json").is_file(), config_name=config_name,
-                           progress=progress)
+                           progress=progress, divergence="stop")
 
 
 def train_runs(base: Config, specs: list[RunSpec], seeds: list[int], *, data_dir: str,

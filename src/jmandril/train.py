@@ -170,6 +170,7 @@ def train(
     config_name: str = "",
     stop_after: int | None = None,
     devices: int | str = 1,
+    divergence: str = "raise",
 ) -> dict:
     """Trains `method` on the training split of cfg.env's data; returns the summary.
 
@@ -184,7 +185,12 @@ def train(
       devices: how many devices share each meta-batch, or "auto" for all of them
         (every process's, after `parallel.initialize`). Not part of the run: a run
         may be resumed on another device count.
+      divergence: at a non-finite loss or gradient, "raise" a TrainingError, or "stop":
+        the run ends there as finished (protocol v2's rule 4), its best checkpoint
+        standing, the summary's `diverged_at` naming the step.
     """
+    if divergence not in ("raise", "stop"):
+        raise ValueError(f"divergence must be 'raise' or 'stop', got {divergence!r}.")
     fam = family_lib.get(cfg.env)
     if method not in fam.methods:
         raise ValueError(f"unknown method {method!r} for env {cfg.env!r}; choose one of "
@@ -258,18 +264,26 @@ def train(
                dynamic_ncols=True, mininterval=1.0)
     val = None  # the family's validation score (lower is better), once validated
     stopped = 0  # the step at which cfg.patience stopped the run (0: it did not)
+    diverged = 0  # the step whose loss or gradient was non-finite, with divergence="stop"
     t0 = time.perf_counter()
     for step in bar:
         new_state, metrics = train_step(state, jax.random.fold_in(step_keys, step))
         loss, grad_norm = (float(x) for x in parallel.to_host(
             (metrics["loss"], metrics["grad_norm"])))
         if not (math.isfinite(loss) and math.isfinite(grad_norm)):
+            what = "loss" if not math.isfinite(loss) else "gradient"
+            if divergence == "stop":
+                diverged = step + 1
+                bar.write(f"step {diverged}: non-finite {what}; the run ends at step {step} "
+                          f"(its best {fam.val_key}: {best_val:.3f}, step {best_step}).")
+                if latest.latest_step() != step:  # keep the last good state
+                    latest.save(step, args=ocp.args.StandardSave(
+                        _saved(state, best_val, mesh)), force=True)
+                break
             good = latest.latest_step()
             kept = (f"the last good checkpoint (step {good}) is intact" if good is not None
                     else "no checkpoint was saved before it")
-            raise TrainingError(
-                f"non-finite {'loss' if not math.isfinite(loss) else 'gradient'} at step "
-                f"{step + 1}; {kept}.")
+            raise TrainingError(f"non-finite {what} at step {step + 1}; {kept}.")
         state = new_state
         done = step + 1
         row = {"step": done, "loss": loss, "grad_norm": grad_norm}
@@ -306,14 +320,17 @@ def train(
             break
     latest.wait_until_finished()
     best.wait_until_finished()
-    summary.update({"finished_step": stopped or end, f"best_{fam.val_key}": best_val,
-                    "best_step": best_step, "seconds": time.perf_counter() - t0})
+    summary.update({"finished_step": stopped or (diverged - 1 if diverged else end),
+                    f"best_{fam.val_key}": best_val, "best_step": best_step,
+                    "seconds": time.perf_counter() - t0})
     if stopped:
         summary["stopped_early"] = stopped
+    if diverged:
+        summary["diverged_at"] = diverged
     if writer is not None:
         writer.close()
     if primary:
-        if end == cfg.meta_steps or stopped:
+        if end == cfg.meta_steps or stopped or diverged:
             write_json(out / "summary.json", summary)
     return summary
 

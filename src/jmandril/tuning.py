@@ -126,6 +126,7 @@ def _record(keep: Path, run_name: str, rung: int, cand: Candidate, cfg: Config,
               "val_key": val_key, "best_val": float(summary[f"best_{val_key}"]),
               "best_step": summary.get("best_step"),
               "steps": summary.get("finished_step"), "seconds": summary.get("seconds"),
+              "diverged_at": summary.get("diverged_at"),
               "run": str(run_dir), "code_version": code_version}
     write_json(path, record)
     return record
