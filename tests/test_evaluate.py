@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, plotting, report, train
+from jmandril import config, evaluate, experiment, irl, plotting, report, train
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
 from spriteworld_helpers import fake_results, tiny_cfg, toy_family
@@ -338,7 +338,7 @@ def test_an_evaluation_completes_entry_by_entry_on_different_machines(tmp_path):
     both = evaluate.evaluate_entries(fam, [a, b], cache=str(tmp_path / "m2"), **kw)
     assert calls == ["b", "b"]  # a's validation and test come from the kept part
     assert both["methods"]["a"] == json.loads(json.dumps(first["methods"]["a"]))
-    assert both["methods"]["a"]["code_version"] == evaluate._code_version()
+    assert both["methods"]["a"]["code_version"] == evaluate.code_version()
     assert sorted(p.name for p in far.iterdir()) == ["a.json", "b.json"]
     # A part made with another key (here another seed) is not reused; a damaged one is
     # refused in one line.
@@ -380,7 +380,8 @@ def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
         tmp_path, monkeypatch):
     trained, calls = [], []
 
-    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress, divergence):
+        assert divergence == "stop"  # protocol v2 rule 4: a diverged run ends, its best stands
         trained.append(Path(out).name)
         return {f"best_{methods.VAL_KEY}": 7.0}
 
@@ -398,22 +399,22 @@ def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
     monkeypatch.setattr(train, "train", fake_train)
     monkeypatch.setattr(evaluate, "evaluate_runs", fake_evaluate)
     keep = tmp_path / "keep"
-    specs = [evaluate.RunSpec("mandril_expert", "mandril")]
+    specs = [experiment.RunSpec("mandril_expert", "mandril")]
     kw = dict(data_dir="d", specs=specs, demos=[1, 2], keep=str(keep), progress=False)
     # The baselines alone need no training; nothing is whole, so nothing is returned.
-    got = evaluate.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], only=["scratch"],
+    got = experiment.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], only=["scratch"],
                              **kw)
     assert got == [] and trained == []
     assert calls == [(0, ["scratch"], str(keep / "seed0-parts"))]
     assert not (keep / "seed0.json").exists()
     # Elsewhere, the whole seed: its parts are read, and dropped once seed0.json is in.
-    got = evaluate.reproduce("cpu", out=str(tmp_path / "b"), seeds=[0], **kw)
+    got = experiment.reproduce("cpu", out=str(tmp_path / "b"), seeds=[0], **kw)
     assert [r["seed"] for r in got] == [0] and trained == ["mandril_expert"]
     assert calls[1] == (0, None, str(keep / "seed0-parts"))
     assert (keep / "seed0.json").is_file() and not (keep / "seed0-parts").exists()
     with pytest.raises(ValueError, match=r"only: no run or baseline named \['bcx'\]; "
                                          r"choose from mandril_expert, scratch"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[1], only=["bcx"], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "c"), seeds=[1], only=["bcx"], **kw)
     # A run whose evaluation is kept whole is not trained again: it is entered by its
     # kept run and config, and the evaluation reads its part.
     cfg = config.load("cpu").replace(seed=1)
@@ -422,13 +423,13 @@ def test_only_some_methods_of_a_seed_are_evaluated_and_kept_until_it_is_whole(
         {"key": {}, "per": {"run": "elsewhere/m", "method": "mandril",
                             "config": cfg.to_json()}}))
     trained.clear()
-    evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+    experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
     assert trained == [] and calls[-1][0] == 1
     (keep / "seed1.json").unlink()
     (keep / "seed1-parts").mkdir()
     (keep / "seed1-parts" / "mandril_expert.json").write_text("{}")
     with pytest.raises(ValueError, match="mandril_expert.json is not a kept evaluation"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "e"), seeds=[1], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "e"), seeds=[1], **kw)
 
 
 def test_a_footer_names_the_runs_own_seed_and_never_none():

@@ -147,4 +147,4 @@ if __name__ == "__main__":
               "minigrid_prior": _minigrid_prior}[case](scratch)
     values = {k: np.asarray(v, np.float64).ravel().tolist() for k, v in values.items()}
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(json.dumps({"cpu": f"{evaluate._cpu_model()}, {cores} cores", "values": values}))
+    print(json.dumps({"cpu": f"{evaluate.cpu_model()}, {cores} cores", "values": values}))

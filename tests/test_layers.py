@@ -8,7 +8,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "jmandril"
 # Bottom to top; a module may import its own layer and those below.
 LAYERS = [
     ("mdp",), ("planning",), ("irl",), ("io", "config", "stats"), ("nets", "parallel", "plotting"),
-    ("maml",), ("family", "prior"), ("envs",), ("train", "tuning"), ("evaluate",),
+    ("maml",), ("family", "prior"), ("envs",), ("train", "tuning"), ("evaluate",), ("experiment",),
     ("report", "bench", "demo", "serve"), ("cli", "examples"),
 ]
 LEVEL = {name: i for i, names in enumerate(LAYERS) for name in names}

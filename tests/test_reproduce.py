@@ -1,4 +1,4 @@
-"""The multi-seed experiment (`evaluate.train_runs`, `experiments/spriteworld/reproduce.py`):
+"""The multi-seed experiment (`experiment.train_runs`, `experiments/spriteworld/reproduce.py`):
 tuning, kept seeds, packs."""
 
 import dataclasses
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, train
+from jmandril import config, evaluate, experiment, train
 from jmandril.envs.spriteworld import methods
 from spriteworld_helpers import fake_results, leaves, tiny_cfg
 
@@ -18,7 +18,8 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
         tmp_path, monkeypatch):
     calls = []
 
-    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress, divergence):
+        assert divergence == "stop"  # protocol v2 rule 4: a diverged run ends, its best stands
         calls.append((method, cfg.seed, cfg.outer_lr, cfg.spriteworld.d_tr, out))
         return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
 
@@ -27,7 +28,7 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
     specs = methods.run_specs(base)
     assert [s.name for s in specs] == ["mandril_expert", "mandril_demos", "pretrain",
                                        "democond", "lstm"]
-    runs = evaluate.train_runs(base, specs, [1, 2], data_dir="d", out=str(tmp_path))
+    runs = experiment.train_runs(base, specs, [1, 2], data_dir="d", out=str(tmp_path))
     # Tuned at the config's first seed (0) even when the seeds asked for are 1 and 2.
     tuned = [c for c in calls if c[1] == 0]
     assert sorted((c[0], c[2]) for c in tuned) == [("democond", 5e-4), ("democond", 1.5e-3),
@@ -50,7 +51,8 @@ def test_train_runs_tunes_the_outer_rate_at_the_first_seed_and_names_every_run(
 def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     trained, evaluated = [], []
 
-    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress, divergence):
+        assert divergence == "stop"  # protocol v2 rule 4: a diverged run ends, its best stands
         trained.append((cfg.seed, Path(out).name))
         return {f"best_{methods.VAL_KEY}": 10.0 if cfg.outer_lr == 5e-4 else 7.0}
 
@@ -65,7 +67,7 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     keep = tmp_path / "keep"
     kw = dict(data_dir="d", specs=specs, demos=[1, 2], keep=str(keep), progress=False)
     # Part 1, on one machine: seed 0 (with the tuning runs) is kept.
-    got = evaluate.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], **kw)
+    got = experiment.reproduce("cpu", out=str(tmp_path / "a"), seeds=[0], **kw)
     assert [r["seed"] for r in got] == [0] and evaluated == [0]
     assert {s for s, _ in trained} == {0} and len(set(trained)) == 7  # + 2 unpicked rates
     assert json.loads((keep / "tuning.json").read_text())["lstm"]["picked"] == 1.5e-3
@@ -73,7 +75,7 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     # Part 2, elsewhere (a fresh OUT): seed 1 takes the kept picks, seed 0 is reused,
     # and the seeds returned (pooled) are both.
     trained.clear()
-    got = evaluate.reproduce("cpu", out=str(tmp_path / "b"), seeds=[1], **kw)
+    got = experiment.reproduce("cpu", out=str(tmp_path / "b"), seeds=[1], **kw)
     assert [r["seed"] for r in got] == [0, 1] and evaluated == [0, 1]
     assert trained == [(1, "mandril_expert"), (1, "mandril_demos"), (1, "pretrain"),
                        (1, "democond-lr0.0015"), (1, "lstm-lr0.0015")]
@@ -81,12 +83,12 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     assert pooled["seeds"] == [0, 1]
     # Asking for a kept seed again recomputes nothing.
     trained.clear()
-    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0, 1], **kw)
+    experiment.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0, 1], **kw)
     assert trained == [] and evaluated == [0, 1]
     # Kept results made otherwise are refused in one line, before any work.
     with pytest.raises(ValueError, match=r"seed0.json was made with another protocol "
                                          r"\(demos differ\)"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **{**kw, "demos": [1]})
+        experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **{**kw, "demos": [1]})
     # A key added to the config since a seed was kept, at its default, changes nothing;
     # a kept seed made with another value of a key is refused, the key named.
     kept0 = json.loads((keep / "seed0.json").read_text())
@@ -95,29 +97,29 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     del kept0["protocol"]["config"]["tune_inner_lrs"]  # a list-valued key, default []
     (keep / "seed0.json").write_text(json.dumps(kept0))
     evaluated.clear()
-    evaluate.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0], **kw)
+    experiment.reproduce("cpu", out=str(tmp_path / "c"), seeds=[0], **kw)
     assert evaluated == [] and trained == []  # reused, not recomputed
     kept0["protocol"]["config"]["inner_lr"] = 0.5
     (keep / "seed0.json").write_text(json.dumps(kept0))
     with pytest.raises(ValueError, match=r"another protocol \(config.inner_lr differ\)"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[0], **kw)
     kept0["protocol"]["config"]["inner_lr"] = base.inner_lr
     (keep / "seed0.json").write_text(json.dumps(kept0))
     (keep / "seed1.json").write_text("{not json")
     with pytest.raises(ValueError, match="seed1.json is not a kept seed's results"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
     tuning = json.loads((keep / "tuning.json").read_text())
     tuning["lstm"]["picked"] = 0.1
     (keep / "tuning.json").write_text(json.dumps(tuning))
     (keep / "seed1.json").unlink()
     with pytest.raises(ValueError, match="holds no pick of 'lstm'"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
     assert trained == []
     # Damaged files are refused in one line too: the tuning, a seed's saved evaluation.
     (keep / "tuning.json").write_text("{not json")
     with pytest.raises(ValueError, match="tuning.json is not readable JSON; remove it to "
                                          "tune again"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "d"), seeds=[1], **kw)
     (keep / "tuning.json").write_text(json.dumps({**tuning, "lstm": {
         **tuning["lstm"], "picked": 1.5e-3}}))
     saved = tmp_path / "f" / "seed1" / "eval" / "results.json"
@@ -125,7 +127,7 @@ def test_kept_seeds_complete_the_experiment_in_parts(tmp_path, monkeypatch):
     saved.write_text("[1, 2")
     with pytest.raises(ValueError, match="results.json is not readable JSON; remove it to "
                                          "evaluate that seed again"):
-        evaluate.reproduce("cpu", out=str(tmp_path / "f"), seeds=[1], **kw)
+        experiment.reproduce("cpu", out=str(tmp_path / "f"), seeds=[1], **kw)
 
 
 @pytest.mark.slow
@@ -175,7 +177,8 @@ def test_train_runs_trains_every_seed_with_the_v2_picks_and_reuses_the_first_see
         tmp_path, monkeypatch):
     calls = []
 
-    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress):
+    def fake_train(method, cfg, *, data_dir, out, resume, config_name, progress, divergence):
+        assert divergence == "stop"  # protocol v2 rule 4: a diverged run ends, its best stands
         calls.append((Path(out).relative_to(tmp_path).as_posix(), cfg.seed, cfg.inner_lr,
                       cfg.inner_steps, cfg.outer_lr))
         return {f"best_{methods.VAL_KEY}": 1.0}
@@ -185,7 +188,7 @@ def test_train_runs_trains_every_seed_with_the_v2_picks_and_reuses_the_first_see
     specs = [s for s in methods.run_specs(base) if s.name.startswith("mandril")]
     picks = {"mandril_demos": {"picked": {"inner_lr": 3e-3, "inner_steps": 3, "outer_lr": 1.5e-3},
                                "run": str(tmp_path / "tune" / "r2-pick")}}
-    evaluate.train_runs(base, specs, [0, 1], data_dir="d", out=str(tmp_path), picks=picks)
+    experiment.train_runs(base, specs, [0, 1], data_dir="d", out=str(tmp_path), picks=picks)
     assert calls == [("seed0/mandril_expert", 0, base.inner_lr, 1, base.outer_lr),
                      ("tune/r2-pick", 0, 3e-3, 3, 1.5e-3),  # the pick's own rung-2 run
                      ("seed1/mandril_expert", 1, base.inner_lr, 1, base.outer_lr),
@@ -206,24 +209,24 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
     out = tmp_path / "b"
     train.train("mandril", cfg, data_dir=str(data_dir), out=str(out / "seed0" / "m"),
                 progress=False, stop_after=3)
-    packed = evaluate.pack_runs(str(out), str(tmp_path / "carried"))
+    packed = experiment.pack_runs(str(out), str(tmp_path / "carried"))
     assert [p.relative_to(tmp_path).as_posix() for p in packed] == [
         "carried/seed0/m.tar.gz"]
     shutil.rmtree(out)  # the other machine has the pack alone
-    carry = evaluate.Carry(out, tmp_path / "carried")
-    evaluate._train_one("mandril", cfg, out / "seed0" / "m", str(data_dir), "", False, carry)
+    carry = experiment.Carry(out, tmp_path / "carried")
+    experiment._train_one("mandril", cfg, out / "seed0" / "m", str(data_dir), "", False, carry)
     _, _, pa = train.load_params(str(tmp_path / "a" / "m"), "latest")
     _, _, pb = train.load_params(str(out / "seed0" / "m"), "latest")
     for x, y in zip(leaves(pa), leaves(pb), strict=True):
         np.testing.assert_array_equal(x, y)
     # Finished now: packed only when asked for finished runs too, and the unfinished
     # state packed before is replaced by the finished run.
-    assert evaluate.pack_runs(str(out), str(tmp_path / "c")) == []
-    assert not evaluate._packed_finished(packed[0])
-    assert evaluate.pack_runs(str(out), str(tmp_path / "carried"), finished=True) == packed
-    assert evaluate._packed_finished(packed[0])
-    assert len(evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
-    assert evaluate.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
+    assert experiment.pack_runs(str(out), str(tmp_path / "c")) == []
+    assert not experiment._packed_finished(packed[0])
+    assert experiment.pack_runs(str(out), str(tmp_path / "carried"), finished=True) == packed
+    assert experiment._packed_finished(packed[0])
+    assert len(experiment.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
+    assert experiment.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
     # A damaged or hostile pack is refused in one line, naming it.
     from jmandril.io import DataError, unpack_dir
 

@@ -5,7 +5,7 @@
   .venv/bin/python experiments/houses/reproduce.py --config houses_paper --preset paper \
       --data data/houses --out runs/houses-paper --eval-envs 0        # on a GPU
 
-`evaluate.reproduce` trains MandRIL and pre-trained IRL at each seed (OUT/seedN/, resumed
+`experiment.reproduce` trains MandRIL and pre-trained IRL at each seed (OUT/seedN/, resumed
 if interrupted) and evaluates every method on each held-out environment's 5 demos
 (TEST: new tasks and starts in the training houses; UNSEEN HOUSES), each IRL method at
 the step count picked on the validation environments; each seed's results are kept in
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from jmandril import config as config_lib
-from jmandril import evaluate, report
+from jmandril import experiment, report
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
 from jmandril.io import atomic_path, check_output, enable_compile_cache, write_json, write_text
@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     seeds = (list(cfg.seeds or (cfg.seed,)) if args.seeds is None
              else [int(s) for s in args.seeds.split(",")])
     try:
-        per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=str(out),
+        per_seed = experiment.reproduce(args.config, data_dir=args.data, out=str(out),
                                       seeds=seeds, eval_limit=args.eval_envs,
                                       overrides=overrides, keep=args.keep or None,
                                       only=only)

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from jmandril import config, evaluate, report
+from jmandril import config, evaluate, experiment, report
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import (
     headline_names,
@@ -93,7 +93,7 @@ def _run(args) -> int:
     if args.pack:
         if not args.keep:
             raise ValueError("--pack keeps the runs: give --keep DIR.")
-        for path in evaluate.pack_runs(args.out, str(Path(args.keep) / "carried"),
+        for path in experiment.pack_runs(args.out, str(Path(args.keep) / "carried"),
                                        finished=True):
             print(f"packed {path}")
         return 0
@@ -108,15 +108,15 @@ def _run(args) -> int:
                              f"{', '.join(grids) or 'nothing'}.")
         specs = [s for s in run_specs(cfg) if s.name in names]
         specs.sort(key=lambda s: names.index(s.name))
-        picks = evaluate.tune_runs(
+        picks = experiment.tune_runs(
             cfg, specs, grids, data_dir=args.data, out=args.out,
             keep=str(Path(args.keep) / "tuning"), config_name=args.config,
-            carry=evaluate.Carry(Path(args.out), Path(args.keep) / "carried"))
+            carry=experiment.Carry(Path(args.out), Path(args.keep) / "carried"))
         for name, pick in picks.items():
             print(f"{name}: {pick['picked']} ({pick['run']})")
         print(f"done in {time.perf_counter() - t0:.0f} s")
         return 0
-    per_seed = evaluate.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
+    per_seed = experiment.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
                                   train_only=args.train_only, keep=args.keep or None,
                                   grids=tuning_grids(cfg) or None)

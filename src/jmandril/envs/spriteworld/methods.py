@@ -618,7 +618,7 @@ MANDRIL_FORMS = ("expert", "demos")
 
 
 def run_specs(cfg: Config) -> list[family.RunSpec]:
-    """The runs of the SpriteWorld experiment (`evaluate.reproduce`): MandRIL with each
+    """The runs of the SpriteWorld experiment (`experiment.reproduce`): MandRIL with each
     D_tr form ("mandril_expert": the exact expert visitations; "mandril_demos": the
     paper's sampled demos, train_demos..train_demos_max of them), pre-training, and the
     conditional baselines with their outer rate tuned over spriteworld.cond_outer_lrs.
