@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmandril import config, evaluate, irl, planning
+from jmandril import config, evaluate, family, irl, planning
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
 from spriteworld_helpers import tiny_cfg
@@ -122,7 +122,7 @@ def test_a_reward_that_overflows_with_finite_parameters_keeps_its_last_finite_sc
     # the step's own check cannot see it, the scores would be NaN from there on.
     kept = {lr: methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=4,
                                         lr=lr) for lr in (1e2, 1e8)}
-    monkeypatch.setattr(methods, "_last_finite", lambda history, metrics: history)
+    monkeypatch.setattr(family, "last_finite", lambda history, metrics: history)
     for lr, out in kept.items():
         raw = methods.adapt_and_score("mandril", cfg, params, data, num_demos=1, steps=4, lr=lr)
         assert np.isnan(raw["evd_test_hard"]).any()  # the case exists

@@ -16,6 +16,7 @@ from typing import Any
 
 import chex
 import jax
+import numpy as np
 
 from jmandril.config import ENVS, Config
 from jmandril.parallel import SlotLoss
@@ -141,3 +142,25 @@ class RunSpec:
     method: str
     overrides: dict = dataclasses.field(default_factory=dict)
     outer_lrs: tuple[float, ...] = ()
+
+
+def last_finite(history: dict[str, np.ndarray], metrics) -> dict[str, np.ndarray]:
+    """Where a task's reward went non-finite with finite parameters (an overflow that
+    the step's own check cannot see: the parameters stay where they are from then on),
+    its score is its last finite one, the score of its last finite reward, and the task
+    counts as diverged from there; a non-finite step itself is never taken
+    (`maml.finite_step`). Scores [N, K] over the K scored step counts; `history` holds
+    them by metric and "diverged" [N, K] bool (a step not taken by then)."""
+    bad = np.zeros_like(history["diverged"])
+    for k in metrics:
+        x = history[k]
+        finite = np.isfinite(x)
+        if finite.all():
+            continue
+        bad |= ~finite
+        # Index of the last finite column at or before each column (-1: none yet).
+        last = np.maximum.accumulate(np.where(finite, np.arange(x.shape[1]), -1), axis=1)
+        filled = np.take_along_axis(x, np.maximum(last, 0), axis=1)
+        history[k] = np.where(last >= 0, filled, np.nan)
+    history["diverged"] = history["diverged"] | bad
+    return history

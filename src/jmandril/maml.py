@@ -16,6 +16,7 @@ The MaxEnt loss of one environment is written as E_{s_0 ~ start}[V_0(s_0)] - <r,
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import chex
@@ -58,6 +59,19 @@ def inner_sgd(lr: float) -> optax.GradientTransformation:
     """The inner rule as an optax transform: plain SGD at `lr` (stateless). Meta-test
     adaptation uses it too."""
     return optax.sgd(lr)
+
+
+def finite_step(tx: optax.GradientTransformation, grads, opt_state, params):
+    """One optimiser step, taken only where the gradient and the new parameters are all
+    finite; else the parameters and optimiser state stay as they were (the divergence
+    rule of every meta-test adaptation, docs/protocol.md rule 8). Returns (params,
+    opt_state, taken: a bool scalar)."""
+    updates, new_state = tx.update(grads, opt_state, params)
+    new = optax.apply_updates(params, updates)
+    ok = jnp.all(jnp.array([jnp.isfinite(leaf).all() for leaf in
+                            jax.tree_util.tree_leaves((grads, new))]))
+    keep = functools.partial(jax.tree_util.tree_map, lambda a, b: jnp.where(ok, a, b))
+    return keep(new, params), keep(new_state, opt_state), ok
 
 
 def demo_target(mdp: TabularMDP, inputs: chex.ArrayTree, states: jax.Array,
@@ -169,6 +183,7 @@ __all__ = [
     "irl_loss",
     "adapt",
     "inner_sgd",
+    "finite_step",
     "meta_loss",
     "batch_meta_loss",
 ]

@@ -398,28 +398,8 @@ def adapt_and_score(
         resume["state"] = {"rule": rule, "t": at[-1], "scored": list(at),
                            "carry": (params, opt_state, diverged),
                            "history": {k: list(v) for k, v in history.items()}}
-    return _last_finite({k: np.stack(v, axis=1) for k, v in history.items()}, metrics)
-
-
-def _last_finite(history: dict[str, np.ndarray], metrics) -> dict[str, np.ndarray]:
-    """Where a task's reward went non-finite with finite parameters (an overflow that
-    the step's own check cannot see: the parameters stay where they are from then on),
-    its score is its last finite one, the score of its last finite reward, and the task
-    counts as diverged from there; a non-finite step itself is never taken
-    (`one_step`). Scores [N, K] over the K scored step counts."""
-    bad = np.zeros_like(history["diverged"])
-    for k in metrics:
-        x = history[k]
-        finite = np.isfinite(x)
-        if finite.all():
-            continue
-        bad |= ~finite
-        # Index of the last finite column at or before each column (-1: none yet).
-        last = np.maximum.accumulate(np.where(finite, np.arange(x.shape[1]), -1), axis=1)
-        filled = np.take_along_axis(x, np.maximum(last, 0), axis=1)
-        history[k] = np.where(last >= 0, filled, np.nan)
-    history["diverged"] = history["diverged"] | bad
-    return history
+    return family.last_finite({k: np.stack(v, axis=1) for k, v in history.items()},
+                              metrics)
 
 
 ADAPT_STARTS = ("demos", "init")
@@ -479,12 +459,8 @@ def _compiled(method: str, cfg: Config, optimizer: str,
         tx = make_tx(lr)
         p, s, t, bad = x
         g = jax.grad(maml.irl_loss)(p, mdp, fn, t)
-        upd, s_new = tx.update(g, s, p)
-        p_new = optax.apply_updates(p, upd)
-        ok = jnp.all(jnp.array([jnp.isfinite(leaf).all() for leaf in
-                                jax.tree_util.tree_leaves((g, p_new))]))
-        keep = functools.partial(jax.tree_util.tree_map, lambda a, b: jnp.where(ok, a, b))
-        return keep(p_new, p), keep(s_new, s), bad | ~ok
+        p, s, ok = maml.finite_step(tx, g, s, p)
+        return p, s, bad | ~ok
 
     step_tasks = per_task(one_step)
 
