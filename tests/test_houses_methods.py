@@ -258,14 +258,31 @@ def test_a_doubled_irl_cap_continues_from_the_last_one_with_the_same_numbers(
         seed=1)["success"])
 
 
-def test_a_diverged_reward_or_policy_counts_as_failure(tiny_data):
+def test_a_diverged_adaptation_keeps_its_last_finite_score_and_counts_as_diverged(tiny_data):
     data = M.to_device(M.load_fields(tiny_data, "test"))
     row = jax.tree_util.tree_map(lambda x: x[0], data)
     goal = row.success.astype(jnp.float32)  # the true reward: the goal is worth 1
     assert float(M.reward_success(row, goal)) > 0.5
-    assert float(M.reward_success(row, goal.at[0].set(jnp.nan))) == 0.0
+    # A non-finite reward or logits has no optimal policy (argmax over NaN would take
+    # action 0 and score it): NaN, which the adaptation replaces by its last finite score.
+    assert np.isnan(float(M.reward_success(row, goal.at[0].set(jnp.nan))))
     logits = jnp.zeros(row.next_state.shape)  # [S, A]
-    assert float(M.policy_success(row, logits.at[0, 0].set(jnp.inf))) == 0.0
+    assert np.isnan(float(M.policy_success(row, logits.at[0, 0].set(jnp.inf))))
+    cfg = M._with_step_cap("mandril", _cfg(), 4)
+    two = M.load_eval(tiny_data, "test", cfg, limit=2)
+    params = M.init_params("mandril", cfg, jax.random.key(0))
+    for method, lr in (("mandril", 1e12), ("bc", 1e12)):
+        out = M.adapt(method, M._with_step_cap(method, cfg, 4), params, two, num_demos=2,
+                      lr=lr, seed=0)
+        success, diverged = out["success"], out["diverged"]
+        assert np.isfinite(success).all() and diverged.any(), method  # the case exists
+        for s, d in zip(success, diverged, strict=True):
+            if d.any():  # from its first diverged step on, the last finite score
+                first = int(np.argmax(d))
+                assert first >= 1 and (s[first:] == s[first - 1]).all(), (method, s, d)
+                assert d[first:].all()
+    calm = M.adapt("mandril", cfg, params, two, num_demos=2, lr=1e-3, seed=0)
+    assert not calm["diverged"].any()
 
 
 def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):

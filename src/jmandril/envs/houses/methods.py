@@ -251,14 +251,15 @@ def _row(split: HouseSplit, i: int) -> HouseSplit:
 
 def _unless_diverged(x: jax.Array, success: jax.Array) -> jax.Array:
     # A non-finite reward or logit (a diverged adaptation) has no optimal policy;
-    # argmax over NaN would silently take action 0 and score it. It counts as failure.
-    return jnp.where(jnp.isfinite(x).all(), success, 0.0)
+    # argmax over NaN would silently take action 0 and score it. It scores NaN, which
+    # the adaptation replaces by its last finite score (`family.last_finite`).
+    return jnp.where(jnp.isfinite(x).all(), success, jnp.nan)
 
 
 @jax.jit
 def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
     """Success rate of the hard-optimal policy of `reward` [S] in the environment
-    (0 for a non-finite reward)."""
+    (NaN for a non-finite reward)."""
     mdp = env_mdp(row)
     _, log_pi = planning.hard_value_iteration(mdp, reward)
     return _unless_diverged(reward, task_lib.success_rate(mdp, row.success, log_pi))
@@ -272,7 +273,7 @@ def _greedy(logits: jax.Array) -> jax.Array:
 
 @jax.jit
 def policy_success(row: HouseSplit, logits: jax.Array) -> jax.Array:
-    """Success rate of the greedy policy of logits [S, A] (0 for non-finite logits)."""
+    """Success rate of the greedy policy of logits [S, A] (NaN for non-finite logits)."""
     mdp = env_mdp(row)
     return _unless_diverged(logits, task_lib.success_rate(mdp, row.success, _greedy(logits)))
 
@@ -311,6 +312,15 @@ def _irl_step(params, opt_state, row, lr, *, num_demos, momentum):
 
 
 @jax.jit
+def _finite_or_old(new, old):
+    """(new, True) where every leaf of `new` (parameters, optimiser state) is finite,
+    else (old, False): a non-finite step is not taken (docs/protocol.md rule 8). Its own
+    program, so that the step's arithmetic compiles as it did without the check."""
+    ok = jnp.all(jnp.array([jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(new)]))
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old), ok
+
+
+@jax.jit
 def _reward_success_of(params, row):
     return reward_success(row, reward_fn(params, row.code))
 
@@ -322,11 +332,24 @@ def _wanted_steps(score_steps, total: int) -> list[int]:
     return wanted
 
 
+def _finite_scores(scored: dict, taken: dict, wanted: list[int]):
+    """Success [K] and diverged [K] at the wanted steps by the divergence rule
+    (docs/protocol.md rule 8): a step that was not taken, or a score that is not
+    finite, marks the environment diverged from there; a non-finite score is replaced
+    by the last finite one (failure, 0, where there is none)."""
+    success = np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)[None]
+    skipped = np.cumsum([0] + [not bool(taken[k]) for k in range(1, max(wanted) + 1)]) > 0
+    out = family.last_finite({"success": success,
+                              "diverged": skipped[np.asarray(wanted)][None]}, ("success",))
+    return np.nan_to_num(out["success"][0], nan=0.0), out["diverged"][0]
+
+
 def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
-              score_steps=None, resume: dict | None = None) -> np.ndarray:
+              score_steps=None, resume: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """MaxEnt IRL on one environment's demos from `params`; [steps + 1] success rates
     of the hard-optimal policy after 0..steps updates, or after each of `score_steps`
-    only (the others are not computed).
+    only (the others are not computed), and [same] whether the adaptation has diverged
+    by then (a non-finite step is not taken; `_finite_scores`).
 
     resume: a dict kept for this environment, start and rule across calls with more
     steps (`Scoring.adapt`): a call continues from the state the last one left there,
@@ -338,27 +361,28 @@ def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
                              or not {k for k in wanted if k <= kept["t"]} <= set(kept["scored"])):
         kept = None  # made for another call: start again
     if kept is not None:
-        t0, params, state, scored = kept["t"] + 1, kept["params"], kept["opt_state"], dict(
-            kept["scored"])
+        t0, params, state = kept["t"] + 1, kept["params"], kept["opt_state"]
+        scored, taken = dict(kept["scored"]), dict(kept["taken"])
     else:
-        t0, state = 1, rule.optimizer().init(params)
+        t0, state, taken = 1, rule.optimizer().init(params), {}
         scored = {0: _reward_success_of(params, row)} if 0 in wanted else {}
     for k in range(t0, rule.steps + 1):
-        params, state = _irl_step(params, state, row, jnp.float32(rule.lr),
-                                  num_demos=num_demos, momentum=rule.momentum)
+        new = _irl_step(params, state, row, jnp.float32(rule.lr), num_demos=num_demos,
+                        momentum=rule.momentum)
+        (params, state), taken[k] = _finite_or_old(new, (params, state))
         if k in wanted:
             scored[k] = _reward_success_of(params, row)
     if resume is not None:
         resume["state"] = {"rule": key, "t": rule.steps, "params": params,
-                           "opt_state": state, "scored": scored}
-    return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
+                           "opt_state": state, "scored": scored, "taken": taken}
+    return _finite_scores(scored, taken, wanted)
 
 
 def validate(method: str, cfg: Config, params, val: HouseSplit) -> float:
     """1 - mean success after the meta-trained adaptation (`inner_steps` SGD at inner_lr
     on `train_demos` demos) over the validation environments; lower is better."""
     rule = Rule(cfg.inner_steps, cfg.inner_lr)
-    rates = [adapt_irl(params, _row(val, i), rule, cfg.train_demos)[-1]
+    rates = [adapt_irl(params, _row(val, i), rule, cfg.train_demos)[0][-1]
              for i in range(val.num_envs)]
     return float(1.0 - np.mean(rates))
 
@@ -395,10 +419,12 @@ def _policy_success_of(params, row):
 
 
 def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: float,
-          dagger_rounds: int = 0, dagger_steps: int = 0, score_steps=None) -> np.ndarray:
+          dagger_rounds: int = 0, dagger_steps: int = 0,
+          score_steps=None) -> tuple[np.ndarray, np.ndarray]:
     """BC (dagger_rounds = 0) or DAgger on one environment: the greedy policy's success
     after 0 .. steps + dagger_rounds * dagger_steps Adam steps, [total + 1], or after
-    each of `score_steps` only (the same values; the others are not computed).
+    each of `score_steps` only (the same values; the others are not computed), and
+    whether it has diverged by then (as `adapt_irl`'s).
 
     The data set is fixed-size (demos, then one rollout per round, masked until
     filled) so that every update runs one compiled step. DAgger's rounds follow the
@@ -417,6 +443,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     opt_state = tx.init(params)
     wanted = _wanted_steps(score_steps, steps + dagger_rounds * dagger_steps)
     scored = {}  # step -> success, at the wanted steps only (each costs a forward pass)
+    taken = {}  # step -> whether it was taken (`maml.finite_step`)
     done = 0
 
     def score(params, k):
@@ -429,8 +456,8 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
         nonlocal done
         s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
         for _ in range(n):
-            params, opt_state = _bc_step(params, opt_state, s, a, w, row.code,
-                                         jnp.float32(lr))
+            new = _bc_step(params, opt_state, s, a, w, row.code, jnp.float32(lr))
+            (params, opt_state), taken[done + 1] = _finite_or_old(new, (params, opt_state))
             done += 1
             score(params, done)
         return params, opt_state
@@ -441,7 +468,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
         lo = (num_demos + r) * T
         states[lo:lo + T], actions[lo:lo + T], weight[lo:lo + T] = visited, labels, 1.0
         params, opt_state = fit(params, opt_state, dagger_steps)
-    return np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)
+    return _finite_scores(scored, taken, wanted)
 
 
 # ---- The scoring protocol (`family.Scoring`) --------------------------------------
@@ -473,7 +500,8 @@ def _rates(method: str, cfg: Config) -> list[float]:
 def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int, lr: float,
           score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False,
           resume: dict | None = None):
-    """Each environment's success after adapting on its demos, {"success": [N, K]}.
+    """Each environment's success after adapting on its demos, {"success": [N, K],
+    "diverged": [N, K]} (the divergence rule: `_finite_scores`).
 
     mandril / pretrain adapt `params` by `adapt_steps` of SGD at `lr`; scratch adapts a
     Glorot init by `scratch_steps` of SGD with momentum; bc / dagger fit a policy by
@@ -512,7 +540,8 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
         else:
             raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
         curves.append(curve)
-    return {"success": np.stack(curves)}
+    return {"success": np.stack([c[0] for c in curves]),
+            "diverged": np.stack([c[1] for c in curves])}
 
 
 def references(data_dir: str, split: str, data: HouseSplit) -> dict[str, np.ndarray]:
