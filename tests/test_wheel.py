@@ -1,5 +1,5 @@
-"""The wheel installs into a clean venv and runs from a directory outside the checkout:
-its configs ship as package data."""
+"""The wheel installs into a venv that already has the newest jax and flax, keeps them,
+and runs from a directory outside the checkout: its configs ship as package data."""
 
 import json
 import os
@@ -25,7 +25,14 @@ def test_the_wheel_installs_in_a_clean_venv_and_trains_from_any_directory(tmp_pa
           str(ROOT)], cwd=tmp_path)
     (wheel,) = dist.glob("jmandril-*.whl")
     _run([sys.executable, "-m", "venv", str(venv)], cwd=tmp_path)
-    _run([str(venv / "bin" / "pip"), "install", "--quiet", str(wheel)], cwd=tmp_path)
+    # A user's environment with the newest jax and flax first: installing jmandril keeps
+    # them (its requirements are ranges, not pins).
+    pip, py = str(venv / "bin" / "pip"), str(venv / "bin" / "python")
+    _run([pip, "install", "--quiet", "jax", "flax"], cwd=tmp_path)
+    versions = [py, "-c", "import jax, flax; print(jax.__version__, flax.__version__)"]
+    theirs = _run(versions, cwd=tmp_path)
+    _run([pip, "install", "--quiet", str(wheel)], cwd=tmp_path)
+    assert _run(versions, cwd=tmp_path) == theirs, "installing jmandril changed jax or flax"
     work.mkdir()
     # Nothing of the checkout on the path: the installed package and its data only.
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
