@@ -77,7 +77,7 @@ def test_the_packaged_example_shows_mandril_beating_scratch_at_one_demo(tmp_path
     assert results["demos"] == [1] and set(results["cells"]) == {"mandril/1", "scratch/1"}
     m, s = results["cells"]["mandril/1"], results["cells"]["scratch/1"]
     diff = np.asarray(m["tasks"]) - np.asarray(s["tasks"])
-    low, _ = mod._bootstrap(diff)
+    low, _ = mod.bootstrap_interval(diff)
     assert low > 0, (m["mean"], s["mean"], low)  # paired over the same 15 test tasks
     assert "| 1 |" in mod.table(results) and "| 5 |" not in mod.table(results)
 

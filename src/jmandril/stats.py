@@ -37,4 +37,15 @@ def interval(x, *, reps: int = BOOT_REPS) -> tuple[float, float, float]:
     return float(x.mean()), float(low), float(high)
 
 
-__all__ = ["BOOT_REPS", "mean_ci", "interval"]
+def bootstrap_interval(x, *, reps: int = BOOT_REPS) -> tuple[float, float]:
+    """The 95% percentile-bootstrap interval (low, high) of the mean of scores x [N]
+    (tasks resampled; the generator seeded at 0): for bounded scores such as success
+    rates, where the normal interval can leave [0, 1]."""
+    x = np.asarray(x, np.float64)
+    if x.ndim != 1 or not x.size:
+        raise ValueError(f"bootstrap_interval takes scores [N], got shape {x.shape}.")
+    means = np.random.default_rng(0).choice(x, (reps, len(x))).mean(1)
+    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+__all__ = ["BOOT_REPS", "mean_ci", "interval", "bootstrap_interval"]

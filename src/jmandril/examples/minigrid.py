@@ -36,6 +36,7 @@ from flax import linen as nn
 from jmandril import planning, prior
 from jmandril.envs import gym as G
 from jmandril.io import atomic_path, require, write_text
+from jmandril.stats import bootstrap_interval
 from jmandril.tuning import next_rate
 
 SIZE = 7  # the room with its walls
@@ -295,7 +296,7 @@ def main(argv=None) -> int:
 
             lr, steps_n, at_limit, tried = pick(validate, lrs, steps)
             col = curves(method, test, n, lr, steps_n, p, net, jax.random.key(2))[:, -1]
-            lo, hi = _bootstrap(col)
+            lo, hi = bootstrap_interval(col)
             results["cells"][f"{method}/{n}"] = {"lr": lr, "steps": steps_n[-1],
                                                  "mean": float(col.mean()), "ci": [lo, hi],
                                                  "tasks": col.tolist(), "lrs_tried": tried,
@@ -305,7 +306,7 @@ def main(argv=None) -> int:
                   f"{col.mean():.3f} [{lo:.3f}, {hi:.3f}]", flush=True)
     prior_col = np.array([success(t["scored"][0], t["scored"][2],
                                   _reward(net, p.params, t["scored"][1])) for t in test])
-    results["prior"] = {"mean": float(prior_col.mean()), "ci": list(_bootstrap(prior_col))}
+    results["prior"] = {"mean": float(prior_col.mean()), "ci": list(bootstrap_interval(prior_col))}
     expert = np.array([success(t["scored"][0], t["scored"][2], t["scored"][2]) for t in test])
     results["expert"] = {"mean": float(expert.mean())}  # the true reward's own success
     results["losses"] = p.losses.tolist()
@@ -328,7 +329,7 @@ def table(results: dict) -> str:
     for n in results.get("demos", DEMOS):
         m, sc = results["cells"][f"mandril/{n}"], results["cells"][f"scratch/{n}"]
         diff = np.asarray(m["tasks"]) - np.asarray(sc["tasks"])
-        lo, hi = _bootstrap(diff)
+        lo, hi = bootstrap_interval(diff)
         cell = lambda c: (f"{c['mean']:.3f} [{c['ci'][0]:.3f}, {c['ci'][1]:.3f}] "  # noqa: E731
                           f"({c['lr']:g}, {c['steps']}{', at the limit' * c.get('at_limit', 0)})")
         rows.append(f"| {n} | {cell(m)} | {cell(sc)} | {diff.mean():+.3f} [{lo:+.3f}, "
@@ -338,12 +339,6 @@ def table(results: dict) -> str:
                 f"{pr['ci'][1]:.3f}] | | |")
     rows.append(f"| (true reward) | {results['expert']['mean']:.3f} | | |")
     return "\n".join(rows)
-
-
-def _bootstrap(x: np.ndarray, reps: int = 10_000) -> tuple[float, float]:
-    rng = np.random.default_rng(0)
-    means = rng.choice(x, (reps, len(x))).mean(1)
-    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
 def _plot(results: dict, path: Path) -> None:
