@@ -243,3 +243,31 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
         unpack_dir(evil, tmp_path / "y")
     assert not (tmp_path / "escape").exists() and not (tmp_path / "y").exists()
 
+
+
+def test_a_longer_run_continues_a_finished_shorter_one_with_the_same_numbers(
+        data_dir, tmp_path):
+    from jmandril import train as train_lib
+
+    short = tiny_cfg(meta_steps=4, eval_every=2, checkpoint_every=3)
+    full = short.replace(meta_steps=8, patience=4)
+    kw = dict(data_dir=str(data_dir), config_name="", progress=False)
+    experiment._train_one("mandril", short, tmp_path / "r1", **kw)
+    warm = experiment._train_one("mandril", full, tmp_path / "r2", **kw,
+                                 start_from=str(tmp_path / "r1"))
+    cold = experiment._train_one("mandril", full, tmp_path / "cold", **kw)
+    rows = {name: (tmp_path / name / "metrics.jsonl").read_text() for name in ("r2", "cold")}
+    assert rows["r2"] == rows["cold"] and len(rows["cold"].splitlines()) == 8
+    assert {k: v for k, v in warm.items() if k != "seconds"} == {
+        k: v for k, v in cold.items() if k != "seconds"}
+    for which in ("best", "latest"):
+        a, b = (train_lib.load_params(str(tmp_path / n), which)[2] for n in ("r2", "cold"))
+        assert all((x == y).all() for x, y in zip(leaves(a), leaves(b), strict=True))
+    # Not a shorter run of the same training: another rate, or one that stopped, or
+    # whose last step is no validation step of the longer run, is not continued.
+    other = full.replace(outer_lr=0.02)
+    assert experiment._warm_start(tmp_path / "r1", tmp_path / "x", other) == 0
+    assert experiment._warm_start(tmp_path / "r1", tmp_path / "x",
+                                  full.replace(eval_every=3)) == 0
+    assert experiment._warm_start(tmp_path / "cold", tmp_path / "x", full) == 0  # as long
+    assert not (tmp_path / "x").exists()

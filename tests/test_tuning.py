@@ -2,6 +2,7 @@
 candidates train at which rung, the edge extension, the pick, and the kept records."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -10,7 +11,10 @@ from jmandril import config, tuning
 
 def _fake_train(scores: dict, calls: list):
     """A train_fn whose best validation score is scores[(inner_lr, outer_lr, rung steps)]."""
-    def train_fn(cfg, run_dir):
+    def train_fn(cfg, run_dir, start_from=None):
+        # Rung 2 is offered the candidate's rung-1 run to continue.
+        assert (start_from is None) == (Path(run_dir).name[:2] == "r1"), (run_dir, start_from)
+        assert start_from is None or Path(start_from).name == "r1" + Path(run_dir).name[2:]
         calls.append((cfg.inner_lr, cfg.outer_lr, cfg.meta_steps, cfg.patience, run_dir))
         return {"best_val_evd_test_hard": scores(cfg), "best_step": cfg.meta_steps,
                 "finished_step": cfg.meta_steps, "seconds": 0.0}

@@ -96,11 +96,52 @@ def _packed_finished(pack: Path) -> bool:
         return False  # damaged: pack it again
 
 
+BUDGET_KEYS = ("meta_steps", "patience")  # what a longer run of the same training changes
+
+
+def _warm_start(src: Path, run: Path, cfg: Config) -> int:
+    """Seeds `run` with `src`, a finished shorter run of the same training (its config
+    differs from `cfg` in BUDGET_KEYS only, it ran its whole budget without diverging,
+    and it validated at its last step as `cfg` would): its checkpoints and logs are
+    copied, so that `run` resumes from `src`'s last step. The steps are the same either
+    way (a resume is bitwise an uninterrupted run); tuning's rung 2 thus does not train
+    rung 1's steps again. Returns the step `run` goes on from, or 0 (nothing done) where
+    `src` is not such a run."""
+    try:
+        meta = json.loads((src / "run.json").read_text())
+        summary = json.loads((src / "summary.json").read_text())
+    except (OSError, ValueError):
+        return 0
+    theirs = {k: v for k, v in meta.get("config", {}).items() if k not in BUDGET_KEYS}
+    ours = {k: v for k, v in json.loads(json.dumps(cfg.to_json())).items()
+            if k not in BUDGET_KEYS}
+    end = summary.get("finished_step")
+    latest = src / "checkpoints" / "latest" / str(end)
+    if (theirs != ours or summary.get("diverged_at") or summary.get("stopped_early")
+            or end != meta["config"].get("meta_steps") or not end or end % cfg.eval_every
+            or end >= cfg.meta_steps or not latest.is_dir() or run.exists()):
+        return 0
+    from jmandril.io import atomic_dir
+
+    with atomic_dir(run) as tmp:
+        for entry in ("checkpoints", "metrics.jsonl", "tb"):
+            if (src / entry).is_dir():
+                shutil.copytree(src / entry, tmp / entry)
+            elif (src / entry).is_file():
+                shutil.copy2(src / entry, tmp / entry)
+        write_json(tmp / "run.json", {**meta, "config": cfg.to_json()})
+    return end
+
+
 def _train_one(method, cfg, run: Path, data_dir, config_name, progress,
-               carry: Carry | None = None):
+               carry: Carry | None = None, start_from: str | None = None):
     from jmandril import train as train_lib
     from jmandril.io import unpack_dir
 
+    if start_from is not None and not (run / "run.json").is_file():
+        step = _warm_start(Path(start_from), run, cfg)
+        if step and progress:
+            print(f"{run}: continues {start_from} from its step {step}", flush=True)
     packed = None if carry is None else carry.path(run)
     if packed is not None and packed.is_file() and not (run / "run.json").is_file():
         if run.exists() and not any(run.iterdir()):
@@ -210,8 +251,10 @@ def tune_runs(base: Config, specs: list[RunSpec], grids: dict[str, dict], *, dat
 
 
 def _train_at(method: str, cfg: Config, run: str, *, data_dir: str, config_name: str,
-              progress: bool, carry: Carry | None = None) -> dict:
-    return _train_one(method, cfg, Path(run), data_dir, config_name, progress, carry)
+              progress: bool, carry: Carry | None = None,
+              start_from: str | None = None) -> dict:
+    return _train_one(method, cfg, Path(run), data_dir, config_name, progress, carry,
+                      start_from)
 
 
 def check_tuning(tuning: dict, specs: list[RunSpec], first: int, source: str) -> dict:

@@ -103,8 +103,8 @@ def extend_edges(scores: dict[Candidate, float], order: list[Candidate],
 
 
 def _record(keep: Path, run_name: str, rung: int, cand: Candidate, cfg: Config,
-            train_fn: Callable[[Config, str], dict], run_dir: Path, val_key: str,
-            code_version: str) -> dict:
+            train_fn: Callable[..., dict], run_dir: Path, val_key: str,
+            code_version: str, start_from: Path | None = None) -> dict:
     """A candidate's record at a rung: kept, or trained now and kept."""
     from jmandril.train import training_differences
 
@@ -121,7 +121,8 @@ def _record(keep: Path, run_name: str, rung: int, cand: Candidate, cfg: Config,
             raise ValueError(f"{path} was made with another config ({'; '.join(differ)}); "
                              "remove it (or the directory) to tune again.")
         return kept
-    summary = train_fn(cfg, str(run_dir))
+    summary = train_fn(cfg, str(run_dir)) if start_from is None else train_fn(
+        cfg, str(run_dir), start_from=str(start_from))
     record = {"candidate": cand.as_dict(), "rung": rung, "config": want,
               "val_key": val_key, "best_val": float(summary[f"best_{val_key}"]),
               "best_step": summary.get("best_step"),
@@ -144,7 +145,8 @@ def successive_halving(
         rung 1 trains `base.tune_rung_steps` steps with no early stop).
       keep: where the candidates' records are kept (KEEP/RUN_NAME/rN-CANDIDATE.json).
       out: where the candidates are trained (OUT/RUN_NAME/rN-CANDIDATE).
-      train_fn: (cfg, run_dir) -> the training summary (`train.train`'s).
+      train_fn: (cfg, run_dir[, start_from=]) -> the training summary (`train.train`'s);
+        rung 2 passes `start_from`, the candidate's rung-1 run, which it may continue.
       code_version: recorded with each record (the code that trained it).
 
     Returns:
@@ -164,8 +166,10 @@ def successive_halving(
                                    source=f"{run_name} {cand.name}")
         if progress:
             print(f"tuning {run_name}: rung {n}, {cand.name}", flush=True)
+        # Rung 2 may continue rung 1's run of the candidate (the same first steps).
         return _record(keep_dir, run_name, n, cand, cfg, train_fn,
-                       out_dir / f"r{n}-{cand.name}", val_key, code_version)
+                       out_dir / f"r{n}-{cand.name}", val_key, code_version,
+                       out_dir / f"r1-{cand.name}" if n == 2 else None)
 
     scores1 = {}
     for cand in order:
