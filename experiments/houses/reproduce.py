@@ -24,7 +24,7 @@ from jmandril import config as config_lib
 from jmandril import experiment, report
 from jmandril.envs.houses import dataset
 from jmandril.envs.houses import methods as M
-from jmandril.io import atomic_path, check_output, enable_compile_cache, write_json, write_text
+from jmandril.io import check_output, enable_compile_cache, write_json, write_text
 
 PAPER = {  # Table 5 (appendix D): success %, TEST / UNSEEN HOUSES x PICK / NAV / TOTAL
     "dagger": (1.0, 12.8, 7.5, 7.4, 15.5, 11.8),
@@ -118,9 +118,9 @@ def main(argv=None) -> int:
     curves = report.houses_curves(per_seed)
     paired = report.houses_paired(per_seed, list(M.METHODS))
     headline = report.houses_json(per_seed, tab, paired, curves)
-    chosen = _picked(per_seed, "chosen_steps")
+    chosen = report.houses_picked(per_seed, "chosen_steps")
     rates = {seed: {m: f"{lr:.3g}" for m, lr in by.items()}
-             for seed, by in _picked(per_seed, "chosen_lr").items()}
+             for seed, by in report.houses_picked(per_seed, "chosen_lr").items()}
     seconds = time.perf_counter() - t0
     write_json(out / "results.json", {
         "config": cfg.to_json(), "config_name": args.config, "data": str(Path(args.data)),
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
         "eval_envs": {s: len(per_seed[0]["reference_tasks"][s]["expert"])
                       for s in report.HOUSES_SPLITS},
         "table": tab, "paired": paired, "headline": headline, "chosen_steps": chosen,
-        "chosen_lr": _picked(per_seed, "chosen_lr"),
+        "chosen_lr": report.houses_picked(per_seed, "chosen_lr"),
         "success_by_adaptation_step": curves,
         "paper": {m: dict(zip([f"{s}/{g}" for s in report.HOUSES_SPLITS
                                for g in report.GROUPS], v, strict=True))
@@ -147,109 +147,19 @@ def main(argv=None) -> int:
     print("paper (Table 5): MandRIL", PAPER["mandril"], "DAgger", PAPER["dagger"])
     for m, by_split in paired.items():
         print(f"  MandRIL minus {report.HOUSES_NAMES[m]}: " + "; ".join(
-            f"{report.HOUSES_SPLITS[s]} {_diff(v)}" for s, v in by_split.items()))
+            f"{report.HOUSES_SPLITS[s]} {report.houses_diff(v)}" for s, v in by_split.items()))
     command = " ".join([".venv/bin/python experiments/houses/reproduce.py",
                         *(sys.argv[1:] if argv is None else argv)])
     if args.json:
         write_json(args.json, headline)
         print(f"wrote {args.json}")
     if args.page:
-        _write_page(Path(args.page), per_seed, md, curves, (chosen, rates), paired, out,
-                    command,
-                    every_env=args.eval_envs == 0, planned=list(cfg.seeds or (cfg.seed,)))
+        report.write_houses_page(Path(args.page), per_seed, md, curves, (chosen, rates),
+                                 paired, out, command, every_env=args.eval_envs == 0,
+                                 planned=list(cfg.seeds or (cfg.seed,)), paper=PAPER)
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0
-
-
-def _picked(per_seed: list[dict], key: str) -> dict:
-    """{seed: {method: its pick}} of `key` ("chosen_steps" / "chosen_lr") for every
-    method that picks (one demo count in Houses)."""
-    return {str(r["seed"]): {m: next(iter(per[key].values()))
-                             for m, per in r["methods"].items() if per["rates_tried"]}
-            for r in per_seed}
-
-
-def _diff(v: dict) -> str:
-    return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
-
-
-def _picks_table(steps: dict, rates: dict) -> str:
-    """A markdown table: a row per method, a column per seed, "rate, steps" in each."""
-    seeds = list(steps)
-    rows = [f"| method | {' | '.join(f'seed {s}' for s in seeds)} |",
-            "|---" * (len(seeds) + 1) + "|"]
-    for m in M.METHODS:
-        rows.append(f"| {report.HOUSES_NAMES[m]} | " + " | ".join(
-            f"{rates[s][m]}, {steps[s][m]} steps" for s in seeds) + " |")
-    return "\n".join(rows)
-
-
-def _write_page(page: Path, per_seed, md: str, curves: dict, chosen: tuple[dict, dict],
-                paired: dict, out: Path, command: str, every_env: bool,
-                planned: list[int]) -> None:
-    """The results page: its command, when and where, the table, the curves, the plots.
-    chosen: ({seed: {method: steps}}, {seed: {method: rate}})."""
-    page.parent.mkdir(parents=True, exist_ok=True)
-    measured = report.measured_text({
-        "seeds": [r["seed"] for r in per_seed], "measured": per_seed[0].get("measured", {}),
-        "code_version": per_seed[0].get("code_version"),
-        "measured_per_seed": [r.get("measured", {}) for r in per_seed],
-        "code_versions": [r.get("code_version") for r in per_seed]})
-    envs = {s: len(per_seed[0]["reference_tasks"][s]["expert"]) for s in report.HOUSES_SPLITS}
-    rows = ["| after steps | " + " | ".join(map(str, (0, 1, 2, 3, 5, 10, 20))) + " |",
-            "|---" * 8 + "|"]
-    for m, by_split in curves.items():
-        cells = [" / ".join(f"{by_split[s][k]:.0f}" if k in by_split[s] else "" for s in
-                            report.HOUSES_SPLITS) for k in (0, 1, 2, 3, 5, 10, 20)]
-        rows.append(f"| {report.HOUSES_NAMES[m]}, TEST / UNSEEN | " + " | ".join(cells) + " |")
-    paper = "\n".join(f"| *paper, {report.HOUSES_NAMES[m].split(' (')[0]} (Table 5, SUNCG)* | "
-                      + " | ".join(f"*{v}*" for v in vals) + " |" for m, vals in PAPER.items())
-    pair_rows = ["| method | " + " | ".join(report.HOUSES_SPLITS.values()) + " |",
-                 "|---" * (1 + len(report.HOUSES_SPLITS)) + "|"]
-    for m, by_split in paired.items():
-        pair_rows.append(f"| {report.HOUSES_NAMES[m]} | " + " | ".join(
-            _diff(by_split[s]) if s in by_split else "–" for s in report.HOUSES_SPLITS) + " |")
-    for name in ("houses_success.png", "houses_adaptation.png"):
-        with atomic_path(page.parent / name) as tmp:
-            tmp.write_bytes((out / name).read_bytes())
-    scope = " (all of them)" if every_env else " (the first of each split)"
-    missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
-    partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
-               f"{planned} are in; {missing} still to run.**\n\n" if missing else "")
-    how = ("a two-level bootstrap over seeds and environments" if len(per_seed) > 1 else
-           "one seed: the normal interval over environments, clipped to [0, 100]")
-    text = f"""# Houses results
-
-Regenerate this page: `{command}`.
-
-{partial}Measured {measured}; seeds
-{', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
-UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
-learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
-seeds ({how}), Table 5's layout; each method at the rate and step count
-picked on the validation houses, among the grids of [protocol.md](../protocol.md), widened
-where a pick sat at an edge (the picks are the last table).
-
-{md.rstrip()}
-{paper}
-
-MandRIL minus each method, TOTAL success (points), environment by environment:
-
-{chr(10).join(pair_rows)}
-
-TOTAL success against adaptation steps (mean over seeds and environments):
-
-{chr(10).join(rows)}
-
-![Houses success rates](houses_success.png)
-![Houses success against adaptation steps](houses_adaptation.png)
-
-Each method's step size and step count, picked on the validation houses, per seed:
-
-{_picks_table(*chosen)}
-"""
-    write_text(page, text)
 
 
 if __name__ == "__main__":

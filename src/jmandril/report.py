@@ -17,7 +17,7 @@ from jmandril import evaluate, plotting
 from jmandril import train as train_lib
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import methods
-from jmandril.io import write_text
+from jmandril.io import atomic_path, write_text
 
 TEST_SPLITS = methods.TEST_SPLITS
 
@@ -1309,3 +1309,94 @@ def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None 
     axes[-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     plotting.save_png(fig, path, dpi=120, footer=footer(per_seed))
+
+
+def houses_picked(per_seed: list[dict], key: str) -> dict:
+    """{seed: {method: its pick}} of `key` ("chosen_steps" / "chosen_lr") for every
+    method that picks (one demo count in Houses)."""
+    return {str(r["seed"]): {m: next(iter(per[key].values()))
+                             for m, per in r["methods"].items() if per["rates_tried"]}
+            for r in per_seed}
+
+
+def houses_diff(v: dict) -> str:
+    return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
+
+
+def _houses_picks_table(steps: dict, rates: dict) -> str:
+    """A markdown table: a row per method, a column per seed, "rate, steps" in each."""
+    seeds = list(steps)
+    rows = [f"| method | {' | '.join(f'seed {s}' for s in seeds)} |",
+            "|---" * (len(seeds) + 1) + "|"]
+    for m in [m for m in HOUSES_NAMES if m in next(iter(steps.values()), {})]:
+        rows.append(f"| {HOUSES_NAMES[m]} | " + " | ".join(
+            f"{rates[s][m]}, {steps[s][m]} steps" for s in seeds) + " |")
+    return "\n".join(rows)
+
+
+def write_houses_page(page: Path, per_seed, md: str, curves: dict,
+                      chosen: tuple[dict, dict], paired: dict, out: Path, command: str, *,
+                      every_env: bool, planned: list[int], paper: dict) -> None:
+    """The Houses results page: its command, when and where, the table, the curves, the
+    plots. chosen: ({seed: {method: steps}}, {seed: {method: rate}}); paper: Table 5's
+    success per method (TEST / UNSEEN x PICK / NAV / TOTAL)."""
+    page.parent.mkdir(parents=True, exist_ok=True)
+    measured = measured_text({
+        "seeds": [r["seed"] for r in per_seed], "measured": per_seed[0].get("measured", {}),
+        "code_version": per_seed[0].get("code_version"),
+        "measured_per_seed": [r.get("measured", {}) for r in per_seed],
+        "code_versions": [r.get("code_version") for r in per_seed]})
+    envs = {s: len(per_seed[0]["reference_tasks"][s]["expert"]) for s in HOUSES_SPLITS}
+    rows = ["| after steps | " + " | ".join(map(str, (0, 1, 2, 3, 5, 10, 20))) + " |",
+            "|---" * 8 + "|"]
+    for m, by_split in curves.items():
+        cells = [" / ".join(f"{by_split[s][k]:.0f}" if k in by_split[s] else "" for s in
+                            HOUSES_SPLITS) for k in (0, 1, 2, 3, 5, 10, 20)]
+        rows.append(f"| {HOUSES_NAMES[m]}, TEST / UNSEEN | " + " | ".join(cells) + " |")
+    paper = "\n".join(f"| *paper, {HOUSES_NAMES[m].split(' (')[0]} (Table 5, SUNCG)* | "
+                      + " | ".join(f"*{v}*" for v in vals) + " |" for m, vals in paper.items())
+    pair_rows = ["| method | " + " | ".join(HOUSES_SPLITS.values()) + " |",
+                 "|---" * (1 + len(HOUSES_SPLITS)) + "|"]
+    for m, by_split in paired.items():
+        pair_rows.append(f"| {HOUSES_NAMES[m]} | " + " | ".join(
+            houses_diff(by_split[s]) if s in by_split else "–" for s in HOUSES_SPLITS) + " |")
+    for name in ("houses_success.png", "houses_adaptation.png"):
+        with atomic_path(page.parent / name) as tmp:
+            tmp.write_bytes((out / name).read_bytes())
+    scope = " (all of them)" if every_env else " (the first of each split)"
+    missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
+    partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
+               f"{planned} are in; {missing} still to run.**\n\n" if missing else "")
+    how = ("a two-level bootstrap over seeds and environments" if len(per_seed) > 1 else
+           "one seed: the normal interval over environments, clipped to [0, 100]")
+    text = f"""# Houses results
+
+Regenerate this page: `{command}`.
+
+{partial}Measured {measured}; seeds
+{', '.join(str(r['seed']) for r in per_seed)}; {envs['test']} TEST and {envs['unseen']}
+UNSEEN HOUSES environments{scope}. Success rate (%) of the optimal policy of the
+learned reward (BC and DAgger: of the learned policy), mean [95% CI] over environments x
+seeds ({how}), Table 5's layout; each method at the rate and step count
+picked on the validation houses, among the grids of [protocol.md](../protocol.md), widened
+where a pick sat at an edge (the picks are the last table).
+
+{md.rstrip()}
+{paper}
+
+MandRIL minus each method, TOTAL success (points), environment by environment:
+
+{chr(10).join(pair_rows)}
+
+TOTAL success against adaptation steps (mean over seeds and environments):
+
+{chr(10).join(rows)}
+
+![Houses success rates](houses_success.png)
+![Houses success against adaptation steps](houses_adaptation.png)
+
+Each method's step size and step count, picked on the validation houses, per seed:
+
+{_houses_picks_table(*chosen)}
+"""
+    write_text(page, text)
