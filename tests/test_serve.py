@@ -106,6 +106,9 @@ def test_bad_requests_get_a_400_that_says_what_is_wrong(server, page):
     assert status == 400 and out["error"] == "the request body is not JSON."
     status, out = _request(server + f"/api/task?split={SPLIT}&index=-1")
     assert status == 400 and "index must be an int in [0, 3], got -1" in out["error"]
+    for text in ("--3", "3.0", "%EF%BC%93"):  # not decimal text: named as given
+        status, out = _request(server + f"/api/task?split={SPLIT}&index={text}")
+        assert status == 400 and "index must be an int in [0, 3], got '" in out["error"], text
     status, out = _request(server + "/nowhere")
     assert status == 404
     status, out = _request(server + "/api/adapt", {"split": SPLIT, "index": 0, "path": demo})

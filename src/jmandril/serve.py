@@ -19,6 +19,7 @@ without holding up the others. Each request logs one line on stderr.
 from __future__ import annotations
 
 import json
+import re
 import sys
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, HTTPServer, ThreadingHTTPServer
@@ -200,7 +201,7 @@ def _query_int(query: dict, name: str):
     """A query string's field as an int where it is decimal text, else as given (then
     `_int` names it)."""
     text = query.get(name)
-    if isinstance(text, str) and text.isascii() and text.lstrip("-").isdecimal():
+    if isinstance(text, str) and re.fullmatch(r"-?[0-9]+", text):
         return int(text)
     return text
 

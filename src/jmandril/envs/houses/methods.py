@@ -443,7 +443,7 @@ def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: fl
     opt_state = tx.init(params)
     wanted = _wanted_steps(score_steps, steps + dagger_rounds * dagger_steps)
     scored = {}  # step -> success, at the wanted steps only (each costs a forward pass)
-    taken = {}  # step -> whether it was taken (`maml.finite_step`)
+    taken = {}  # step -> whether it was taken (`_finite_or_old`)
     done = 0
 
     def score(params, k):
