@@ -12,6 +12,8 @@ import pytest
 from jmandril import config, evaluate, experiment, irl, plotting, report, train
 from jmandril.envs import spriteworld as sw
 from jmandril.envs.spriteworld import methods
+from jmandril.report import plots as report_plots
+from jmandril.report import tables as report_tables
 from spriteworld_helpers import fake_results, tiny_cfg, toy_family
 
 
@@ -138,7 +140,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
         report.per_task(results, "mandril", "test_new_sprites", 5)
     with pytest.raises(ValueError, match="unknown split"):
         report.per_task(results, "mandril", "meta_val", 2)
-    assert report._prior(results, "test_new_sprites", "test", "soft") == pytest.approx(prior)
+    assert report_tables._prior(results, "test_new_sprites", "test", "soft") == pytest.approx(prior)
     with pytest.raises(ValueError, match="unknown metric"):
         report.table(results, "evd_test")
     # Results written before the soft references existed still print, and say so.
@@ -157,7 +159,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     # Older results kept the prior as the step curve's first entry.
     for c in old["methods"]["mandril"]["splits"]["test_new_sprites"].values():
         c["curve_evd_test_soft"] = [c.pop("prior_evd_test_soft")[0], 99.0]
-    assert report._prior(old, "test_new_sprites", "test", "soft") == pytest.approx(prior)
+    assert report_tables._prior(old, "test_new_sprites", "test", "soft") == pytest.approx(prior)
     for per_method in old["methods"].values():
         for cells in per_method["splits"].values():
             for c in cells.values():
@@ -198,7 +200,7 @@ def test_evaluate_runs_writes_results_tables_and_plots(data_dir, tmp_path, capsy
     assert set(both["methods"]) == {f"mandril:{r}" for r in runs}
     first, second = (both["methods"][f"mandril:{r}"]["splits"] for r in runs)
     assert first == second == results["methods"]["mandril"]["splits"]
-    assert report._prior(both, "test_new_sprites", "test") is not None
+    assert report_tables._prior(both, "test_new_sprites", "test") is not None
     self_paired = report.paired_table(both, against=f"mandril:{runs[0]}").splitlines()[-1]
     assert self_paired.count("+0.00 [+0.00, +0.00]") == 2 and "*" not in self_paired
     # The command line pairs against the first MandRIL run when there are several, and
@@ -233,7 +235,7 @@ def test_the_reward_pictures_show_the_conditional_rewards_that_are_scored(data_d
         train.train(method, cfg, data_dir=str(data_dir), out=str(tmp_path / method),
                     progress=False)
     split = methods.to_device(sw.load_split(data_dir, "test_new_positions"))
-    name, reward_of = report._conditional_reward_fn(str(tmp_path / "democond"))
+    name, reward_of = report_plots._conditional_reward_fn(str(tmp_path / "democond"))
     reward = reward_of(split, 1, 2)
     _, _, params = train.load_params(str(tmp_path / "democond"), "best")
     scored = methods.adapt_and_score("democond", cfg, params, split, num_demos=2, steps=0,

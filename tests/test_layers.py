@@ -56,3 +56,17 @@ def test_no_module_imports_a_layer_above_it_and_envs_stay_apart():
     assert not bad, "\n".join(bad)
     # Every module sits in a layer.
     assert {_module(p).split(".")[0] for p in files} <= set(LEVEL)
+
+
+REPORT = ("results", "tables", "houses", "plots", "page")  # the report package, bottom to top
+
+
+def test_the_report_package_imports_only_its_lower_parts():
+    bad = []
+    for i, name in enumerate(REPORT):
+        for other in _imports(SRC / "report" / f"{name}.py"):
+            part = other.removeprefix("report.")
+            if other.startswith("report.") and REPORT.index(part) >= i:
+                bad.append(f"report.{name} imports {other}")
+    assert not bad, "\n".join(bad)
+    assert {p.stem for p in (SRC / "report").glob("*.py")} == {*REPORT, "__init__"}

@@ -7,6 +7,7 @@ import pytest
 
 from jmandril import evaluate, report
 from jmandril.envs.spriteworld import methods
+from jmandril.report import tables as report_tables
 from spriteworld_helpers import fake_results
 
 
@@ -172,7 +173,7 @@ def test_figures_name_their_seeds_dates_and_machines_and_show_the_headline_prior
             cell["prior_evd_test_hard"] = [99.0, 0.0]
     pooled["methods"] = {"mandril_demos": variant, **pooled["methods"]}
     split = next(iter(pooled["methods"]["mandril"]["splits"]))
-    assert report._prior(pooled, split, "test") == pytest.approx(10.0)
+    assert report_tables._prior(pooled, split, "test") == pytest.approx(10.0)
     # The footer reaches the picture: save_png is given it.
     report.plot(pooled, str(tmp_path / "evd.png"))
     assert footers == [report.footer(pooled)] and "training seeds 0, 1" in footers[0]
