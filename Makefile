@@ -51,9 +51,11 @@ reproduce: $(STAMP)
 # Protocol v2 (docs/protocol.md): the same experiment with every method tuned alike.
 # Its parts are kept in docs/results/spriteworld-seeds/v2; `make pack-v2` packs the runs
 # still needed (stop the training first) so that another machine resumes them.
+# Its page, docs/results/spriteworld-v2.md, gives v1's figures beside v2's in one table.
 V2 := --config cpu_v2 --keep docs/results/spriteworld-seeds/v2 --out runs/spriteworld-v2
 reproduce-v2: $(STAMP)
-	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) $(if $(SEEDS),--seeds $(SEEDS))
+	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) $(if $(SEEDS),--seeds $(SEEDS)) \
+		--page docs/results/spriteworld-v2.md --versus docs/results/spriteworld.json
 
 pack-v2: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --pack

@@ -237,6 +237,37 @@ def test_the_v2_headline_json_pairs_every_method_with_both_forms_and_keeps_picks
                                              rename={"mandril_expert": "mandril"}))
     assert {p["against"] for p in v1["paired"]} == {"mandril"}
     assert v1["headline_mandril"] == "mandril" and v1["picks"] == v1["training"] == []
+    # One table gives v1's figures beside v2's: v1's "mandril" is the expert form (its
+    # other form is a variant), each cell's mean [low, high] read off its own results.
+    earlier = []
+    for seed in (0, 1):
+        res = fake_results(seed, shift=5.0)
+        res["methods"]["mandril_demos"] = json.loads(json.dumps(res["methods"]["mandril_expert"]))
+        earlier.append(res)
+    v1 = report.headline(evaluate.pool_seeds(earlier, rename={"mandril_expert": "mandril"}))
+    assert "mandril_demos" in {c["method"] for c in v1["variants"]["cells"]}
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    report.write_page(tmp_path / "all" / "results.json", tmp_path / "docs" / "sw.md", "CMD",
+                      versus=tmp_path / "v1.json")
+    page = (tmp_path / "docs" / "sw.md").read_text()
+    rows = {tuple(r.split(" | ")[:2]): r for r in page.splitlines()
+            if r.startswith("| MandRIL") and r.count(" | ") == 5}
+    old = next(c for c in v1["cells"] if (c["method"], c["split"], c["demos"], c["metric"])
+               == ("mandril", "test_new_sprites", 2, "evd_test_hard"))
+    new = pooled["methods"]["mandril_expert"]["splits"]["test_new_sprites"]["2"]
+    row = rows["| MandRIL, D_tr = expert visitations", "2"].split(" | ")
+    assert row[4] == f"{old['mean']:.2f} [{old['ci_low']:.2f}, {old['ci_high']:.2f}]"
+    low, high = new["ci_evd_test_hard"]
+    assert row[5] == f"{new['evd_test_hard'][0]:.2f} [{low:.2f}, {high:.2f}] |"
+    assert ("| MandRIL, D_tr = sampled demos", "1") in rows and len(rows) == 4
+    # A file that is not a headline JSON is refused by name, before anything is written.
+    (tmp_path / "bad.json").write_text('{"cells": [{"method": "x"}]}')
+    for bad in ("bad.json", "missing.json"):
+        with pytest.raises(ValueError, match=f"{bad}: (cannot be read|the earlier results "
+                                             "are not a headline JSON)"):
+            report.write_page(tmp_path / "all" / "results.json", tmp_path / "d2" / "sw.md",
+                              "CMD", versus=tmp_path / bad)
+    assert not (tmp_path / "d2").exists()
 
 
 def test_the_training_curves_figure_draws_every_kept_curve(tmp_path):

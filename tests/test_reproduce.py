@@ -271,3 +271,27 @@ def test_a_longer_run_continues_a_finished_shorter_one_with_the_same_numbers(
                                   full.replace(eval_every=3)) == 0
     assert experiment._warm_start(tmp_path / "cold", tmp_path / "x", full) == 0  # as long
     assert not (tmp_path / "x").exists()
+
+
+def test_the_reproduce_commands_versus_table_is_checked_before_any_work(tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "spriteworld" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("sw_reproduce_versus", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    data = tmp_path / "data"  # not generated: each refusal comes before any work
+    (tmp_path / "bad.json").write_text("[1, 2")
+    for argv, says in (
+            (["--versus", str(tmp_path / "bad.json")], "--versus puts a table on the "
+                                                       "results page: give --page too."),
+            (["--versus", str(tmp_path / "bad.json"), "--page", str(tmp_path / "p.md")],
+             f"--versus {tmp_path / 'bad.json'}: is not readable JSON."),
+            (["--versus", str(tmp_path / "none.json"), "--page", str(tmp_path / "p.md")],
+             f"--versus {tmp_path / 'none.json'}: cannot be read (No such file")):
+        with pytest.raises(SystemExit) as exc:
+            mod.main(["--data", str(data), "--out", str(tmp_path / "out")] + argv)
+        message = str(exc.value)
+        assert message.startswith("spriteworld reproduce: error: " + says)
+        assert "\n" not in message
+    assert not data.exists() and not (tmp_path / "out").exists()

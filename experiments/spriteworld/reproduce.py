@@ -60,12 +60,21 @@ def main(argv=None) -> int:
     parser.add_argument("--page", default="", metavar="PAGE.md",
                         help="also write the results page (and its JSON) there, from "
                              "every seed in (e.g. docs/results/spriteworld.md)")
+    parser.add_argument("--versus", default="", metavar="EARLIER.json",
+                        help="with --page: an earlier protocol's headline JSON (v1's "
+                             "docs/results/spriteworld.json), given beside these results "
+                             "in one table")
     args = parser.parse_args(argv)
     enable_compile_cache()  # a resumed or repeated run loads what this one compiles
     try:
         return _run(args)
     except (ValueError, PermissionError) as err:  # DataError is a ValueError
         raise SystemExit(f"spriteworld reproduce: error: {err}") from None
+
+
+# `make reproduce-v2`'s --keep, --page, --versus and --config.
+V2_MADE = ("docs/results/spriteworld-seeds/v2", "docs/results/spriteworld-v2.md",
+           "docs/results/spriteworld.json", "cpu_v2")
 
 
 def _conditional_runs(results: dict) -> list[str]:
@@ -79,6 +88,13 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     if args.page:
         check_output(args.page, "file", "--page")
+    if args.versus:
+        if not args.page:
+            raise ValueError("--versus puts a table on the results page: give --page too.")
+        try:
+            report.read_headline(args.versus)
+        except ValueError as err:
+            raise ValueError(f"--versus {err}") from None
     if args.keep:
         check_output(args.keep, "dir", "--keep")
     if not Path(args.data).exists():
@@ -156,10 +172,13 @@ def _run(args) -> int:
     print(report.table(results, "evd_test_soft"))
     print(f"\nreproduce took {time.perf_counter() - t0:.0f} s; results and plots in {out}")
     if args.page:
-        made = ("docs/results/spriteworld-seeds", "docs/results/spriteworld.md")
-        command = "make reproduce" if (args.keep, args.page) == made else (
-            "python experiments/spriteworld/reproduce.py " + " ".join(sys.argv[1:]))
-        written = report.write_page(out / "results.json", args.page, command)
+        made = {("docs/results/spriteworld-seeds", "docs/results/spriteworld.md", "", "cpu"):
+                "make reproduce", V2_MADE: "make reproduce-v2"}
+        command = made.get((args.keep, args.page, args.versus, args.config),
+                           "python experiments/spriteworld/reproduce.py "
+                           + " ".join(sys.argv[1:]))
+        written = report.write_page(out / "results.json", args.page, command,
+                                    versus=args.versus or None)
         print("wrote " + ", ".join(map(str, written)))
     else:
         print(f"the results page: jmandril table {out} --page docs/results/spriteworld.md")

@@ -22,7 +22,13 @@ from jmandril.report.houses import (
     houses_picked,
     houses_table,
 )
-from jmandril.report.page import PLOTS, measured_text, write_houses_page, write_page
+from jmandril.report.page import (
+    PLOTS,
+    measured_text,
+    read_headline,
+    write_houses_page,
+    write_page,
+)
 from jmandril.report.plots import plot, plot_houses, plot_houses_curves, plot_rewards, plot_training
 from jmandril.report.results import (
     GROUPS,
@@ -51,6 +57,7 @@ from jmandril.report.tables import (
     picks,
     table,
     tails,
+    versus,
 )
 
 __all__ = [
@@ -61,5 +68,5 @@ __all__ = [
     "houses_markdown", "houses_paired", "houses_picked", "houses_table", "load_results",
     "mandril_forms", "measured_text", "meta_val_score", "paired_table", "per_task", "picks",
     "plot", "plot_houses", "plot_houses_curves", "plot_rewards", "plot_training",
-    "read_results", "table", "tails", "write_houses_page", "write_page",
+    "read_headline", "read_results", "table", "tails", "versus", "write_houses_page", "write_page",
 ]

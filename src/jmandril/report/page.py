@@ -23,6 +23,7 @@ from jmandril.report.tables import (
     table,
     tails,
 )
+from jmandril.report.tables import versus as versus_table
 
 PLOTS = {"evd_test_env.png": "Test-environment EVD (hard policy) against demonstrations",
          "evd_train_env.png": "Training-environment EVD (hard policy), the paper's Fig. 7",
@@ -31,13 +32,17 @@ PLOTS = {"evd_test_env.png": "Test-environment EVD (hard policy) against demonst
          "training.png": "Every trained run's training loss and validation curve"}
 
 
-def write_page(results_path: str | Path, page: str | Path, command: str) -> list[Path]:
+def write_page(results_path: str | Path, page: str | Path, command: str, *,
+               versus: str | Path | None = None) -> list[Path]:
     """Writes a SpriteWorld results page (markdown) from a results.json, with the
     command that regenerates it at its top, and copies the results file and the plots
-    found beside it next to the page (named after it). Returns the files written."""
+    found beside it next to the page (named after it). `versus`: an earlier protocol's
+    headline JSON (v1's), whose figures one table gives beside these. Returns the files
+    written."""
     src = Path(results_path)
     src = src / "results.json" if src.is_dir() else src
     results = load_results(src)
+    earlier = read_headline(versus) if versus is not None else None
     page = Path(page)
     if page.suffix != ".md":
         raise ValueError(f"--page takes a markdown file's path (PAGE.md), got {page}.")
@@ -51,7 +56,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         f"The headline in machine-readable form: `{stem}.json` beside this page (every "
         f"cell, paired difference and reference); every method's config and per-task "
         f"scores: `{stem}_full.json`; `{stem}.csv`.",
-        *_partial_text(results),
+        *_partial_text(results, command),
         _spread_text(results),
         "## Test environment, hard policy (the paper's Figs. 4/5)",
         table(results, "evd_test_hard", markdown=True),
@@ -64,6 +69,11 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         table(results, "evd_test_soft", markdown=True),
         "## The bars, read off these results",
         *_bars_text(results),
+        *([] if earlier is None else [
+            "## Protocol v1 beside v2 (test environment, hard policy)",
+            f"v1's figures from `{Path(versus).name}` (docs/protocol.md, protocol v1), "
+            "v2's from this page; each mean [low, high] of its 95% interval.",
+            versus_table(results, earlier)]),
         "## What validation picked",
         "```\n" + d_tr_rule(results) + "\n\n" + picks(results) + "\n" + PICKS_LEGEND
         + "\n```",
@@ -87,6 +97,22 @@ def write_page(results_path: str | Path, page: str | Path, command: str) -> list
         written.append(target)
     write_text(page, "\n\n".join(parts) + "\n")
     return [page] + written
+
+
+def read_headline(path: str | Path) -> dict:
+    """A results page's headline JSON (NAME.json beside NAME.md), read and checked;
+    ValueError naming the file where it is missing, not JSON, or not one."""
+    try:
+        earlier = json.loads(Path(path).read_text())
+    except OSError as err:
+        raise ValueError(f"{path}: cannot be read ({err.strerror or err}).") from None
+    except ValueError:
+        raise ValueError(f"{path}: is not readable JSON.") from None
+    try:
+        versus_table({"methods": {}, "demos": []}, earlier)  # checks its layout
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    return earlier
 
 
 def _paired_tables(results: dict) -> list[str]:
@@ -129,7 +155,7 @@ def measured_text(results: dict) -> str:
     return one(results.get("measured", {}), results.get("code_version"))
 
 
-def _partial_text(results: dict) -> list[str]:
+def _partial_text(results: dict, command: str) -> list[str]:
     """A banner where fewer seeds are in than the protocol fixed (`seeds_planned`)."""
     seeds, planned = results.get("seeds") or [], results.get("seeds_planned") or []
     missing = [s for s in planned if s not in seeds]
@@ -137,8 +163,8 @@ def _partial_text(results: dict) -> list[str]:
         return []
     return [f"**Partial: training seed(s) {seeds} of the pre-registered {planned} are in; "
             f"{missing} still to run.** Every cell, interval and bar below is over the "
-            "seeds in only; `make reproduce` computes the rest (each seed's results are "
-            "kept in `spriteworld-seeds/`, so the experiment completes in parts)."]
+            f"seeds in only; `{command}` computes the rest (each seed's results are kept, "
+            "so the experiment completes in parts)."]
 
 
 def _spread_text(results: dict) -> str:

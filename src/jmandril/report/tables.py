@@ -605,3 +605,53 @@ def _curves(per: dict) -> list[dict]:
     curves = per.get("training")
     return [curves] if isinstance(curves, dict) else list(curves or [])
 
+
+
+MANDRIL_NAMES = ("mandril_expert", "mandril_demos")  # v2's names of the two forms
+
+
+def _earlier_names(earlier: dict) -> dict[str, str]:
+    """An earlier protocol's method names -> today's: v1 called its headline MandRIL form
+    "mandril" and kept the other as a variant, so "mandril" is the form that is not among
+    its variants (the one it names itself where it has both or neither is left out)."""
+    kept = {c["method"] for c in earlier.get("variants", {}).get("cells", [])}
+    forms = [f for f in MANDRIL_NAMES if f not in kept]
+    return {"mandril": forms[0]} if len(forms) == 1 else {}
+
+
+
+def versus(results: dict, earlier: dict, metric: str = "evd_test_hard",
+           labels: tuple[str, str] = ("v1", "v2")) -> str:
+    """A markdown table of an earlier protocol's figures beside these results': a row
+    per method and demo count that both hold, a column pair per test split, each
+    "mean [low, high]". `earlier` is a headline JSON (`headline`) of the earlier
+    results, its variants included; raises ValueError where it is not one."""
+    cells = earlier.get("cells") if isinstance(earlier, dict) else None
+    if not isinstance(cells, list) or not all(
+            isinstance(c, dict) and {"method", "split", "demos", "metric", "mean", "ci_low",
+                                     "ci_high"} <= set(c) for c in cells):
+        raise ValueError("the earlier results are not a headline JSON (a results page's "
+                         "NAME.json, with cells of method, split, demos, metric, mean, "
+                         "ci_low, ci_high).")
+    rename = _earlier_names(earlier)
+    old = {(rename.get(c["method"], c["method"]), c["split"], str(c["demos"])): c
+           for c in cells + earlier.get("variants", {}).get("cells", [])
+           if c["metric"] == metric}
+    a, b = labels
+    rows = ["| method | demos | " + " | ".join(f"{s.replace('test_', '').replace('_', ' ')}, "
+                                                f"{v}" for s in TEST_SPLITS for v in labels)
+            + " |", "|---" * (2 + 2 * len(TEST_SPLITS)) + "|"]
+    for name, per in results["methods"].items():
+        for n in map(str, results["demos"]):
+            if not all((name, s, n) in old for s in TEST_SPLITS):
+                continue
+            parts = []
+            for s in TEST_SPLITS:
+                c = old[name, s, n]
+                mean, ci = _summary(per["splits"][s][n], metric)[:2]
+                parts += [_interval_text(c["mean"], (c["ci_low"], c["ci_high"])),
+                          _interval_text(mean, ci)]
+            rows.append(f"| {LABELS.get(name, name)} | {n} | " + " | ".join(parts) + " |")
+    if len(rows) == 2:
+        return f"(no method and demo count is in both {a} and {b})"
+    return "\n".join(rows)
