@@ -60,7 +60,7 @@ def test_a_resumed_adaptation_is_bitwise_a_fresh_one_and_skips_the_steps_it_has(
         resume = {}
         methods.adapt_and_score("mandril", cfg, data=data, num_demos=2, steps=3,
                                 score_steps=few, resume=resume, **kw)
-        compiled = methods._compiled("mandril", methods._program_config(cfg),
+        compiled = methods._compiled(methods.MANDRIL.net, False, methods._program_config(cfg),
                                       kw.get("optimizer", "sgd"), "demos")
         step, taken = compiled.step, []
         monkeypatch.setattr(compiled, "step", lambda *a, step=step, taken=taken: (
@@ -210,4 +210,10 @@ def test_every_step_size_shares_one_compiled_adaptation(data_dir):
     assert not np.array_equal(a["evd_test_hard"][:, 2:], b["evd_test_hard"][:, 2:]) or \
         not np.array_equal(a["evd_test_soft"][:, 2:], b["evd_test_soft"][:, 2:])
     np.testing.assert_array_equal(a["evd_test_hard"][:, 0], b["evd_test_hard"][:, 0])
+    # Methods of one net (MandRIL, pre-training) share its programs, with the same scores.
+    c = methods.adapt_and_score(methods.PRETRAIN, cfg, params, val, num_demos=1, steps=2,
+                                lr=1e-3)
+    assert methods._compiled.cache_info().currsize == 1
+    for k in methods.METRICS:
+        np.testing.assert_array_equal(a[k], c[k])
 

@@ -238,23 +238,23 @@ def test_a_doubled_irl_cap_continues_from_the_last_one_with_the_same_numbers(
     data = M.load_eval(tiny_data, "test", cfg, limit=2)
     prior = M.init_params("mandril", cfg, jax.random.key(0))
     for method, params, lr in (("mandril", prior, 0.1), ("scratch", None, cfg.scratch_lr)):
-        fresh = M.adapt(method, M._with_step_cap(method, cfg, 4), params, data, num_demos=2,
+        fresh = M.adapt(method, M.SCORING.with_step_cap(method, cfg, 4), params, data, num_demos=2,
                         lr=lr, seed=1)["success"]
         resume = {}
         M.adapt(method, cfg, params, data, num_demos=2, lr=lr, seed=1, resume=resume)
         step, taken = M._irl_step, []
         monkeypatch.setattr(M, "_irl_step", lambda *a, step=step, taken=taken, **k: (
             taken.append(1) or step(*a, **k)))
-        resumed = M.adapt(method, M._with_step_cap(method, cfg, 4), params, data,
+        resumed = M.adapt(method, M.SCORING.with_step_cap(method, cfg, 4), params, data,
                           num_demos=2, lr=lr, seed=1, resume=resume)["success"]
         monkeypatch.undo()
         assert len(taken) == 2 * data.num_envs, method  # steps 3 and 4 of each
         np.testing.assert_array_equal(resumed, fresh, err_msg=method)
     # Another step size's state is not used.
-    other = M.adapt("mandril", M._with_step_cap("mandril", cfg, 4), prior, data, num_demos=2,
+    other = M.adapt("mandril", M.SCORING.with_step_cap("mandril", cfg, 4), prior, data, num_demos=2,
                     lr=0.03, seed=1, resume=resume)["success"]
     np.testing.assert_array_equal(other, M.adapt(
-        "mandril", M._with_step_cap("mandril", cfg, 4), prior, data, num_demos=2, lr=0.03,
+        "mandril", M.SCORING.with_step_cap("mandril", cfg, 4), prior, data, num_demos=2, lr=0.03,
         seed=1)["success"])
 
 
@@ -268,11 +268,11 @@ def test_a_diverged_adaptation_keeps_its_last_finite_score_and_counts_as_diverge
     assert np.isnan(float(M.reward_success(row, goal.at[0].set(jnp.nan))))
     logits = jnp.zeros(row.next_state.shape)  # [S, A]
     assert np.isnan(float(M.policy_success(row, logits.at[0, 0].set(jnp.inf))))
-    cfg = M._with_step_cap("mandril", _cfg(), 4)
+    cfg = M.SCORING.with_step_cap("mandril", _cfg(), 4)
     two = M.load_eval(tiny_data, "test", cfg, limit=2)
     params = M.init_params("mandril", cfg, jax.random.key(0))
     for method, lr in (("mandril", 1e12), ("bc", 1e12)):
-        out = M.adapt(method, M._with_step_cap(method, cfg, 4), params, two, num_demos=2,
+        out = M.adapt(method, M.SCORING.with_step_cap(method, cfg, 4), params, two, num_demos=2,
                       lr=lr, seed=0)
         success, diverged = out["success"], out["diverged"]
         assert np.isfinite(success).all() and diverged.any(), method  # the case exists

@@ -84,16 +84,16 @@ def test_houses_v2_caps_every_method_alike_and_doubles_daggers_schedule_whole():
     from jmandril.envs.houses import methods as hm
 
     cfg = config.load("houses_cpu_v2")
-    caps = {m: hm._step_cap(m, cfg) for m in ("mandril", "pretrain", "scratch", "bc", "dagger")}
+    caps = {m: hm.SCORING.step_cap(m, cfg) for m in hm.METHODS}
     assert caps == {"mandril": 100, "pretrain": 100, "scratch": 100, "bc": 100, "dagger": 200}
-    doubled = hm._with_step_cap("dagger", cfg, 400)
+    doubled = hm.SCORING.with_step_cap("dagger", cfg, 400)
     assert (doubled.houses.bc_steps, doubled.houses.dagger_steps) == (200, 40)
-    assert hm._step_cap("dagger", doubled) == 400
-    assert hm._with_step_cap("scratch", cfg, 200).scratch_steps == 200
+    assert hm.SCORING.step_cap("dagger", doubled) == 400
+    assert hm.SCORING.with_step_cap("scratch", cfg, 200).scratch_steps == 200
     assert (cfg.exclude_diverged, cfg.rate_extensions, cfg.step_extensions) == (False, 2, 2)
     # v1's config keeps v1's cap and rule.
     v1 = config.load("houses_cpu")
-    assert hm._step_cap("mandril", v1) == 20 and v1.step_extensions == 0
+    assert hm.SCORING.step_cap("mandril", v1) == 20 and v1.step_extensions == 0
 
 
 def test_houses_json_keeps_the_v2_picks_and_training_curves_where_the_seeds_have_them():

@@ -132,6 +132,18 @@ def get(env: str) -> Family:
     return importlib.import_module(f"jmandril.envs.{env}.methods").FAMILY
 
 
+def method_of(methods: dict[str, Any], method, env: str):
+    """A family's method value (a NamedTuple of its functions) from its name in the
+    family's `methods` registry; a value is returned as it is."""
+    if not isinstance(method, str):
+        return method
+    try:
+        return methods[method]
+    except KeyError:
+        raise ValueError(f"unknown {env} method {method!r}; choose one of "
+                         f"{', '.join(methods)}.") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
     """One trained run of `reproduce`: its name (in the results, and its directory),

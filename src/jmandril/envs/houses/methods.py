@@ -12,8 +12,10 @@
             once from the randomised start and labelling its states with the
             expert's actions (as many expert labels as demonstrated steps).
 
-mandril and pretrain are meta-/pre-trained by `jmandril train` (config env
-"houses"); every method adapts per test environment in `adapt` (`evaluate`). The metric
+Each is a `Method` value (`METHODS_BY_NAME`): its net, training objective and
+per-environment adaptation. mandril and pretrain are meta-/pre-trained by `jmandril
+train` (config env "houses"); every method adapts per test environment in `adapt`
+(`evaluate`). The metric
 is the success rate P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the
 policy that is optimal (hard value iteration) under the learned reward, or of the
 policy itself for bc and dagger.
@@ -28,6 +30,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import chex
 import jax
@@ -195,9 +199,9 @@ def _dummy_code() -> patches.PatchCode:
         state_index=jnp.zeros((task_lib.NUM_HELD * 4,), jnp.int32))
 
 
-def init_params(method: str, cfg: Config, key: jax.Array):
+def init_params(method: str | Method, cfg: Config, key: jax.Array):
     """Glorot-initialised parameters of the method's net (a policy for bc / dagger)."""
-    net = policy_net() if method in ("bc", "dagger") else reward_net()
+    net = policy_net() if get_method(method).policy else reward_net()
     return net.init(key, _dummy_code())
 
 
@@ -221,23 +225,30 @@ def prior_tasks(split: HouseSplit) -> list[prior.Task]:
             for row in (_row(split, i) for i in range(split.num_envs))]
 
 
-def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
+def _mandril_objective(params, cfg: Config, mdp, row: HouseSplit) -> jax.Array:
+    task = maml.MetaTask(train=demo_target(row, cfg.train_demos), test=expert_target(row))
+    return maml.meta_loss(params, mdp, reward_fn, task, inner_steps=cfg.inner_steps,
+                          inner_lr=cfg.inner_lr, first_order=cfg.first_order)
+
+
+def _pretrain_objective(params, cfg: Config, mdp, row: HouseSplit) -> jax.Array:
+    del cfg
+    return maml.irl_loss(params, mdp, reward_fn, expert_target(row))
+
+
+def slot_loss(method: str | Method, cfg: Config) -> parallel.SlotLoss:
     """One meta-batch slot's loss: draw an environment from the stratum, then the
     method's objective (see the module docstring)."""
-    if method not in TRAIN_METHODS:
-        raise ValueError(f"{method!r} is not trained; train one of {TRAIN_METHODS}.")
+    m = get_method(method)
+    if m.objective is None:
+        raise ValueError(f"{m.name!r} is not trained; train one of {TRAIN_METHODS}.")
 
     def fn(params, key, stratum: HouseSplit, slot):
         stratum.check()
         key = jax.random.fold_in(key, slot)
         i = jax.random.randint(key, (), 0, stratum.num_envs)
         row = jax.tree_util.tree_map(lambda x: x[i], stratum)
-        mdp = env_mdp(row)
-        if method == "pretrain":
-            return maml.irl_loss(params, mdp, reward_fn, expert_target(row))
-        task = maml.MetaTask(train=demo_target(row, cfg.train_demos), test=expert_target(row))
-        return maml.meta_loss(params, mdp, reward_fn, task, inner_steps=cfg.inner_steps,
-                              inner_lr=cfg.inner_lr, first_order=cfg.first_order)
+        return m.objective(params, cfg, env_mdp(row), row)
 
     return fn
 
@@ -489,17 +500,9 @@ def load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> HouseSp
     return to_device(load_fields(data_dir, split, rows))
 
 
-def _rates(method: str, cfg: Config) -> list[float]:
-    if method in ("bc", "dagger"):
-        return list(cfg.houses.bc_lrs or (cfg.houses.bc_lr,))
-    if method == "scratch":
-        return list(cfg.scratch_lrs or (cfg.scratch_lr,))
-    return list(cfg.adapt_lrs or (cfg.inner_lr,))
-
-
-def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int, lr: float,
-          score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False,
-          resume: dict | None = None):
+def adapt(method: str | Method, cfg: Config, params, data: HouseSplit, *, num_demos: int,
+          lr: float, score_steps=None, seed: int = 0, split_index: int = 0,
+          test_only: bool = False, resume: dict | None = None):
     """Each environment's success after adapting on its demos, {"success": [N, K],
     "diverged": [N, K]} (the divergence rule: `_finite_scores`).
 
@@ -510,38 +513,127 @@ def adapt(method: str, cfg: Config, params, data: HouseSplit, *, num_demos: int,
     (validation: after the test splits).
     """
     del test_only  # one metric, of the environment the demos come from
+    m = get_method(method)
     data.check()
     split = len(TEST_SPLITS) if split_index < 0 else split_index
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 2), split)
-    hs = cfg.houses
     curves = []
     # Cloning and IRL run one environment at a time (minutes per step size on a CPU):
     # a bar per call, on a terminal only (disable=None), gone when it is done.
     rate = "" if lr is None else f" lr={lr:g}"
-    envs = tqdm(range(data.num_envs), desc=f"  {method}{rate} {num_demos} demo(s)",
+    envs = tqdm(range(data.num_envs), desc=f"  {m.name}{rate} {num_demos} demo(s)",
                 unit="env", leave=False, disable=None, dynamic_ncols=True)
     for i in envs:
         row, k = _row(data, i), jax.random.fold_in(key, i)
         # IRL continues a doubled step cap from the state `resume` keeps per environment;
         # cloning starts again (DAgger's schedule is rescaled, not extended).
-        state = None if resume is None else resume.setdefault((method, seed, split, i), {})
-        if method in ("mandril", "pretrain"):
-            curve = adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps,
-                              resume=state)
-        elif method == "scratch":
-            curve = adapt_irl(init_params("scratch", cfg, k), row,
-                              Rule(cfg.scratch_steps, lr, hs.momentum), num_demos, score_steps,
-                              resume=state)
-        elif method in ("bc", "dagger"):
-            rounds = num_demos if method == "dagger" else 0
-            curve = clone(jax.random.fold_in(k, 1), row, num_demos=num_demos,
-                          steps=hs.bc_steps, lr=lr, dagger_rounds=rounds,
-                          dagger_steps=hs.dagger_steps, score_steps=score_steps)
-        else:
-            raise ValueError(f"unknown Houses method {method!r}; choose one of {METHODS}.")
-        curves.append(curve)
+        state = None if resume is None else resume.setdefault((m.name, seed, split, i), {})
+        curves.append(m.adapt_env(m, cfg, params, row, k, num_demos=num_demos, lr=lr,
+                                  score_steps=score_steps, resume=state))
     return {"success": np.stack([c[0] for c in curves]),
             "diverged": np.stack([c[1] for c in curves])}
+
+
+def _irl_from_prior(m, cfg, params, row, key, *, num_demos, lr, score_steps, resume):
+    del m, key
+    return adapt_irl(params, row, Rule(cfg.adapt_steps, lr), num_demos, score_steps,
+                     resume=resume)
+
+
+def _irl_from_scratch(m, cfg, params, row, key, *, num_demos, lr, score_steps, resume):
+    del params
+    return adapt_irl(init_params(m, cfg, key), row,
+                     Rule(cfg.scratch_steps, lr, cfg.houses.momentum), num_demos,
+                     score_steps, resume=resume)
+
+
+def _cloned(dagger: bool):
+    def fit(m, cfg, params, row, key, *, num_demos, lr, score_steps, resume):
+        del m, params, resume
+        hs = cfg.houses
+        return clone(jax.random.fold_in(key, 1), row, num_demos=num_demos,
+                     steps=hs.bc_steps, lr=lr, dagger_rounds=num_demos if dagger else 0,
+                     dagger_steps=hs.dagger_steps, score_steps=score_steps)
+    return fit
+
+
+def _clone_rates(cfg: Config) -> list[float]:
+    return list(cfg.houses.bc_lrs or (cfg.houses.bc_lr,))
+
+
+def _dagger_step_cap(cfg: Config) -> int:
+    """DAgger's last step count: BC's steps, then a round of dagger_steps per demo,
+    `train_demos` of them."""
+    return cfg.houses.bc_steps + cfg.train_demos * cfg.houses.dagger_steps
+
+
+def _scaled_clone(step_cap: Callable[[Config], int]):
+    def with_cap(cfg: Config, cap: int) -> Config:
+        """cfg with `cap` steps (DAgger: its BC and per-round steps scaled alike, so the
+        schedule keeps its shape)."""
+        hs = cfg.houses
+        scale = cap / step_cap(cfg)
+        return cfg.replace(houses=dataclasses.replace(
+            hs, bc_steps=round(hs.bc_steps * scale),
+            dagger_steps=round(hs.dagger_steps * scale)))
+    return with_cap
+
+
+class Method(NamedTuple):
+    """A Houses method as a value: its net, its training objective, and how meta-test
+    adapts it in one environment. `METHODS_BY_NAME` holds them by `name`.
+
+    Attributes:
+      name: its name in configs, runs and results.
+      policy: whether its net is a policy (cloned from the demos), else a reward.
+      objective: (params, cfg, mdp, row) -> one environment's training loss; None for a
+        method that is not trained.
+      rates: cfg -> the step sizes validation tries.
+      step_cap: cfg -> the last step count its validation curve reaches.
+      with_step_cap: (cfg, cap) -> cfg with that cap.
+      adapt_env: (method, cfg, params, row, key, *, num_demos, lr, score_steps, resume)
+        -> (success [K], diverged [K]) in one environment.
+    """
+
+    name: str
+    policy: bool
+    objective: Callable | None
+    rates: Callable[[Config], list[float]]
+    step_cap: Callable[[Config], int]
+    with_step_cap: Callable[[Config, int], Config]
+    adapt_env: Callable
+
+
+def _sgd_rates(cfg: Config) -> list[float]:
+    return list(cfg.adapt_lrs or (cfg.inner_lr,))
+
+
+def _adapt_steps(cfg: Config) -> int:
+    return cfg.adapt_steps
+
+
+def _with_adapt_steps(cfg: Config, cap: int) -> Config:
+    return cfg.replace(adapt_steps=cap)
+
+
+MANDRIL = Method("mandril", False, _mandril_objective, _sgd_rates, _adapt_steps,
+                 _with_adapt_steps, _irl_from_prior)
+PRETRAIN = MANDRIL._replace(name="pretrain", objective=_pretrain_objective)
+SCRATCH = Method("scratch", False, None, lambda cfg: list(cfg.scratch_lrs or (cfg.scratch_lr,)),
+                 lambda cfg: cfg.scratch_steps,
+                 lambda cfg, cap: cfg.replace(scratch_steps=cap), _irl_from_scratch)
+BC = Method("bc", True, None, _clone_rates, lambda cfg: cfg.houses.bc_steps,
+            _scaled_clone(lambda cfg: cfg.houses.bc_steps), _cloned(dagger=False))
+DAGGER = BC._replace(name="dagger", step_cap=_dagger_step_cap,
+                     with_step_cap=_scaled_clone(_dagger_step_cap), adapt_env=_cloned(True))
+METHODS_BY_NAME = {m.name: m for m in (MANDRIL, PRETRAIN, SCRATCH, BC, DAGGER)}
+assert tuple(METHODS_BY_NAME) == METHODS
+assert set(TRAIN_METHODS) == {n for n, m in METHODS_BY_NAME.items() if m.objective}
+
+
+def get_method(method: str | Method) -> Method:
+    """The method of a name (a `Method` is returned as it is)."""
+    return family.method_of(METHODS_BY_NAME, method, "houses")
 
 
 def references(data_dir: str, split: str, data: HouseSplit) -> dict[str, np.ndarray]:
@@ -562,36 +654,15 @@ def groups(data: HouseSplit) -> dict[str, np.ndarray]:
     return {"PICK": pick, "NAV": ~pick}
 
 
-def _step_cap(method: str, cfg: Config) -> int:
-    """The last step count a method's validation curve reaches (DAgger: BC's steps, then
-    a round of dagger_steps per demo, `train_demos` of them)."""
-    hs = cfg.houses
-    if method == "dagger":
-        return hs.bc_steps + cfg.train_demos * hs.dagger_steps
-    return {"bc": hs.bc_steps, "scratch": cfg.scratch_steps}.get(method, cfg.adapt_steps)
-
-
-def _with_step_cap(method: str, cfg: Config, cap: int) -> Config:
-    """cfg with `cap` steps for the method (DAgger: its BC and per-round steps scaled
-    alike, so the schedule keeps its shape)."""
-    hs = cfg.houses
-    if method in ("bc", "dagger"):
-        scale = cap / _step_cap(method, cfg)
-        return cfg.replace(houses=dataclasses.replace(
-            hs, bc_steps=round(hs.bc_steps * scale),
-            dagger_steps=round(hs.dagger_steps * scale)))
-    if method == "scratch":
-        return cfg.replace(scratch_steps=cap)
-    return cfg.replace(adapt_steps=cap)
-
-
 SCORING = family.Scoring(
     val_split="val", test_splits=TEST_SPLITS, metrics=("success",), picks={"hard": "success"},
     metric_kind={"success": "hard"}, higher_is_better=True,
     baselines=("scratch", "bc", "dagger"), load=load_eval,
-    max_demos=lambda data: int(data.demo_states.shape[1]), rates=_rates, adapt=adapt,
+    max_demos=lambda data: int(data.demo_states.shape[1]),
+    rates=lambda method, cfg: get_method(method).rates(cfg), adapt=adapt,
     references=references, groups=groups, full_curves=IRL_METHODS, extend_edges=2,
-    step_cap=_step_cap, with_step_cap=_with_step_cap)
+    step_cap=lambda method, cfg: get_method(method).step_cap(cfg),
+    with_step_cap=lambda method, cfg, cap: get_method(method).with_step_cap(cfg, cap))
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
     dataset_lib.load_houses(data_dir)

@@ -1,5 +1,5 @@
-"""SpriteWorld as a training family: its four methods as (net, inputs, training
-objective) triples, meta-test adaptation and EVD scoring.
+"""SpriteWorld as a training family: its methods as values (`Method`: net, training
+loss, meta-test adaptation rule; `METHODS_BY_NAME`), meta-test adaptation and EVD scoring.
 
 A split of the data set lives on the device as `DeviceSplit`. For training, the
 meta-train split is laid out in strata [B, K, ...], one per batch slot, sharded over
@@ -17,12 +17,15 @@ so no host round trip happens per step.
             the appendix's literal forms: the demos' visitation map, or an LSTM's map
             of their (x, y) positions, as a fourth input channel of the same CNN; they
             never see the demos' environment.
+  scratch   the same CNN from a fresh init per test task, adapted by Adam; not trained.
 """
 
 from __future__ import annotations
 
 import functools
 import types
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -93,28 +96,59 @@ def to_device(split: dataset_lib.Split, limit: int | None = None) -> DeviceSplit
     return DeviceSplit(**{k: jnp.asarray(v[:n]) for k, v in _device_fields(split).items()})
 
 
-def make_net(method: str, cfg: Config):
-    sw = cfg.spriteworld
-    widths = tuple(sw.widths)
-    if method in ("mandril", "pretrain"):
-        return nets.RewardCNN(widths)
-    if method == "democond":
-        return nets.DemoConditionalCNN(widths, embedding=sw.cond_embedding)
-    if method == "lstm":
-        return nets.LSTMConditionalCNN(widths, hidden=sw.lstm_hidden,
-                                       embedding=sw.lstm_embedding)
-    if method == "democond_paper":
-        return nets.DemoMapCNN(widths)
-    if method == "lstm_paper":
-        return nets.LSTMMapCNN(widths, hidden=sw.lstm_hidden, embedding=sw.lstm_embedding)
-    raise ValueError(f"unknown method {method!r}.")
+class Adaptation(NamedTuple):
+    """A meta-test adaptation rule (`family.Scoring`'s per-method parts).
+
+    Attributes:
+      rates: cfg -> the step sizes validation tries (empty: scored once).
+      step_cap: cfg -> the most steps validation scores.
+      with_step_cap: (cfg, cap) -> cfg with that cap (`family.Scoring.with_step_cap`).
+      score_grid: cfg -> the step counts validation scores (None: every step).
+      adapt: (method, cfg, params, data, *, num_demos, lr, score_steps, seed,
+        split_index, test_only, resume) -> {metric: [N, K]} (`family.Scoring.adapt`).
+    """
+
+    rates: Callable[[Config], list[float]]
+    step_cap: Callable[[Config], int]
+    with_step_cap: Callable[[Config, int], Config]
+    score_grid: Callable[[Config], list[int] | None]
+    adapt: Callable[..., dict]
 
 
-CONDITIONAL = ("democond", "lstm", "democond_paper", "lstm_paper")
+class Method(NamedTuple):
+    """A SpriteWorld method as a value (in the manner of optax's
+    `GradientTransformation`): what its reward net is, how it is trained, and how
+    meta-test adapts it. `METHODS_BY_NAME` holds them; configs, runs and results name
+    them by `name`.
+
+    Attributes:
+      name: its name.
+      net: cfg -> the flax module of its reward.
+      conditional: whether the demos are an input of the net (no inner loop: meta-test
+        scores it once, with the demos as its input).
+      loss: (cfg, mdp, fn) -> loss(params, task, states, weights), one task's training
+        loss (`task_loss`); None for a method that is not trained.
+      adaptation: how meta-test adapts it (`Adaptation`).
+    """
+
+    name: str
+    net: Callable[[Config], Any]
+    conditional: bool
+    loss: Callable | None
+    adaptation: Adaptation
 
 
-def is_conditional(method: str) -> bool:
-    return method in CONDITIONAL
+def get_method(method: str | Method) -> Method:
+    """The method of a name (a `Method` is returned as it is)."""
+    return family.method_of(METHODS_BY_NAME, method, "spriteworld")
+
+
+def make_net(method: str | Method, cfg: Config):
+    return get_method(method).net(cfg)
+
+
+def is_conditional(method: str | Method) -> bool:
+    return get_method(method).conditional
 
 
 def cond_inputs(image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
@@ -125,17 +159,22 @@ def cond_inputs(image: jax.Array, demo_image: jax.Array, demo_states: jax.Array,
     return (image, demo_image, demo_states, nets.demo_weights(demo_states, weights))
 
 
-def reward_fn(method: str, cfg: Config):
+def reward_fn(method: str | Method, cfg: Config):
     """Returns (params, inputs) -> reward [S] for the method's net."""
-    net = make_net(method, cfg)
-    if is_conditional(method):
+    m = get_method(method)
+    return _reward_fn(m.net, m.conditional, cfg)
+
+
+def _reward_fn(make: Callable[[Config], Any], conditional: bool, cfg: Config):
+    net = make(cfg)
+    if conditional:
         return lambda params, inputs: net.apply(
             params, nets.image_to_input(inputs[0]), nets.image_to_input(inputs[1]),
             inputs[2], inputs[3])
     return lambda params, image: net.apply(params, nets.image_to_input(image))
 
 
-def init_params(method: str, cfg: Config, key: jax.Array):
+def init_params(method: str | Method, cfg: Config, key: jax.Array):
     net = make_net(method, cfg)
     image = jnp.zeros((80, 80, 3))
     if is_conditional(method):
@@ -152,7 +191,7 @@ def _demo_mask(key: jax.Array, low: int, high: int, size: int) -> jax.Array:
 
 
 def sample_slot(
-    key: jax.Array, stratum: DeviceSplit, cfg: Config, method: str = "mandril",
+    key: jax.Array, stratum: DeviceSplit, cfg: Config, method: str | Method = "mandril",
 ) -> tuple[maml.MetaTask, jax.Array, jax.Array]:
     """Draws one batch slot's task from its stratum (no host round trip; jittable).
 
@@ -217,27 +256,40 @@ def expert_target_from_starts(mdp, inputs, cost: jax.Array, starts: jax.Array
     return maml.IRLTarget(inputs, start, planning.visitation_counts(task_mdp, log_policy))
 
 
-def task_loss(method: str, cfg: Config):
-    """Returns loss(params, task, states, weights) -> scalar: one task's training loss."""
-    mdp = task_lib.spriteworld_mdp()
-    fn = reward_fn(method, cfg)
-
+def _mandril_loss(cfg: Config, mdp, fn):
     def loss(params, task: maml.MetaTask, states: jax.Array, weights: jax.Array) -> jax.Array:
-        if method == "mandril":
-            return maml.meta_loss(params, mdp, fn, task, inner_steps=cfg.inner_steps,
-                                  inner_lr=cfg.inner_lr, first_order=cfg.first_order)
-        if method == "pretrain":  # one net fitted to both of every task's environments
-            return 0.5 * (maml.irl_loss(params, mdp, fn, task.train)
-                          + maml.irl_loss(params, mdp, fn, task.test))
-        # Conditional models: the training environment's image and demos are an input;
-        # the loss is D_test's (the other environment's).
-        inputs = cond_inputs(task.test.inputs, task.train.inputs, states, weights)
-        return maml.irl_loss(params, mdp, fn, task.test.replace(inputs=inputs))
-
+        return maml.meta_loss(params, mdp, fn, task, inner_steps=cfg.inner_steps,
+                              inner_lr=cfg.inner_lr, first_order=cfg.first_order)
     return loss
 
 
-def slot_loss(method: str, cfg: Config) -> parallel.SlotLoss:
+def _pretrain_loss(cfg: Config, mdp, fn):
+    def loss(params, task: maml.MetaTask, states: jax.Array, weights: jax.Array) -> jax.Array:
+        # One net fitted to both of every task's environments.
+        return 0.5 * (maml.irl_loss(params, mdp, fn, task.train)
+                      + maml.irl_loss(params, mdp, fn, task.test))
+    return loss
+
+
+def _conditional_loss(cfg: Config, mdp, fn):
+    def loss(params, task: maml.MetaTask, states: jax.Array, weights: jax.Array) -> jax.Array:
+        # The training environment's image and demos are an input; the loss is
+        # D_test's (the other environment's).
+        inputs = cond_inputs(task.test.inputs, task.train.inputs, states, weights)
+        return maml.irl_loss(params, mdp, fn, task.test.replace(inputs=inputs))
+    return loss
+
+
+def task_loss(method: str | Method, cfg: Config):
+    """Returns loss(params, task, states, weights) -> scalar: one task's training loss."""
+    m = get_method(method)
+    if m.loss is None:
+        raise ValueError(f"{m.name} is not trained; the trained methods are "
+                         f"{', '.join(METHODS)}.")
+    return m.loss(cfg, task_lib.spriteworld_mdp(), reward_fn(m, cfg))
+
+
+def slot_loss(method: str | Method, cfg: Config) -> parallel.SlotLoss:
     """The loss of one meta-batch slot: sample its task, then `task_loss`."""
     loss = task_loss(method, cfg)
 
@@ -294,7 +346,7 @@ def _score(fn, params, data: DeviceSplit, i, inputs_for, test_only=False):
 
 
 def adapt_and_score(
-    method: str,
+    method: str | Method,
     cfg: Config,
     params,
     data: DeviceSplit,
@@ -313,7 +365,7 @@ def adapt_and_score(
     """Adapts on each task's first `num_demos` training-environment demos.
 
     Args:
-      method: one of METHODS; conditional methods are scored without
+      method: a `Method` or its name; conditional methods are scored without
         adaptation (their demos are an input).
       cfg: the run's config (net widths).
       params: the initial parameters (a meta-learned prior, pre-trained net, ...);
@@ -347,15 +399,17 @@ def adapt_and_score(
       [N, K, S], the test environment's learned reward at the same step counts.
     """
     data.check()
+    m = get_method(method)
     half = data.num_demos // 2
     if not 1 <= num_demos <= half:
         raise ValueError(f"num_demos must lie in [1, {half}] for this data, got {num_demos}.")
     n = data.num_tasks
     demos = data.demo_states[:, 0, :num_demos]  # [N, n, T+1]
-    compiled = _compiled(method, _program_config(cfg), optimizer, adapt_start)
+    # Keyed by the net, not the name: methods of one net share their programs.
+    compiled = _compiled(m.net, m.conditional, _program_config(cfg), optimizer, adapt_start)
     rate = jnp.asarray(lr, jnp.float32)  # an argument: one compiled program for every rate
 
-    if is_conditional(method):
+    if m.conditional:
         out = compiled.score_conditional(params, data, demos, test_only)
         return {k: np.asarray(v)[:, None] for k, v in out.items()}
 
@@ -364,7 +418,7 @@ def adapt_and_score(
         raise ValueError(f"score_steps must be increasing step counts in [0, {steps}], "
                          f"got {list(at)}.")
     metrics = tuple(m for m in METRICS if "_test_" in m) if test_only else METRICS
-    rule = (method, optimizer, adapt_start, num_demos, float(lr), test_only, keep_rewards)
+    rule = (m.name, optimizer, adapt_start, num_demos, float(lr), test_only, keep_rewards)
     state = (resume or {}).get("state")
     if state is not None and (state["rule"] != rule or state["t"] > at[-1]
                               or state["scored"] != [s for s in at if s <= state["t"]]):
@@ -375,7 +429,7 @@ def adapt_and_score(
         history = {k: list(v) for k, v in state["history"].items()}
     else:
         if params is None:
-            params = jax.vmap(lambda k: init_params(method, cfg, k))(jax.random.split(key, n))
+            params = jax.vmap(lambda k: init_params(m, cfg, k))(jax.random.split(key, n))
         else:
             params = jax.tree_util.tree_map(lambda p: jnp.broadcast_to(p, (n,) + p.shape),
                                             params)
@@ -433,9 +487,9 @@ def _program_config(cfg: Config) -> Config:
 
 
 @functools.cache
-def _compiled(method: str, cfg: Config, optimizer: str,
+def _compiled(net: Callable[[Config], Any], conditional: bool, cfg: Config, optimizer: str,
               adapt_start: str = "demos") -> types.SimpleNamespace:
-    """Jitted adaptation and scoring functions, built once per (method, nets and
+    """Jitted adaptation and scoring functions, built once per (net, nets' widths and
     batching, rule): `cfg` is a `_program_config`, and these programs read no other field.
 
     Data, demos, targets and the step size are arguments, not closed-over constants, so
@@ -448,7 +502,8 @@ def _compiled(method: str, cfg: Config, optimizer: str,
     (`jmandril bench batching`).
     """
     mdp = task_lib.spriteworld_mdp()
-    fn = reward_fn(method, cfg)
+    fn = _reward_fn(net, conditional, cfg)
+
     def make_tx(lr):
         return maml.inner_sgd(lr) if optimizer == "sgd" else optax.adam(lr)
 
@@ -622,7 +677,7 @@ def tuning_grids(cfg: Config) -> dict[str, dict]:
         mandril.values()) else {}
     if cfg.baseline_outer_lrs:
         grids.update({spec.name: {"outer_lr": cfg.baseline_outer_lrs}
-                      for spec in run_specs(cfg) if spec.method != "mandril"})
+                      for spec in run_specs(cfg) if get_method(spec.method) is not MANDRIL})
     return grids
 
 
@@ -654,23 +709,19 @@ def _load_eval(data_dir: str, split: str, cfg: Config, limit: int = 0) -> Device
     return to_device(dataset_lib.load_split(data_dir, split), limit or None)
 
 
-def _score_grid(method: str, cfg: Config) -> list[int] | None:
-    """The step counts validation scores (and picks among): learning from scratch's
-    cfg.scratch_score_steps; every step otherwise."""
-    if method == "scratch" and cfg.scratch_score_steps:
-        return list(cfg.scratch_score_steps)
+def _every_step(cfg: Config) -> None:
     return None
 
 
-def _step_cap(method: str, cfg: Config) -> int:
-    return cfg.scratch_steps if method == "scratch" else cfg.adapt_steps
+def _scratch_score_grid(cfg: Config) -> list[int] | None:
+    """Learning from scratch's scored step counts, cfg.scratch_score_steps (None: every
+    step)."""
+    return list(cfg.scratch_score_steps) if cfg.scratch_score_steps else None
 
 
-def _with_step_cap(method: str, cfg: Config, cap: int) -> Config:
-    """cfg with `cap` adaptation steps; learning from scratch's scored counts go on past
-    its old cap at a third of it apart (300 -> 400, 500, 600)."""
-    if method != "scratch":
-        return cfg.replace(adapt_steps=cap)
+def _scratch_with_step_cap(cfg: Config, cap: int) -> Config:
+    """cfg with `cap` steps from scratch; the scored counts go on past the old cap at a
+    third of it apart (300 -> 400, 500, 600)."""
     old = cfg.scratch_steps
     more = tuple(range(old + old // 3, cap + 1, old // 3)) if old >= 3 else ()
     counts = cfg.scratch_score_steps and tuple(cfg.scratch_score_steps) + tuple(
@@ -678,29 +729,86 @@ def _with_step_cap(method: str, cfg: Config, cap: int) -> Config:
     return cfg.replace(scratch_steps=cap, scratch_score_steps=counts)
 
 
-def _rates(method: str, cfg: Config) -> list[float]:
-    if is_conditional(method):
-        return []
-    if method == "scratch":
-        return list(cfg.scratch_lrs or (cfg.scratch_lr,))
-    return list(cfg.adapt_lrs or (cfg.inner_lr,))
-
-
-def _adapt(method: str, cfg: Config, params, data: DeviceSplit, *, num_demos: int, lr: float,
-           score_steps=None, seed: int = 0, split_index: int = 0, test_only: bool = False,
-           resume: dict | None = None):
-    """`adapt_and_score` by the method's rule: learning from scratch is Adam from a
-    Glorot init per task, keyed by `seed` (meta-val) or `seed + 1` (meta-test);
-    the others adapt `params` by SGD."""
-    if method == "scratch":
-        key = jax.random.key(seed if split_index < 0 else seed + 1)
-        return adapt_and_score("mandril", cfg, None, data, num_demos=num_demos,
-                               steps=cfg.scratch_steps, lr=lr, optimizer="adam", key=key,
-                               score_steps=score_steps, test_only=test_only, resume=resume)
-    # lr None: a conditional method, scored once (its demos are an input).
+def _sgd_adapt(method: Method, cfg: Config, params, data: DeviceSplit, *, num_demos: int,
+               lr: float | None, score_steps=None, seed: int = 0, split_index: int = 0,
+               test_only: bool = False, resume: dict | None = None):
+    """SGD on `params` (the inner rule); lr None: a conditional method, scored once (its
+    demos are an input)."""
+    del seed, split_index
     return adapt_and_score(method, cfg, params, data, num_demos=num_demos,
                            steps=cfg.adapt_steps, lr=cfg.inner_lr if lr is None else lr,
                            score_steps=score_steps, test_only=test_only, resume=resume)
+
+
+def _scratch_adapt(method: Method, cfg: Config, params, data: DeviceSplit, *,
+                   num_demos: int, lr: float, score_steps=None, seed: int = 0,
+                   split_index: int = 0, test_only: bool = False,
+                   resume: dict | None = None):
+    """Adam from a Glorot init per task, keyed by `seed` (meta-val) or `seed + 1`
+    (meta-test); `params` is not read."""
+    del params
+    key = jax.random.key(seed if split_index < 0 else seed + 1)
+    return adapt_and_score(method, cfg, None, data, num_demos=num_demos,
+                           steps=cfg.scratch_steps, lr=lr, optimizer="adam", key=key,
+                           score_steps=score_steps, test_only=test_only, resume=resume)
+
+
+# Meta-test's three adaptation rules.
+SGD_FROM_PRIOR = Adaptation(
+    rates=lambda cfg: list(cfg.adapt_lrs or (cfg.inner_lr,)),
+    step_cap=lambda cfg: cfg.adapt_steps,
+    with_step_cap=lambda cfg, cap: cfg.replace(adapt_steps=cap),
+    score_grid=_every_step, adapt=_sgd_adapt)
+ADAM_FROM_SCRATCH = Adaptation(
+    rates=lambda cfg: list(cfg.scratch_lrs or (cfg.scratch_lr,)),
+    step_cap=lambda cfg: cfg.scratch_steps,
+    with_step_cap=_scratch_with_step_cap, score_grid=_scratch_score_grid,
+    adapt=_scratch_adapt)
+DEMOS_AS_INPUT = SGD_FROM_PRIOR._replace(rates=lambda cfg: [])  # scored once
+
+
+def _cnn(cfg: Config):
+    return nets.RewardCNN(tuple(cfg.spriteworld.widths))
+
+
+def _democond(cfg: Config):
+    return nets.DemoConditionalCNN(tuple(cfg.spriteworld.widths),
+                                   embedding=cfg.spriteworld.cond_embedding)
+
+
+def _lstm(cfg: Config):
+    sw = cfg.spriteworld
+    return nets.LSTMConditionalCNN(tuple(sw.widths), hidden=sw.lstm_hidden,
+                                   embedding=sw.lstm_embedding)
+
+
+def _democond_paper(cfg: Config):
+    return nets.DemoMapCNN(tuple(cfg.spriteworld.widths))
+
+
+def _lstm_paper(cfg: Config):
+    sw = cfg.spriteworld
+    return nets.LSTMMapCNN(tuple(sw.widths), hidden=sw.lstm_hidden,
+                           embedding=sw.lstm_embedding)
+
+
+MANDRIL = Method("mandril", _cnn, False, _mandril_loss, SGD_FROM_PRIOR)
+PRETRAIN = Method("pretrain", _cnn, False, _pretrain_loss, SGD_FROM_PRIOR)
+SCRATCH = Method("scratch", _cnn, False, None, ADAM_FROM_SCRATCH)
+DEMOCOND = Method("democond", _democond, True, _conditional_loss, DEMOS_AS_INPUT)
+LSTM = Method("lstm", _lstm, True, _conditional_loss, DEMOS_AS_INPUT)
+DEMOCOND_PAPER = Method("democond_paper", _democond_paper, True, _conditional_loss,
+                        DEMOS_AS_INPUT)
+LSTM_PAPER = Method("lstm_paper", _lstm_paper, True, _conditional_loss, DEMOS_AS_INPUT)
+METHODS_BY_NAME = {m.name: m for m in (MANDRIL, PRETRAIN, SCRATCH, DEMOCOND, LSTM,
+                                       DEMOCOND_PAPER, LSTM_PAPER)}
+assert set(METHODS) == {n for n, m in METHODS_BY_NAME.items() if m.loss is not None}
+
+
+def _adapt(method: str, cfg: Config, params, data: DeviceSplit, **kw):
+    """`adapt_and_score` by the method's rule (`Method.adaptation`)."""
+    m = get_method(method)
+    return m.adaptation.adapt(m, cfg, params, data, **kw)
 
 
 def _references(data_dir: str, split: str, data: DeviceSplit) -> dict[str, np.ndarray]:
@@ -713,8 +821,12 @@ SCORING = family.Scoring(
     picks={"hard": "evd_test_hard", "soft": "evd_test_soft"},
     metric_kind={m: m.split("_")[2] for m in METRICS}, higher_is_better=False,
     baselines=("scratch",), load=_load_eval, max_demos=lambda data: data.num_demos // 2,
-    rates=_rates, adapt=_adapt, references=_references, groups=lambda data: {},
-    score_grid=_score_grid, step_cap=_step_cap, with_step_cap=_with_step_cap,
+    rates=lambda method, cfg: get_method(method).adaptation.rates(cfg), adapt=_adapt,
+    references=_references, groups=lambda data: {},
+    score_grid=lambda method, cfg: get_method(method).adaptation.score_grid(cfg),
+    step_cap=lambda method, cfg: get_method(method).adaptation.step_cap(cfg),
+    with_step_cap=lambda method, cfg, cap: get_method(method).adaptation.with_step_cap(
+        cfg, cap),
     default_demos=(1, 2, 3, 5, 10, 20))
 
 def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
