@@ -138,11 +138,16 @@ def meta_loss(
     inner_steps: int,
     inner_lr: float,
     first_order: bool = False,
+    test_mdp: TabularMDP | None = None,
 ) -> jax.Array:
-    """Returns L_IRL(phi; D_test) with phi adapted on D_tr (Eq. 11), for one task."""
+    """Returns L_IRL(phi; D_test) with phi adapted on D_tr (Eq. 11), for one task.
+
+    `test_mdp`: the MDP D_test is scored in, where its environment has dynamics of its
+    own (None: `mdp`, as where only the start distribution differs, `target.start`).
+    """
     phi = adapt(params, mdp, reward_fn, task.train, inner_steps=inner_steps,
                 inner_lr=inner_lr, first_order=first_order)
-    return irl_loss(phi, mdp, reward_fn, task.test)
+    return irl_loss(phi, mdp if test_mdp is None else test_mdp, reward_fn, task.test)
 
 
 def batch_meta_loss(

@@ -224,18 +224,19 @@ def meta_loss(params, reward_fn, task: Task, config: PriorConfig) -> jax.Array:
     then the MaxEnt loss of the test environment's demos in *that* environment's MDP
     (or of the task's other demos, without one). A scalar."""
     k = config.train_demos
-    phi = maml.adapt(params, task.mdp, reward_fn,
-                     maml.demo_target(task.mdp, task.inputs, task.demos[:k]),
-                     inner_steps=config.inner_steps, inner_lr=config.inner_lr)
     where = task if task.test is None else task.test
     if where.expert_counts is not None:
         target = maml.IRLTarget(where.inputs, where.mdp.init, where.expert_counts)
     else:
         demos = task.demos[k:] if task.test is None else task.test.demos
         target = maml.demo_target(where.mdp, where.inputs, demos)
+    meta_task = maml.MetaTask(train=maml.demo_target(task.mdp, task.inputs, task.demos[:k]),
+                              test=target)
     # The test demos are scored in their own MDP: a new layout has other dynamics, where
     # the first layout's would make the demos infeasible (and the loss unbounded below).
-    return maml.irl_loss(phi, where.mdp, reward_fn, target)
+    return maml.meta_loss(params, task.mdp, reward_fn, meta_task,
+                          inner_steps=config.inner_steps, inner_lr=config.inner_lr,
+                          test_mdp=where.mdp)
 
 
 def fit_prior(tasks: Sequence[Task], reward_net: nn.Module, config: PriorConfig,
