@@ -279,3 +279,24 @@ def test_the_training_curves_figure_draws_every_kept_curve(tmp_path):
     assert report.plot_training(pooled, str(tmp_path / "t.png")) is True
     assert (tmp_path / "t.png").stat().st_size > 10_000
 
+
+
+def test_scratchs_cap_bar_reads_each_picks_own_cap_where_the_picks_record_it():
+    pooled = evaluate.pool_seeds([fake_results(s, 2.0) for s in (0, 1)])
+    scratch = pooled["methods"]["scratch"]
+
+    def bar():
+        return next(b for b in report.bars(pooled, "mandril_expert") if "scratch's picked" in b)
+
+    # v1: one cap, the config's; the fake picks are steps 0-3 at both seeds.
+    scratch["config"] = {"scratch_steps": 3}
+    assert bar() == "[missed] scratch's picked step counts (0-3) are below its cap of 3"
+    # v2: each pick under the cap it was made with (rule 7 doubles a cap a pick reaches).
+    pick = {"demos": 1, "metric": "evd_test_hard", "lr": 0.01, "lrs_tried": [0.01],
+            "at_limit": False}
+    scratch["picks"] = [dict(pick, seed=0, steps=3, steps_cap=6),
+                        dict(pick, seed=1, steps=2, steps_cap=3),
+                        dict(pick, seed=1, metric="evd_test_soft", steps=9, steps_cap=9)]
+    assert bar() == "[met] scratch's picked step counts (2-3) are below their caps 3, 6"
+    scratch["picks"][0].update(steps=6, at_limit=True)  # at the extension's limit: missed
+    assert bar() == "[missed] scratch's picked step counts (2-6) are below their caps 3, 6"

@@ -295,3 +295,57 @@ def test_the_reproduce_commands_versus_table_is_checked_before_any_work(tmp_path
         assert message.startswith("spriteworld reproduce: error: " + says)
         assert "\n" not in message
     assert not data.exists() and not (tmp_path / "out").exists()
+
+
+V2_TINY = ["meta_steps=4", "patience=2", "tune_rung_steps=2", "eval_every=2",
+           "checkpoint_every=2", "batch_size=4", "val_tasks=2", "adapt_steps=1",
+           "scratch_steps=2", "scratch_score_steps=[0,1,2]", "adapt_lrs=[0.001]",
+           "scratch_lrs=[0.01]", "tune_inner_lrs=[0.001]", "tune_inner_steps=[1]",
+           "tune_outer_lrs=[0.0005]", "baseline_outer_lrs=[0.001]", "task_chunk=2",
+           "spriteworld.widths=[4,4,4,4]", "spriteworld.cond_demos=[1,2]",
+           "spriteworld.val_demos=[1,2]", "spriteworld.lstm_hidden=4",
+           "spriteworld.lstm_embedding=4", "spriteworld.cond_embedding=4",
+           "spriteworld.paper_conditional=false"]
+
+
+@pytest.mark.slow
+def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alike(
+        data_dir, tmp_path, capsys):
+    """Protocol v2 end to end at a tiny size: tuning at seed 0 (successive halving with
+    edge extension), the picks at seed 1, evaluation with rate and step extension, the
+    pooled page with both MandRIL forms and v1's figures beside v2's; a rerun reuses
+    every part and writes the same page and JSON, byte for byte."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "spriteworld" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("sw_reproduce_v2", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    v1 = Path(__file__).resolve().parents[1] / "docs" / "results" / "spriteworld.json"
+    page = tmp_path / "page.md"
+    argv = ["--config", "cpu_v2", "--data", str(data_dir), "--out", str(tmp_path / "out"),
+            "--seeds", "0,1", "--demos", "1,2", "--keep", str(tmp_path / "keep"),
+            "--page", str(page), "--versus", str(v1)]
+    argv += [x for item in V2_TINY for x in ("--set", item)]
+    assert mod.main(argv) == 0
+    picks = json.loads((tmp_path / "keep" / "tuning" / "picks.json").read_text())
+    assert sorted(picks) == ["democond", "lstm", "mandril_demos", "mandril_expert", "pretrain"]
+    assert sorted(p.name for p in (tmp_path / "keep").glob("seed*.json")) == [
+        "seed0.json", "seed1.json"]
+    text, head = page.read_text(), json.loads(page.with_name("page.json").read_text())
+    assert "method minus mandril_expert" in text and "method minus mandril_demos" in text
+    assert "## Protocol v1 beside v2" in text and "[2] still to run" in text
+    assert {c["method"] for c in head["cells"]} == {
+        "mandril_expert", "mandril_demos", "pretrain", "democond", "lstm", "scratch"}
+    assert head["headline_mandril"] in ("mandril_expert", "mandril_demos")
+    # Every gradient method's picks say what was tried and under which step cap.
+    assert {p["method"] for p in head["picks"]} == {"mandril_expert", "mandril_demos",
+                                                    "pretrain", "scratch"}
+    assert all(len(p["lrs_tried"]) >= 3 and p["steps_cap"] >= 1 for p in head["picks"])
+    assert {(c["method"], c["seed"]) for c in head["training"]} >= {
+        (m, s) for m in ("mandril_expert", "pretrain", "democond") for s in (0, 1)}
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("page*")}
+    assert mod.main(argv) == 0
+    assert not any(line.startswith("training ") for line in capsys.readouterr().out.splitlines())
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("page*")} == before

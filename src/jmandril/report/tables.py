@@ -212,16 +212,20 @@ def per_task(results: dict, method: str, split: str, demos: int | str,
     return np.asarray(cell[f"tasks_{metric}"], np.float64)
 
 
-def paired_table(results: dict, metric: str = "evd_test_hard", against: str = "mandril", *,
-                 markdown: bool = False) -> str:
+def paired_table(results: dict, metric: str = "evd_test_hard", against: str | None = None,
+                 *, markdown: bool = False) -> str:
     """A table (plain text, or `markdown`) of paired differences: each method's `metric`
     minus that of `against`, task by task (every method is scored on the same tasks),
     as mean [95% CI]; '*' marks a CI that excludes 0. A positive difference means
     `against` is better. Where either method diverged on a task it says on how many.
+    `against` None: "mandril" (v1's results), else rule 5's headline MandRIL form.
 
     Paired CIs are tighter than the two methods' own CIs, which both carry the tasks'
     spread in difficulty; CIs of the means that do not overlap are a stronger test.
     """
+    if against is None:
+        against = "mandril" if "mandril" in results["methods"] else (
+            headline_mandril(results) or "mandril")
     demos = [str(n) for n in results["demos"]]
     # Every cell is read (and checked) before anything is formatted.
     ref = {split: [per_task(results, against, split, n, metric) for n in demos]
@@ -360,10 +364,21 @@ def bars(results: dict, mandril: str | None = None) -> list[str]:
                "finite reward)")
     if "scratch" in names:
         per = results["methods"]["scratch"]
-        cap = per.get("config", {}).get("scratch_steps")
-        picked = [s for n in demos for s in np.ravel(per["chosen_steps"][n])]
-        out.append(f"[{mark(cap is not None and max(picked) < cap)}] scratch's picked step "
-                   f"counts ({min(picked)}-{max(picked)}) are below its cap of {cap}")
+        # v2 records each pick with the cap it was made under (rule 7 doubles a cap that
+        # a pick reaches); v1's one cap is the config's.
+        hard = [p for p in per.get("picks", []) if p.get("metric") == "evd_test_hard"]
+        if hard:
+            picked = [p["steps"] for p in hard]
+            ok = all(p["steps"] < p["steps_cap"] for p in hard)
+            caps = sorted({p["steps_cap"] for p in hard})
+            cap_text = ("their caps " if len(caps) > 1 else "its cap of ") + ", ".join(
+                map(str, caps))
+        else:
+            cap = per.get("config", {}).get("scratch_steps")
+            picked = [s for n in demos for s in np.ravel(per["chosen_steps"][n])]
+            ok, cap_text = cap is not None and max(picked) < cap, f"its cap of {cap}"
+        out.append(f"[{mark(ok)}] scratch's picked step counts ({min(picked)}-{max(picked)}) "
+                   f"are below {cap_text}")
     # The paper's findings, as the same figures read them.
     best = {n: min(others, key=lambda k, n=n: np.mean(
         [_cell(results, k, sp, n)[0] for sp in TEST_SPLITS])) for n in demos}
