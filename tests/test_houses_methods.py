@@ -441,3 +441,40 @@ def test_the_reproduce_command_runs_end_to_end_and_resumes(tiny_data, tmp_path, 
     ev = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert ev["methods"]["mandril"]["splits"] == seed0["methods"]["mandril"]["splits"]
     assert (tmp_path / "ev" / "results.md").read_text().startswith("| method | TEST PICK")
+
+
+@pytest.mark.slow
+def test_the_v2_reproduce_command_keeps_seeds_and_writes_its_page_twice_alike(tiny_data,
+                                                                             tmp_path):
+    """Houses under protocol v2 end to end at a tiny size, two seeds: every pick says
+    what it tried and under which cap, the seeds' curves (of different caps) are pooled,
+    and a rerun reuses the kept seeds and writes the same page, JSON and figures."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "houses" / "reproduce.py"
+    spec = importlib.util.spec_from_file_location("houses_reproduce_v2", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "out"
+    argv = ["--config", "houses_cpu_v2", "--data", tiny_data, "--out", str(out),
+            "--seeds", "0,1", "--eval-envs", "2", "--keep", str(tmp_path / "keep"),
+            "--page", str(tmp_path / "page.md"), "--json", str(tmp_path / "h.json")]
+    for item in ("meta_steps=2", "batch_size=2", "val_tasks=2", "eval_every=2",
+                 "checkpoint_every=2", "adapt_steps=1", "scratch_steps=1",
+                 "houses.bc_steps=1", "houses.dagger_steps=1", "task_chunk=2"):
+        argv += ["--set", item]
+    assert mod.main(argv) == 0
+    head = json.loads((tmp_path / "h.json").read_text())
+    named = report.HOUSES_JSON_NAMES  # the JSON's names (scratch: per_task_irl)
+    assert {(p["method"], p["seed"]) for p in head["picks"]} == {
+        (named.get(m, m), s) for m in M.METHODS for s in (0, 1)}
+    assert all(p["steps"] <= p["steps_cap"] and p["lr"] in p["lrs_tried"]
+               for p in head["picks"])
+    assert {(c["method"], c["seed"]) for c in head["training"]} == {
+        (named.get(m, m), s) for m in M.TRAIN_METHODS for s in (0, 1)}
+    assert "[2] still to run" in (tmp_path / "page.md").read_text()
+    written = ("page.md", "h.json", "houses_success.png", "houses_adaptation.png")
+    before = {name: (tmp_path / name).read_bytes() for name in written}
+    assert mod.main(argv) == 0
+    assert {name: (tmp_path / name).read_bytes() for name in written} == before

@@ -113,3 +113,19 @@ def test_houses_json_keeps_the_v2_picks_and_training_curves_where_the_seeds_have
         ("per_task_irl", 0, 57), ("per_task_irl", 1, 57)]
     assert [(c["method"], c["seed"], c["val"]) for c in out["training"]] == [
         ("mandril", 0, [0.4, 0.3]), ("mandril", 1, [0.4, 0.3])]
+
+
+def test_seeds_with_different_step_caps_average_over_the_steps_every_seed_has(tmp_path):
+    rng = np.random.default_rng(3)
+    per_seed = [_fake_houses_results(s, rng) for s in (0, 1)]
+    cell = per_seed[1]["methods"]["mandril"]["splits"]["test"]["5"]
+    cell["curve_success"] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]  # its cap doubled
+    first = per_seed[0]["methods"]["mandril"]["splits"]["test"]["5"]["curve_success"]
+    mean = report.mean_curve(per_seed, "mandril", "test")
+    np.testing.assert_allclose(mean, 100 * (np.asarray(first) + cell["curve_success"][:4]) / 2)
+    curves = report.houses_curves(per_seed)
+    assert sorted(curves["mandril"]["test"]) == [0, 1, 2, 3]
+    report.plot_houses_curves(per_seed, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 0
+    del cell["curve_success"]
+    assert report.mean_curve(per_seed, "mandril", "test") is None

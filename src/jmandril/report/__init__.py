@@ -21,6 +21,7 @@ from jmandril.report.houses import (
     houses_paired,
     houses_picked,
     houses_table,
+    mean_curve,
 )
 from jmandril.report.page import (
     PLOTS,
@@ -66,6 +67,7 @@ __all__ = [
     "REF_LABELS", "TEST_SPLITS", "bars", "d_tr_rule", "footer", "headline",
     "headline_mandril", "houses_csv", "houses_curves", "houses_diff", "houses_json",
     "houses_markdown", "houses_paired", "houses_picked", "houses_table", "load_results",
+    "mean_curve",
     "mandril_forms", "measured_text", "meta_val_score", "paired_table", "per_task", "picks",
     "plot", "plot_houses", "plot_houses_curves", "plot_rewards", "plot_training",
     "read_headline", "read_results", "table", "tails", "versus", "write_houses_page", "write_page",

@@ -165,16 +165,27 @@ def houses_csv(tab: dict) -> str:
     return buf.getvalue()
 
 
+def mean_curve(per_seed: list[dict], name: str, split: str) -> np.ndarray | None:
+    """A method's TOTAL success % after each adaptation step [K], the mean over seeds and
+    environments of its curves at the picked step sizes; None without a curve at every
+    seed. Seeds whose step caps differ (protocol v2 doubles a cap that a seed's pick
+    reaches) are averaged over the steps that every seed has."""
+    curves = [next(iter(r["methods"][name]["splits"][split].values())).get("curve_success")
+              for r in per_seed]
+    if not curves or any(c is None or len(c) < 2 for c in curves):
+        return None
+    k = min(len(c) for c in curves)
+    return 100 * np.mean([c[:k] for c in curves], 0)
+
+
 def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
     """{method: {split: {step: mean TOTAL success %}}} over seeds and environments, for
-    the IRL methods (the curves at their picked step sizes)."""
+    the IRL methods (the curves at their picked step sizes, `mean_curve`)."""
     out = {}
     for name in (m for m in per_seed[0]["methods"] if m in HOUSES_IRL):
         for split in HOUSES_SPLITS:
-            curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
-                "curve_success") for r in per_seed]
-            if curves and all(c is not None and len(c) > 1 for c in curves):
-                mean = 100 * np.mean(curves, 0)
+            mean = mean_curve(per_seed, name, split)
+            if mean is not None:
                 out.setdefault(name, {})[split] = {int(k): float(mean[k]) for k in steps
                                                    if k < mean.size}
     return out

@@ -11,7 +11,7 @@ from jmandril import evaluate, plotting
 from jmandril import train as train_lib
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import methods
-from jmandril.report.houses import HOUSES_IRL, HOUSES_NAMES
+from jmandril.report.houses import HOUSES_IRL, HOUSES_NAMES, mean_curve
 from jmandril.report.results import GROUPS, HOUSES_SPLITS, TEST_SPLITS, _metric_parts, _ref_key
 from jmandril.report.tables import LABELS, REF_LABELS, _curves, _low_high, _prior, footer
 
@@ -231,11 +231,9 @@ def plot_houses_curves(per_seed: list[dict], path, names: dict[str, str] | None 
                              sharey=True)
     for ax, split in zip(axes, HOUSES_SPLITS, strict=True):
         for name in (m for m in per_seed[0]["methods"] if m in HOUSES_IRL):
-            curves = [next(iter(r["methods"][name]["splits"][split].values())).get(
-                "curve_success") for r in per_seed]
-            if not curves or any(c is None or len(c) < 2 for c in curves):
+            mean = mean_curve(per_seed, name, split)
+            if mean is None:
                 continue
-            mean = 100 * np.mean(curves, 0)
             ax.plot(np.arange(mean.size), mean, marker=".", label=names.get(name, name),
                     color=plotting.colour(name))
         ax.set_title(HOUSES_SPLITS[split])
