@@ -178,7 +178,11 @@ def mean_curve(per_seed: list[dict], name: str, split: str) -> np.ndarray | None
     return 100 * np.mean([c[:k] for c in curves], 0)
 
 
-def houses_curves(per_seed: list[dict], steps=(0, 1, 2, 3, 5, 10, 20)) -> dict:
+# The step counts the curves table reads, those past a curve's end left out.
+CURVE_STEPS = (0, 1, 2, 3, 5, 10, 20, 50, 100, 200, 400)
+
+
+def houses_curves(per_seed: list[dict], steps=CURVE_STEPS) -> dict:
     """{method: {split: {step: mean TOTAL success %}}} over seeds and environments, for
     the IRL methods (the curves at their picked step sizes, `mean_curve`)."""
     out = {}

@@ -213,11 +213,13 @@ def write_houses_page(page: Path, per_seed, md: str, curves: dict,
         "measured_per_seed": [r.get("measured", {}) for r in per_seed],
         "code_versions": [r.get("code_version") for r in per_seed]})
     envs = {s: len(per_seed[0]["reference_tasks"][s]["expert"]) for s in HOUSES_SPLITS}
-    rows = ["| after steps | " + " | ".join(map(str, (0, 1, 2, 3, 5, 10, 20))) + " |",
-            "|---" * 8 + "|"]
+    # The step counts that some curve reaches (v1's caps: up to 20; v2's: 100 and on).
+    at = sorted({k for by_split in curves.values() for s in by_split.values() for k in s})
+    rows = ["| after steps | " + " | ".join(map(str, at)) + " |",
+            "|---" * (len(at) + 1) + "|"]
     for m, by_split in curves.items():
         cells = [" / ".join(f"{by_split[s][k]:.0f}" if k in by_split[s] else "" for s in
-                            HOUSES_SPLITS) for k in (0, 1, 2, 3, 5, 10, 20)]
+                            HOUSES_SPLITS) for k in at]
         rows.append(f"| {HOUSES_NAMES[m]}, TEST / UNSEEN | " + " | ".join(cells) + " |")
     paper = "\n".join(f"| *paper, {HOUSES_NAMES[m].split(' (')[0]} (Table 5, SUNCG)* | "
                       + " | ".join(f"*{v}*" for v in vals) + " |" for m, vals in paper.items())
