@@ -473,8 +473,11 @@ def test_the_v2_reproduce_command_keeps_seeds_and_writes_its_page_twice_alike(ti
                for p in head["picks"])
     assert {(c["method"], c["seed"]) for c in head["training"]} == {
         (named.get(m, m), s) for m in M.TRAIN_METHODS for s in (0, 1)}
-    assert "[2] still to run" in (tmp_path / "page.md").read_text()
-    written = ("page.md", "h.json", "houses_success.png", "houses_adaptation.png")
+    text = (tmp_path / "page.md").read_text()
+    assert "[2] still to run" in text and "(houses_training.png)" in text
+    assert (tmp_path / "houses_training.png").stat().st_size > 10_000
+    written = ("page.md", "h.json", "houses_success.png", "houses_adaptation.png",
+               "houses_training.png")
     before = {name: (tmp_path / name).read_bytes() for name in written}
     assert mod.main(argv) == 0
     assert {name: (tmp_path / name).read_bytes() for name in written} == before

@@ -115,6 +115,7 @@ def main(argv=None) -> int:
     report.plot_houses({m: tab[m] for m in M.METHODS}, out / "houses_success.png",
                        foot=report.footer(per_seed))
     report.plot_houses_curves(per_seed, out / "houses_adaptation.png")
+    report.plot_houses_training(per_seed, out / "houses_training.png")
     curves = report.houses_curves(per_seed)
     paired = report.houses_paired(per_seed, list(M.METHODS))
     headline = report.houses_json(per_seed, tab, paired, curves)

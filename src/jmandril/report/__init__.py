@@ -30,7 +30,14 @@ from jmandril.report.page import (
     write_houses_page,
     write_page,
 )
-from jmandril.report.plots import plot, plot_houses, plot_houses_curves, plot_rewards, plot_training
+from jmandril.report.plots import (
+    plot,
+    plot_houses,
+    plot_houses_curves,
+    plot_houses_training,
+    plot_rewards,
+    plot_training,
+)
 from jmandril.report.results import (
     GROUPS,
     HOUSES_SPLITS,
@@ -69,6 +76,7 @@ __all__ = [
     "houses_markdown", "houses_paired", "houses_picked", "houses_table", "load_results",
     "mean_curve",
     "mandril_forms", "measured_text", "meta_val_score", "paired_table", "per_task", "picks",
-    "plot", "plot_houses", "plot_houses_curves", "plot_rewards", "plot_training",
+    "plot", "plot_houses", "plot_houses_curves", "plot_houses_training", "plot_rewards",
+    "plot_training",
     "read_headline", "read_results", "table", "tails", "versus", "write_houses_page", "write_page",
 ]

@@ -228,9 +228,12 @@ def write_houses_page(page: Path, per_seed, md: str, curves: dict,
     for m, by_split in paired.items():
         pair_rows.append(f"| {HOUSES_NAMES[m]} | " + " | ".join(
             houses_diff(by_split[s]) if s in by_split else "–" for s in HOUSES_SPLITS) + " |")
-    for name in ("houses_success.png", "houses_adaptation.png"):
-        with atomic_path(page.parent / name) as tmp:
-            tmp.write_bytes((out / name).read_bytes())
+    for name in ("houses_success.png", "houses_adaptation.png", "houses_training.png"):
+        if name != "houses_training.png" or (out / name).is_file():  # v2 keeps curves
+            with atomic_path(page.parent / name) as tmp:
+                tmp.write_bytes((out / name).read_bytes())
+    trained = ("\n![Every trained run's training loss and validation curve]"
+               "(houses_training.png)" if (out / "houses_training.png").is_file() else "")
     scope = " (all of them)" if every_env else " (the first of each split)"
     missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
     partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
@@ -261,7 +264,7 @@ TOTAL success against adaptation steps (mean over seeds and environments):
 {chr(10).join(rows)}
 
 ![Houses success rates](houses_success.png)
-![Houses success against adaptation steps](houses_adaptation.png)
+![Houses success against adaptation steps](houses_adaptation.png){trained}
 
 Each method's step size and step count, picked on the validation houses, per seed:
 

@@ -193,6 +193,18 @@ def plot_training(results: dict, out: str) -> bool:
     return True
 
 
+def plot_houses_training(per_seed: list[dict], path) -> bool:
+    """`plot_training` of Houses' per-seed results: every trained run's curves, where
+    the seeds keep them (protocol v2). Returns False, drawing nothing, where none do."""
+    pooled = {"seeds": [r.get("seed", "?") for r in per_seed],
+              "measured_per_seed": [r.get("measured", {}) for r in per_seed], "methods": {
+                  name: {"method": name, "training": [
+                      {"seed": r.get("seed", 0), **r["methods"][name]["training"]}
+                      for r in per_seed if "training" in r["methods"].get(name, {})]}
+                  for name in per_seed[0]["methods"]}}
+    return plot_training(pooled, str(path))
+
+
 def plot_houses(tab: dict, path, names: dict[str, str] | None = None,
                 foot: str | None = None) -> None:
     """Bar chart of `houses_table` (mean, 95% CI as error bars), a panel a split;
