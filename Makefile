@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
+.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 ablation-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
 
 # The exact versions in requirements.lock (those that made the shipped figures), within
 # pyproject.toml's ranges; LOCK= (empty) installs the newest versions the ranges allow.
@@ -56,6 +56,11 @@ V2 := --config cpu_v2 --keep docs/results/spriteworld-seeds/v2 --out runs/sprite
 reproduce-v2: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) $(if $(SEEDS),--seeds $(SEEDS)) \
 		--page docs/results/spriteworld-v2.md --versus docs/results/spriteworld.json
+
+# The D_test ablation of docs/ablations.md: the paper's own MandRIL (D_tr and D_test
+# sampled demos) at seed 0 with mandril_demos' tuned pick, beside mandril_demos.
+ablation-v2: $(STAMP)
+	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --ablation d_test
 
 pack-v2: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --pack

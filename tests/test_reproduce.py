@@ -288,7 +288,10 @@ def test_the_reproduce_commands_versus_table_is_checked_before_any_work(tmp_path
             (["--versus", str(tmp_path / "bad.json"), "--page", str(tmp_path / "p.md")],
              f"--versus {tmp_path / 'bad.json'}: is not readable JSON."),
             (["--versus", str(tmp_path / "none.json"), "--page", str(tmp_path / "p.md")],
-             f"--versus {tmp_path / 'none.json'}: cannot be read (No such file")):
+             f"--versus {tmp_path / 'none.json'}: cannot be read (No such file"),
+            (["--ablation", "d_tset", "--keep", str(tmp_path / "k")],
+             "--ablation: no ablation 'd_tset'; choose one of d_test."),
+            (["--ablation", "d_test"], "--ablation keeps its results: give --keep DIR.")):
         with pytest.raises(SystemExit) as exc:
             mod.main(["--data", str(data), "--out", str(tmp_path / "out")] + argv)
         message = str(exc.value)
@@ -349,3 +352,16 @@ def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alik
     assert mod.main(argv) == 0
     assert not any(line.startswith("training ") for line in capsys.readouterr().out.splitlines())
     assert {p.name: p.read_bytes() for p in tmp_path.glob("page*")} == before
+    # The D_test ablation: the paper's MandRIL with mandril_demos' pick at seed 0, kept,
+    # and printed beside mandril_demos task by task; a rerun trains nothing.
+    ablation = argv + ["--ablation", "d_test"]
+    for again in (False, True):
+        assert mod.main(ablation) == 0
+        printed = capsys.readouterr().out
+        assert ("training mandril, seed 0" in printed) != again
+        assert "mandril_demos_dtest_demos | " in printed and "method minus mandril_demos" in printed
+    kept = json.loads((tmp_path / "keep" / "ablations" / "mandril_demos_dtest_demos.json")
+                      .read_text())
+    assert kept["protocol"]["picked"] == picks["mandril_demos"]["picked"]
+    assert kept["methods"]["mandril_demos_dtest_demos"]["config"]["spriteworld"]["d_test"] == \
+        "other_env_demos"

@@ -24,6 +24,7 @@ from pathlib import Path
 from jmandril import config, evaluate, experiment, report
 from jmandril.envs.spriteworld import dataset
 from jmandril.envs.spriteworld.methods import (
+    ablation_specs,
     headline_names,
     is_conditional,
     run_specs,
@@ -60,6 +61,11 @@ def main(argv=None) -> int:
     parser.add_argument("--page", default="", metavar="PAGE.md",
                         help="also write the results page (and its JSON) there, from "
                              "every seed in (e.g. docs/results/spriteworld.md)")
+    parser.add_argument("--ablation", default="", metavar="NAME",
+                        help="with --keep: run an ablation of docs/ablations.md at the first "
+                             "seed (d_test: the paper's MandRIL, D_test sampled demos, with "
+                             "mandril_demos' tuned pick) and print it beside the run it "
+                             "ablates")
     parser.add_argument("--versus", default="", metavar="EARLIER.json",
                         help="with --page: an earlier protocol's headline JSON (v1's "
                              "docs/results/spriteworld.json), given beside these results "
@@ -84,6 +90,24 @@ def _conditional_runs(results: dict) -> list[str]:
             if is_conditional(m["method"]) and (Path(m["run"]) / "summary.json").is_file()]
 
 
+def _ablation(args, demos: list[int], overrides: dict) -> int:
+    """`--ablation NAME`: train and evaluate it at the first seed, then print its hard
+    EVD beside the run it ablates (that seed's kept results), paired task by task."""
+    spec, like = ablation_specs()[args.ablation]
+    results, against = experiment.ablate(args.config, spec, like, data_dir=args.data,
+                                         out=args.out, keep=args.keep, demos=demos,
+                                         overrides=overrides)
+    if against is None:
+        print(f"{spec.name} is kept in {args.keep}/ablations; the comparison needs the first "
+              f"seed's {like} (its kept seed file), not in yet")
+        return 0
+    both = {**against, "methods": {like: against["methods"][like],
+                                   spec.name: results["methods"][spec.name]}}
+    print(report.table(both))
+    print(report.paired_table(both, against=like))
+    return 0
+
+
 def _run(args) -> int:
     t0 = time.perf_counter()
     if args.page:
@@ -95,6 +119,12 @@ def _run(args) -> int:
             report.read_headline(args.versus)
         except ValueError as err:
             raise ValueError(f"--versus {err}") from None
+    if args.ablation:
+        if args.ablation not in ablation_specs():
+            raise ValueError(f"--ablation: no ablation {args.ablation!r}; choose one of "
+                             f"{', '.join(ablation_specs())}.")
+        if not args.keep:
+            raise ValueError("--ablation keeps its results: give --keep DIR.")
     if args.keep:
         check_output(args.keep, "dir", "--keep")
     if not Path(args.data).exists():
@@ -113,6 +143,8 @@ def _run(args) -> int:
                                        finished=True):
             print(f"packed {path}")
         return 0
+    if args.ablation:
+        return _ablation(args, demos, overrides)
     if args.tune_only:
         if not args.keep:
             raise ValueError("--tune-only keeps its records: give --keep DIR.")

@@ -461,3 +461,47 @@ def reproduce(
         order = list(base.train_seeds) + [s for s in seeds if s not in base.train_seeds]
         per_seed = [done[s] for s in order if s in done]
     return per_seed
+
+
+def ablate(config: str, spec: RunSpec, like: str, *, data_dir: str, out: str, keep: str,
+           demos: list[int] | None = None, overrides: dict | None = None,
+           progress: bool = True) -> tuple[dict, dict | None]:
+    """An ablation at the config's first seed: `spec` trained with the tuned config keys
+    of run `like` (its pick in KEEP/tuning/picks.json) and evaluated alone, as that
+    seed's evaluation does (the same splits, demo counts, rule and seed; no baselines).
+    Its results are kept in KEEP/ablations/NAME.json, with the protocol they were made
+    with, and reused. Returns (its results, `like`'s results at that seed from
+    KEEP/seedF.json, or None while that seed is not in)."""
+    base = config_lib.load(config, **(overrides or {}))
+    first = base.train_seeds[0]
+    keep_dir = Path(keep)
+    picks_path = keep_dir / "tuning" / "picks.json"
+    if not picks_path.is_file():
+        raise ValueError(f"the ablation trains with {like}'s tuned pick, and {picks_path} "
+                         "does not exist yet: tune first (--tune-only).")
+    picks = evaluate.read_kept(picks_path, "tuning picks", "tune again")
+    if not isinstance(picks, dict) or not isinstance(picks.get(like), dict) or \
+            "picked" not in picks[like]:
+        raise ValueError(f"{picks_path} holds no pick for {like!r} yet: tune it first "
+                         f"(--tune-only --only {like}).")
+    protocol = {**_protocol(config, base, [spec], demos, 0), "like": like,
+                "picked": picks[like]["picked"]}
+    path = keep_dir / "ablations" / f"{spec.name}.json"
+    results = _kept(path, protocol)
+    if results is None:
+        run = Path(out) / f"seed{first}" / spec.name
+        carry = Carry(Path(out), keep_dir / "carried")
+        train_runs(base, [spec], [first], data_dir=data_dir, out=out, config_name=config,
+                   progress=progress, carry=carry,
+                   picks={spec.name: {"picked": picks[like]["picked"], "run": str(run)}})
+        results = evaluate.evaluate_runs(
+            [str(run)], names=[spec.name], data_dir=data_dir, baselines=False,
+            out=str(Path(out) / f"seed{first}" / f"eval-{spec.name}"), demos=demos,
+            baseline_config=base.replace(seed=first), seed=first, progress=progress)
+        results.setdefault("measured", {}).setdefault("cpu", evaluate.cpu_model())
+        write_text(path, json.dumps({**results, "protocol": protocol}, indent=1) + "\n")
+    seed_path = keep_dir / f"seed{first}.json"
+    against = None
+    if seed_path.is_file():
+        against = evaluate.read_kept(seed_path, "a kept seed's results", "recompute that seed")
+    return results, against

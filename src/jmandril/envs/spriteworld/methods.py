@@ -667,6 +667,19 @@ def run_specs(cfg: Config) -> list[family.RunSpec]:
     return specs
 
 
+def ablation_specs() -> dict[str, tuple[family.RunSpec, str]]:
+    """The ablations of docs/ablations.md that `reproduce --ablation NAME` runs: NAME ->
+    (the run, the run whose tuned pick it trains with and is compared with).
+
+      d_test  the paper's own MandRIL: D_tr and D_test both sampled demos (D_test the
+              other environment's), beside "mandril_demos", whose D_test is that
+              environment's exact expert visitations.
+    """
+    return {"d_test": (family.RunSpec(
+        "mandril_demos_dtest_demos", "mandril",
+        {"spriteworld": {"d_tr": "demos", "d_test": "other_env_demos"}}), "mandril_demos")}
+
+
 def tuning_grids(cfg: Config) -> dict[str, dict]:
     """Protocol v2's tuning grids (rule 3), {run name: {config key: values}}: MandRIL's
     beta x inner steps x outer rate, the same for both D_tr forms; the outer rate of
