@@ -300,3 +300,23 @@ def test_scratchs_cap_bar_reads_each_picks_own_cap_where_the_picks_record_it():
     assert bar() == "[met] scratch's picked step counts (2-3) are below their caps 3, 6"
     scratch["picks"][0].update(steps=6, at_limit=True)  # at the extension's limit: missed
     assert bar() == "[missed] scratch's picked step counts (2-6) are below their caps 3, 6"
+
+
+def test_the_conditional_check_reads_the_training_environment_with_the_most_demos():
+    pooled = evaluate.pool_seeds([fake_results(s, 2.0) for s in (0, 1)])
+    per = pooled["methods"]["democond"]
+    zero = {s: pooled["references"][s]["zero_train"][0] for s in report.TEST_SPLITS}
+    per["splits"]["test_new_positions"]["2"]["evd_train_hard"][0] = zero[
+        "test_new_positions"] - 1.0  # beats the zero reward
+    per["splits"]["test_new_sprites"]["2"]["evd_train_hard"][0] = zero["test_new_sprites"] + 1.0
+    per["training"] = [{"seed": 0, "steps": [250, 500, 750], "loss": [3.0, 2.0, 1.0],
+                        "val": [9.0, 7.5, 8.0]}]
+    lines = report.conditional_check(pooled)
+    assert lines[0].startswith("[met] test_new_positions: democond with 2 demos, in the "
+                               "training environment, ")
+    assert lines[1].startswith("[missed] test_new_sprites: democond with 2 demos")
+    one = per["splits"]["test_new_sprites"]["1"]["evd_train_hard"][0]
+    assert f"(with 1 demo: {one:.2f}; " in lines[1] and "of tasks worse than" in lines[1]
+    assert lines[2] == ("democond's validation score in training: seed 0: best 7.50 at step "
+                        "500 of 750")
+    assert len(lines) == 3  # scratch and MandRIL are not conditional

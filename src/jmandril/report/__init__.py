@@ -54,6 +54,7 @@ from jmandril.report.tables import (
     REF_LABELS,
     REFERENCES,
     bars,
+    conditional_check,
     d_tr_rule,
     footer,
     headline,
@@ -71,7 +72,7 @@ from jmandril.report.tables import (
 __all__ = [
     "GROUPS", "HEADLINE_METHODS", "HOUSES_IRL", "HOUSES_JSON_NAMES", "HOUSES_NAMES",
     "HOUSES_SPLITS", "LABELS", "LEGEND", "ORDER", "PICKS_LEGEND", "PLOTS", "REFERENCES",
-    "REF_LABELS", "TEST_SPLITS", "bars", "d_tr_rule", "footer", "headline",
+    "REF_LABELS", "TEST_SPLITS", "bars", "conditional_check", "d_tr_rule", "footer", "headline",
     "headline_mandril", "houses_csv", "houses_curves", "houses_diff", "houses_json",
     "houses_markdown", "houses_paired", "houses_picked", "houses_table", "load_results",
     "mean_curve",

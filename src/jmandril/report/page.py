@@ -14,6 +14,7 @@ from jmandril.report.tables import (
     LEGEND,
     PICKS_LEGEND,
     bars,
+    conditional_check,
     d_tr_rule,
     headline,
     headline_mandril,
@@ -69,6 +70,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str, *,
         table(results, "evd_test_soft", markdown=True),
         "## The bars, read off these results",
         *_bars_text(results),
+        *_conditional_text(results),
         *([] if earlier is None else [
             "## Protocol v1 beside v2 (test environment, hard policy)",
             f"v1's figures from `{Path(versus).name}` (docs/protocol.md, protocol v1), "
@@ -136,6 +138,16 @@ def _bars_text(results: dict) -> list[str]:
         label = LABELS.get(form, form) + (" (the headline form, rule 9)" if form == head else "")
         out += [f"### {label}", "\n".join(f"- {line}" for line in bars(results, form))]
     return out
+
+
+def _conditional_text(results: dict) -> list[str]:
+    """Protocol v2's check of the conditional models in the training environment (v1's
+    page, which predates it, leaves it out)."""
+    lines = conditional_check(results)
+    if "mandril" in results["methods"] or not lines:
+        return []
+    return ["### The conditional models, with the most demos, in the training environment",
+            "\n".join(f"- {line}" for line in lines)]
 
 
 def measured_text(results: dict) -> str:

@@ -413,6 +413,40 @@ def bars(results: dict, mandril: str | None = None) -> list[str]:
     return out
 
 
+def conditional_check(results: dict) -> list[str]:
+    """Protocol v2's check of the conditional models: with the most demos, in the
+    training environment (the one the demos were shown in, where a model that reads
+    them can do well), each beats the zero reward. Where one does not, the line gives
+    the evidence the results hold: its EVD with the fewest demos (does it read them?)
+    and the share of tasks worse than the zero reward; and, for every trained run, its
+    best validation score and where it fell in the steps trained (had it stopped
+    improving?), per seed."""
+    demos = [str(n) for n in results["demos"]]
+    first, last = demos[0], demos[-1]
+    out = []
+    for name, per in results["methods"].items():
+        if not methods.is_conditional(per.get("method", name)):
+            continue
+        for split in TEST_SPLITS:
+            many = _cell(results, name, split, last, "evd_train_hard")[0]
+            zero = results["references"][split]["zero_train"][0]
+            line = (f"[{'met' if many < zero else 'missed'}] {split}: {name} with "
+                    f"{_demos(last)}, in the training environment, {many:.2f} below the zero "
+                    f"reward's {zero:.2f}")
+            if not many < zero:
+                one = _cell(results, name, split, first, "evd_train_hard")[0]
+                tail = _tail(results, per["splits"][split][last], split, "evd_train_hard")
+                line += (f" (with {_demos(first)}: {one:.2f}; {tail:.0%} of tasks worse than "
+                         "the zero reward)")
+            out.append(line)
+        trained = [f"seed {c.get('seed', 0)}: best {min(c['val']):.2f} at step "
+                   f"{c['steps'][int(np.argmin(c['val']))]} of {c['steps'][-1]}"
+                   for c in _curves(per) if c.get("val")]
+        if trained:
+            out.append(f"{name}'s validation score in training: " + "; ".join(trained))
+    return out
+
+
 def meta_val_score(per: dict, demos: list) -> float:
     """A method's mean over `demos` of its seed-mean meta-val hard EVD at its picked step
     size and count (docs/protocol.md, rule 5)."""
