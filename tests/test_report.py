@@ -320,3 +320,12 @@ def test_the_conditional_check_reads_the_training_environment_with_the_most_demo
     assert lines[2] == ("democond's validation score in training: seed 0: best 7.50 at step "
                         "500 of 750")
     assert len(lines) == 3  # scratch and MandRIL are not conditional
+
+
+def test_a_results_file_of_an_unknown_environment_is_refused_by_name(tmp_path):
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"env": "gridworld", "methods": {}, "references": {},
+                                "demos": [1]}))
+    with pytest.raises(ValueError, match=r"results.json: 'env' must be one of 'spriteworld', "
+                                         r"'houses', got 'gridworld'\.$"):
+        report.read_results(path)

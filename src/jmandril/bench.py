@@ -273,7 +273,7 @@ def bench_batching(*, config: str = "cpu", methods_: tuple[str, ...] | None = No
     if tasks < 1 or repeats < 1:
         raise ValueError(f"--tasks and --repeats must be >= 1, got {tasks} and {repeats}.")
     base = config_lib.load(config)
-    if base.env != "spriteworld":
+    if base.env != methods.ENV:
         raise ValueError(f"bench batching times SpriteWorld's methods; config {config!r} is "
                          f"for env {base.env!r}.")
     names = methods_ or methods.METHODS
@@ -340,7 +340,7 @@ def bench_floor(*, config: str = "cpu", size: int = 2048, repeats: int = 5) -> d
     if size < 64 or repeats < 1:
         raise ValueError(f"--size must be >= 64 and --repeats >= 1, got {size} and {repeats}.")
     cfg = config_lib.load(config)
-    if cfg.env != "spriteworld":
+    if cfg.env != methods.ENV:
         raise ValueError(f"bench floor times SpriteWorld's pieces; config {config!r} is for "
                          f"env {cfg.env!r}.")
     k = jax.random.split(jax.random.key(0), 4)

@@ -55,7 +55,7 @@ class DemoPage:
 
     def __init__(self, run: str, data_dir: str, which: str = "best"):
         method, cfg, params = train.load_params(run, which)
-        if cfg.env != "spriteworld" or methods.is_conditional(method):
+        if cfg.env != methods.ENV or methods.is_conditional(method):
             raise ValueError(f"{run} is a {method} run of {cfg.env}; serve adapts the "
                              "SpriteWorld gradient methods (mandril, pretrain).")
         self.run, self.method, self.cfg, self.params = str(run), method, cfg, params

@@ -71,7 +71,7 @@ def _conditional_reward_fn(run_dir: str):
     import jax.numpy as jnp
 
     method, cfg, params = train_lib.load_params(run_dir, "best")
-    if cfg.env != "spriteworld" or not methods.is_conditional(method):
+    if cfg.env != methods.ENV or not methods.is_conditional(method):
         raise ValueError(f"{run_dir} is a {cfg.env} {method} run, not a SpriteWorld "
                          "conditional (democond, lstm) run.")
     fn = methods.reward_fn(method, cfg)
@@ -102,7 +102,7 @@ def plot_rewards(
 
     plt = plotting.pyplot()
     method, cfg, params = train_lib.load_params(run_dir, "best")
-    if cfg.env != "spriteworld" or methods.is_conditional(method):
+    if cfg.env != methods.ENV or methods.is_conditional(method):
         raise ValueError(f"{run_dir} is a {cfg.env} {method} run; reward pictures are drawn "
                          "for SpriteWorld's mandril and pretrain runs (a conditional run "
                          "goes in `conditional`).")

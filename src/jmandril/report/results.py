@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from jmandril.config import ENVS
+from jmandril.envs.houses.methods import ENV as HOUSES
 from jmandril.envs.spriteworld import methods
 
 TEST_SPLITS = methods.TEST_SPLITS
@@ -28,13 +30,14 @@ def read_results(path: str | Path, env: str | None = None) -> dict:
             from None
     missing = [k for k in ("methods", "references", "demos") if k not in results] \
         if isinstance(results, dict) else ["methods", "references", "demos"]
-    found = results.get("env", "spriteworld") if not missing else None
-    if found is not None and found not in ("spriteworld", "houses"):
-        raise ValueError(f"{path}: 'env' must be \"spriteworld\" or \"houses\", got {found!r}.")
+    found = results.get("env", methods.ENV) if not missing else None
+    if found is not None and found not in ENVS:
+        raise ValueError(f"{path}: 'env' must be one of {', '.join(map(repr, ENVS))}, got "
+                         f"{found!r}.")
     if not missing and not isinstance(results["references"], dict):
         raise ValueError(f"{path}: 'references' must be an object, got "
                          f"{type(results['references']).__name__}.")
-    splits = HOUSES_SPLITS if found == "houses" else TEST_SPLITS
+    splits = HOUSES_SPLITS if found == HOUSES else TEST_SPLITS
     if not missing:
         missing = [f"references for {s}" for s in splits if s not in results["references"]]
     if missing:
@@ -117,7 +120,7 @@ _REFERENCES = tuple(f"{ref}_{env}{kind}" for ref in ("zero", "goal_unknown_oracl
 def _results_type_errors(results: dict, splits) -> str | None:
     """The first field of a results file that is missing or of the wrong type, in words
     (a schema of what the tables read)."""
-    houses = results.get("env") == "houses"
+    houses = results.get("env") == HOUSES
     demos = results["demos"]
     if not isinstance(demos, list) or not demos or not all(
             isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in demos):
@@ -157,7 +160,7 @@ def _results_type_errors(results: dict, splits) -> str | None:
 
 def load_results(path: str | Path) -> dict:
     """Reads a SpriteWorld results.json (see `read_results`)."""
-    return read_results(path, "spriteworld")
+    return read_results(path, methods.ENV)
 
 
 def _metric_parts(metric: str) -> tuple[str, str]:

@@ -474,7 +474,7 @@ def headline_mandril(results: dict) -> str | None:
     "mandril" where the results already name one so; None without both forms."""
     if "mandril" in results["methods"]:
         return "mandril"
-    forms = {per["config"].get("spriteworld", {}).get("d_tr"): name
+    forms = {per["config"].get(methods.ENV, {}).get("d_tr"): name
              for name, per in results["methods"].items() if per.get("method") == "mandril"}
     if not {"expert", "demos"} <= set(forms):
         return None
@@ -486,7 +486,7 @@ def headline_mandril(results: dict) -> str | None:
 def d_tr_rule(results: dict) -> str:
     """Rule 5 of docs/protocol.md applied to the MandRIL runs in the results: which D_tr
     form is the default, and the figures that decide it."""
-    forms = {per["config"].get("spriteworld", {}).get("d_tr"): (name, per)
+    forms = {per["config"].get(methods.ENV, {}).get("d_tr"): (name, per)
              for name, per in results["methods"].items() if per.get("method") == "mandril"}
     if not {"expert", "demos"} <= set(forms):
         return "(the D_tr rule needs a MandRIL run of each form, expert and demos)"

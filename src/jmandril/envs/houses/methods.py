@@ -48,7 +48,8 @@ from jmandril.envs.houses import dataset as dataset_lib
 from jmandril.envs.houses import patches
 from jmandril.envs.houses import task as task_lib
 
-TRAIN_METHODS = TRAINED["houses"]
+ENV = "houses"  # its configs' `env`, and their section's name
+TRAIN_METHODS = TRAINED[ENV]
 METHODS = ("mandril", "pretrain", "scratch", "bc", "dagger")
 VAL_KEY = "val_failure_rate"  # 1 - success after `inner_steps` on the demos; lower is better
 
@@ -671,7 +672,7 @@ def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
 
 
 FAMILY = family.Family(
-    name="houses", methods=TRAIN_METHODS, val_key=VAL_KEY, default_data="data/houses-cpu",
+    name=ENV, methods=TRAIN_METHODS, val_key=VAL_KEY, default_data="data/houses-cpu",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
     load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
     scoring=SCORING, check_data=check_data)

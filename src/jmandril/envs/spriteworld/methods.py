@@ -39,7 +39,8 @@ from jmandril.config import TRAINED, Config
 from jmandril.envs.spriteworld import dataset as dataset_lib
 from jmandril.envs.spriteworld import task as task_lib
 
-METHODS = TRAINED["spriteworld"]
+ENV = "spriteworld"  # its configs' `env`, and their section's name
+METHODS = TRAINED[ENV]
 VAL_KEY = "val_evd_test_hard"  # meta-val hard EVD after the meta-trained inner steps
 
 
@@ -848,7 +849,7 @@ def check_data(data_dir: str, splits: tuple[str, ...]) -> None:
 
 
 FAMILY = family.Family(
-    name="spriteworld", methods=METHODS, val_key=VAL_KEY, default_data="data/spriteworld",
+    name=ENV, methods=METHODS, val_key=VAL_KEY, default_data="data/spriteworld",
     read_manifest=dataset_lib.read_manifest, load_train_strata=load_train_strata,
     load_val=load_val, init_params=init_params, slot_loss=slot_loss, validate=validate,
     scoring=SCORING, check_data=check_data)
