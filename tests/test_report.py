@@ -317,9 +317,17 @@ def test_the_conditional_check_reads_the_training_environment_with_the_most_demo
     assert lines[1].startswith("[missed] test_new_sprites: democond with 2 demos")
     one = per["splits"]["test_new_sprites"]["1"]["evd_train_hard"][0]
     assert f"(with 1 demo: {one:.2f}; " in lines[1] and "of tasks worse than" in lines[1]
-    assert lines[2] == ("democond's validation score in training: seed 0: best 7.50 at step "
-                        "500 of 750")
-    assert len(lines) == 3  # scratch and MandRIL are not conditional
+    assert len(lines) == 2  # scratch and MandRIL are not conditional
+    # Every trained run's plateau: its best at least `patience` steps before its end, or
+    # an end before the budget.
+    per["config"] = {"meta_steps": 750, "patience": 250}
+    assert report.plateau_check(pooled) == [
+        "[met] democond had stopped improving within its budget of 750 steps: seed 0: best "
+        "7.50 at step 500 of 750"]
+    per["training"][0]["val"] = [9.0, 8.0, 7.0]  # still falling at its budget
+    assert report.plateau_check(pooled)[0].startswith("[missed] democond had stopped")
+    per["config"]["meta_steps"] = 4500  # it stopped early, so it had plateaued
+    assert report.plateau_check(pooled)[0].startswith("[met] ")
 
 
 def test_a_results_file_of_an_unknown_environment_is_refused_by_name(tmp_path):

@@ -21,6 +21,7 @@ from jmandril.report.tables import (
     mandril_forms,
     paired_table,
     picks,
+    plateau_check,
     table,
     tails,
 )
@@ -141,13 +142,19 @@ def _bars_text(results: dict) -> list[str]:
 
 
 def _conditional_text(results: dict) -> list[str]:
-    """Protocol v2's check of the conditional models in the training environment (v1's
-    page, which predates it, leaves it out)."""
-    lines = conditional_check(results)
-    if "mandril" in results["methods"] or not lines:
+    """Protocol v2's checks of the conditional models in the training environment and of
+    every trained run's plateau (v1's page, which predates them, leaves them out)."""
+    if "mandril" in results["methods"]:
         return []
-    return ["### The conditional models, with the most demos, in the training environment",
-            "\n".join(f"- {line}" for line in lines)]
+    out = []
+    for title, lines in (
+            ("### The conditional models, with the most demos, in the training environment",
+             conditional_check(results)),
+            ("### Every trained run, trained until its validation score stopped improving",
+             plateau_check(results))):
+        if lines:
+            out += [title, "\n".join(f"- {line}" for line in lines)]
+    return out
 
 
 def measured_text(results: dict) -> str:

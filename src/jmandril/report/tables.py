@@ -439,11 +439,30 @@ def conditional_check(results: dict) -> list[str]:
                 line += (f" (with {_demos(first)}: {one:.2f}; {tail:.0%} of tasks worse than "
                          "the zero reward)")
             out.append(line)
-        trained = [f"seed {c.get('seed', 0)}: best {min(c['val']):.2f} at step "
-                   f"{c['steps'][int(np.argmin(c['val']))]} of {c['steps'][-1]}"
-                   for c in _curves(per) if c.get("val")]
-        if trained:
-            out.append(f"{name}'s validation score in training: " + "; ".join(trained))
+    return out
+
+
+def plateau_check(results: dict) -> list[str]:
+    """Whether every trained run had stopped improving (protocol v2 rule 2: at most
+    `meta_steps`, stopped once the best validation score is `patience` steps old): a line
+    per trained method, met where at every seed the run ended before its budget or its
+    best was at least `patience` steps before its end, with each seed's best score and
+    step and the steps trained (read off the kept training curves)."""
+    out = []
+    for name, per in results["methods"].items():
+        curves = [c for c in _curves(per) if c.get("val")]
+        if not curves:
+            continue
+        cfg = per.get("config", {})
+        budget, patience = cfg.get("meta_steps"), cfg.get("patience") or 0
+        ok, parts = True, []
+        for c in curves:
+            best, last = c["steps"][int(np.argmin(c["val"]))], c["steps"][-1]
+            ok &= budget is not None and (last < budget or last - best >= max(patience, 1))
+            parts.append(f"seed {c.get('seed', 0)}: best {min(c['val']):.2f} at step {best} "
+                         f"of {last}")
+        out.append(f"[{'met' if ok else 'missed'}] {name} had stopped improving within its "
+                   f"budget of {budget} steps: " + "; ".join(parts))
     return out
 
 
