@@ -11,7 +11,7 @@ from jax import lax
 
 from jmandril import config, evaluate, maml, nets, report, train
 from jmandril.envs.houses import classes as C
-from jmandril.envs.houses import dataset, layout, patches, render
+from jmandril.envs.houses import cloning, dataset, layout, patches, render
 from jmandril.envs.houses import methods as M
 from jmandril.envs.houses import task as task_lib
 
@@ -96,7 +96,7 @@ def test_the_houses_meta_gradient_matches_finite_differences(house):
     states, _ = task_lib.sample_demos(jax.random.key(0), task_lib.house_mdp(h, env.init),
                                       env.log_policy, 3)
     train_t = maml.demo_target(mdp, code64, jnp.asarray(states))
-    _, counts = M._expert(jnp.asarray(table), jnp.asarray(env.init, jnp.float64),
+    _, counts = M.expert(jnp.asarray(table), jnp.asarray(env.init, jnp.float64),
                           jnp.asarray(env.success, jnp.float64))
     test_t = maml.IRLTarget(code64, mdp.init, counts)
     task = maml.MetaTask(train_t, test_t)
@@ -267,7 +267,7 @@ def test_a_diverged_adaptation_keeps_its_last_finite_score_and_counts_as_diverge
     # action 0 and score it): NaN, which the adaptation replaces by its last finite score.
     assert np.isnan(float(M.reward_success(row, goal.at[0].set(jnp.nan))))
     logits = jnp.zeros(row.next_state.shape)  # [S, A]
-    assert np.isnan(float(M.policy_success(row, logits.at[0, 0].set(jnp.inf))))
+    assert np.isnan(float(cloning.policy_success(row, logits.at[0, 0].set(jnp.inf))))
     cfg = M.SCORING.with_step_cap("mandril", _cfg(), 4)
     two = M.load_eval(tiny_data, "test", cfg, limit=2)
     params = M.init_params("mandril", cfg, jax.random.key(0))
@@ -289,9 +289,9 @@ def test_dagger_labels_its_rollouts_with_the_expert(tiny_data):
     data = M.to_device(M.load_fields(tiny_data, "test"))
     row = jax.tree_util.tree_map(lambda x: x[0], data)
     params = M.init_params("dagger", None, jax.random.key(0))
-    states, labels = M._rollout_labels(jax.random.key(1), params, row)
+    states, labels = cloning._rollout_labels(jax.random.key(1), params, row)
     chex.assert_shape([states, labels], [(task_lib.HORIZON,)] * 2)
-    log_pi, _ = M._expert(row.next_state, row.init, row.success)
+    log_pi, _ = M.expert(row.next_state, row.init, row.success)
     t = np.arange(task_lib.HORIZON)
     np.testing.assert_array_equal(labels, np.argmax(np.asarray(log_pi)[t, states], -1))
     assert float(row.init[states[0]]) > 0  # it starts from the randomised start

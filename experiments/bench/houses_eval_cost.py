@@ -24,7 +24,7 @@ import numpy as np
 
 from jmandril import config
 from jmandril.bench import median_seconds
-from jmandril.envs.houses import dataset
+from jmandril.envs.houses import cloning, dataset
 from jmandril.envs.houses import methods as M
 
 
@@ -40,21 +40,21 @@ def main() -> None:
         sys.exit(f"houses_eval_cost: error: no Houses data set in {args.data} (make one with "
                  "experiments/houses/reproduce.py, which generates it, or --data DIR).")
     cfg = config.load("houses_cpu")
-    row = M._row(M.load_eval(args.data, "test", cfg, limit=1), 0)
+    row = M.env_row(M.load_eval(args.data, "test", cfg, limit=1), 0)
     k = cfg.train_demos
     states = jnp.asarray(np.asarray(row.demo_states[:k, :-1]).ravel())
     actions = jnp.asarray(np.asarray(row.demo_actions[:k]).ravel())
     weight = jnp.ones(states.shape)
     bc = M.init_params("bc", None, jax.random.key(0))
-    adam = M._adam(cfg.houses.bc_lr)
+    adam = cloning._adam(cfg.houses.bc_lr)
     bc_state = adam.init(bc)
     irl = M.init_params("mandril", cfg, jax.random.key(0))
     sgd = M.Rule(1, cfg.inner_lr).optimizer()
     irl_state = sgd.init(irl)
     t = {
-        "bc_step": _ms(lambda: M._bc_step(bc, bc_state, states, actions, weight, row.code,
+        "bc_step": _ms(lambda: cloning._bc_step(bc, bc_state, states, actions, weight, row.code,
                                           jnp.float32(cfg.houses.bc_lr))),
-        "policy_success": _ms(lambda: M._policy_success_of(bc, row)),
+        "policy_success": _ms(lambda: cloning._policy_success_of(bc, row)),
         "irl_step": _ms(lambda: M._irl_step(irl, irl_state, row, jnp.float32(cfg.inner_lr),
                                             num_demos=k, momentum=0.0)),
         "reward_success": _ms(lambda: M._reward_success_of(irl, row)),

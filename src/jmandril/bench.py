@@ -494,7 +494,7 @@ def bench_houses(*, size: int = 12, tasks: int = 4, inner_steps: int = 3, repeat
         env = task_lib.draw_environment(rng, house)
         mdp = task_lib.house_mdp(house, env.init)
         states, _ = task_lib.sample_demos(jax.random.key(i), mdp, env.log_policy, 5)
-        _, counts = methods_houses._expert(mdp.next_state, mdp.init,
+        _, counts = methods_houses.expert(mdp.next_state, mdp.init,
                                            jnp.asarray(env.success, jnp.float32))
         tasks_.append((mdp, maml.MetaTask(maml.demo_target(mdp, code, states),
                                           maml.IRLTarget(code, mdp.init, counts))))

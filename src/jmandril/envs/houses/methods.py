@@ -13,7 +13,8 @@
             expert's actions (as many expert labels as demonstrated steps).
 
 Each is a `Method` value (`METHODS_BY_NAME`): its net, training objective and
-per-environment adaptation. mandril and pretrain are meta-/pre-trained by `jmandril
+per-environment adaptation. BC and DAgger live in `cloning.py`; the split on the device,
+the expert and the divergence rule's bookkeeping in `split.py`. mandril and pretrain are meta-/pre-trained by `jmandril
 train` (config env "houses"); every method adapts per test environment in `adapt`
 (`evaluate`). The metric
 is the success rate P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the
@@ -33,113 +34,36 @@ import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 from tqdm.auto import tqdm
 
 from jmandril import family, maml, nets, parallel, planning, prior
-from jmandril import mdp as mdp_lib
 from jmandril.config import TRAINED, Config
 from jmandril.envs.houses import dataset as dataset_lib
 from jmandril.envs.houses import patches
 from jmandril.envs.houses import task as task_lib
+from jmandril.envs.houses.cloning import clone, policy_net
+from jmandril.envs.houses.split import (
+    HouseSplit,
+    dummy_code,
+    env_mdp,
+    env_row,
+    expert,
+    finite_or_old,
+    finite_scores,
+    load_fields,
+    to_device,
+    unless_diverged,
+    wanted_steps,
+)
 
 ENV = "houses"  # its configs' `env`, and their section's name
 TRAIN_METHODS = TRAINED[ENV]
 METHODS = ("mandril", "pretrain", "scratch", "bc", "dagger")
 VAL_KEY = "val_failure_rate"  # 1 - success after `inner_steps` on the demos; lower is better
-
-
-@struct.dataclass
-class HouseSplit:
-    """Environments on the device, N of them (S states, K demos).
-
-    Attributes:
-      code: `patches.PatchCode` of each environment's house, leaves [N, ...].
-      next_state: [N, S, 5] int32 dynamics.
-      init: [N, S] start distribution.
-      success: [N, S] float32, 1 where the true reward is 1.
-      expert_counts: [N, S] the expert's discounted visitation counts over t = 0..T-1
-        (`planning.visitation_counts`, like the demos' `irl.demo_visitation_counts`).
-      demo_states: [N, K, T+1] int32; demo_actions: [N, K, T] int32.
-      kind: [N] int32 task kind (task.NAV_ROOM / NAV_OBJECT / PICK_TO_ROOM).
-    """
-
-    code: patches.PatchCode
-    next_state: jax.Array
-    init: jax.Array
-    success: jax.Array
-    expert_counts: jax.Array
-    demo_states: jax.Array
-    demo_actions: jax.Array
-    kind: jax.Array
-
-    @property
-    def num_envs(self) -> int:
-        return self.init.shape[0]
-
-    def check(self, prefix: tuple[int, ...] | None = None) -> None:
-        """Asserts the fields' shapes agree, [*P, ...] with P = `prefix` (default: the
-        start distribution's leading axes); raises AssertionError naming the field."""
-        p = self.init.shape[:-1] if prefix is None else tuple(prefix)
-        S = self.init.shape[-1]
-        chex.assert_shape([self.init, self.success, self.expert_counts], (*p, S))
-        chex.assert_shape(self.next_state, (*p, S, 5))
-        chex.assert_shape(self.demo_states, (*p, None, task_lib.HORIZON + 1))
-        chex.assert_shape(self.demo_actions, (*p, None, task_lib.HORIZON))
-        chex.assert_shape(self.kind, p)
-
-
-def env_mdp(row: HouseSplit) -> mdp_lib.TabularMDP:
-    """One environment's MDP (a row of a HouseSplit, leaves without the N axis)."""
-    return mdp_lib.TabularMDP(init=row.init, next_state=row.next_state,
-                              horizon=task_lib.HORIZON, discount=task_lib.DISCOUNT)
-
-
-@jax.jit
-def _expert(next_state, init, success):
-    """The expert's log-policy [T, S, A] and discounted counts [S] (as `task.expert`)."""
-    mdp = mdp_lib.TabularMDP(init=init, next_state=next_state, horizon=task_lib.HORIZON,
-                             discount=task_lib.DISCOUNT)
-    _, log_pi = planning.soft_value_iteration(mdp, task_lib.EXPERT_SCALE * success)
-    return log_pi, planning.visitation_counts(mdp, log_pi)
-
-
-def load_fields(data_dir: str, split: str, rows: np.ndarray | None = None,
-                progress: bool = False) -> dict:
-    """Loads a split's environments (`rows` of them, all if None) as numpy fields of
-    `HouseSplit`: patch codes per house, dynamics, and the expert's counts."""
-    houses = dataset_lib.load_houses(data_dir)
-    data = dataset_lib.load_split(data_dir, split)
-    rows = np.arange(data.num_envs) if rows is None else np.asarray(rows)
-    used = np.unique(data.house[rows])
-    built = {int(h): dataset_lib.house_at(houses, int(h)) for h in used}
-    max_free = max(int(h.free.sum()) for h in built.values())
-    codes, tables = {}, {}
-    for h in tqdm(used, desc=f"encoding {split} houses", disable=not progress):
-        house = built[int(h)]
-        codes[int(h)] = patches.encode_house(houses["panorama"][h], house.free,
-                                             task_lib.NUM_HELD, max_free)
-        tables[int(h)] = task_lib.next_state_table(house)
-    which = [int(h) for h in data.house[rows]]
-    next_state = np.stack([tables[h] for h in which])
-    success = data.success[rows].astype(np.float32)
-    init = data.init[rows]
-    counts = np.stack([np.asarray(_expert(n, i, s)[1])
-                       for n, i, s in zip(next_state, init, success, strict=True)])
-    return dict(code=patches.stack([codes[h] for h in which]), next_state=next_state,
-                init=init, success=success, expert_counts=counts.astype(np.float32),
-                demo_states=data.demo_states[rows].astype(np.int32),
-                demo_actions=data.demo_actions[rows].astype(np.int32),
-                kind=data.kind[rows].astype(np.int32))
-
-
-def to_device(fields: dict) -> HouseSplit:
-    return HouseSplit(**jax.tree_util.tree_map(jnp.asarray, fields))
 
 
 def _train_rows(data_dir: str, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -184,26 +108,15 @@ def reward_net() -> nets.PanoramaNet:
     return nets.PanoramaNet(task_lib.NUM_HELD)
 
 
-def policy_net() -> nets.PanoramaNet:
-    return nets.PanoramaNet(task_lib.NUM_HELD, outputs=5)
-
-
 def reward_fn(params, code: patches.PatchCode) -> jax.Array:
     """[S] rewards of one house."""
     return reward_net().apply(params, code)
 
 
-def _dummy_code() -> patches.PatchCode:
-    return patches.PatchCode(
-        pixel=jnp.zeros((4, patches.ROWS, patches.COLS), jnp.int32),
-        sub=jnp.zeros((1, 9), jnp.int32), classes5=jnp.full((1, 25), patches.PAD),
-        state_index=jnp.zeros((task_lib.NUM_HELD * 4,), jnp.int32))
-
-
 def init_params(method: str | Method, cfg: Config, key: jax.Array):
     """Glorot-initialised parameters of the method's net (a policy for bc / dagger)."""
     net = policy_net() if get_method(method).policy else reward_net()
-    return net.init(key, _dummy_code())
+    return net.init(key, dummy_code())
 
 
 def demo_target(row: HouseSplit, num_demos: int) -> maml.IRLTarget:
@@ -223,7 +136,7 @@ def prior_tasks(split: HouseSplit) -> list[prior.Task]:
     split.check()
     return [prior.Task(env_mdp(row), row.code, row.demo_states,
                        expert_counts=row.expert_counts)
-            for row in (_row(split, i) for i in range(split.num_envs))]
+            for row in (env_row(split, i) for i in range(split.num_envs))]
 
 
 def _mandril_objective(params, cfg: Config, mdp, row: HouseSplit) -> jax.Array:
@@ -257,37 +170,13 @@ def slot_loss(method: str | Method, cfg: Config) -> parallel.SlotLoss:
 # ---- Scoring and per-environment adaptation -------------------------------------------
 
 
-def _row(split: HouseSplit, i: int) -> HouseSplit:
-    return jax.tree_util.tree_map(lambda x: x[i], split)
-
-
-def _unless_diverged(x: jax.Array, success: jax.Array) -> jax.Array:
-    # A non-finite reward or logit (a diverged adaptation) has no optimal policy;
-    # argmax over NaN would silently take action 0 and score it. It scores NaN, which
-    # the adaptation replaces by its last finite score (`family.last_finite`).
-    return jnp.where(jnp.isfinite(x).all(), success, jnp.nan)
-
-
 @jax.jit
 def reward_success(row: HouseSplit, reward: jax.Array) -> jax.Array:
     """Success rate of the hard-optimal policy of `reward` [S] in the environment
     (NaN for a non-finite reward)."""
     mdp = env_mdp(row)
     _, log_pi = planning.hard_value_iteration(mdp, reward)
-    return _unless_diverged(reward, task_lib.success_rate(mdp, row.success, log_pi))
-
-
-def _greedy(logits: jax.Array) -> jax.Array:
-    """[T, S, A] log of the (stationary) greedy policy of logits [S, A]."""
-    onehot = jax.nn.one_hot(jnp.argmax(logits, -1), logits.shape[-1])
-    return jnp.broadcast_to(jnp.log(onehot), (task_lib.HORIZON,) + logits.shape)
-
-
-@jax.jit
-def policy_success(row: HouseSplit, logits: jax.Array) -> jax.Array:
-    """Success rate of the greedy policy of logits [S, A] (NaN for non-finite logits)."""
-    mdp = env_mdp(row)
-    return _unless_diverged(logits, task_lib.success_rate(mdp, row.success, _greedy(logits)))
+    return unless_diverged(reward, task_lib.success_rate(mdp, row.success, log_pi))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,11 +197,6 @@ def _sgd(lr: float, momentum: float) -> optax.GradientTransformation:
     return optax.sgd(lr, momentum=momentum or None)
 
 
-@functools.cache
-def _adam(lr: float) -> optax.GradientTransformation:
-    return optax.adam(lr)
-
-
 @functools.partial(jax.jit, static_argnames=("num_demos", "momentum"))
 def _irl_step(params, opt_state, row, lr, *, num_demos, momentum):
     # The rate is an argument: every rate of a grid shares one compiled step.
@@ -324,36 +208,8 @@ def _irl_step(params, opt_state, row, lr, *, num_demos, momentum):
 
 
 @jax.jit
-def _finite_or_old(new, old):
-    """(new, True) where every leaf of `new` (parameters, optimiser state) is finite,
-    else (old, False): a non-finite step is not taken (docs/protocol.md rule 8). Its own
-    program, so that the step's arithmetic compiles as it did without the check."""
-    ok = jnp.all(jnp.array([jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(new)]))
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old), ok
-
-
-@jax.jit
 def _reward_success_of(params, row):
     return reward_success(row, reward_fn(params, row.code))
-
-
-def _wanted_steps(score_steps, total: int) -> list[int]:
-    wanted = list(range(total + 1)) if score_steps is None else [int(k) for k in score_steps]
-    if any(not 0 <= k <= total for k in wanted):
-        raise ValueError(f"score_steps must lie in [0, {total}], got {wanted}.")
-    return wanted
-
-
-def _finite_scores(scored: dict, taken: dict, wanted: list[int]):
-    """Success [K] and diverged [K] at the wanted steps by the divergence rule
-    (docs/protocol.md rule 8): a step that was not taken, or a score that is not
-    finite, marks the environment diverged from there; a non-finite score is replaced
-    by the last finite one (failure, 0, where there is none)."""
-    success = np.asarray(jax.device_get([scored[k] for k in wanted]), np.float64)[None]
-    skipped = np.cumsum([0] + [not bool(taken[k]) for k in range(1, max(wanted) + 1)]) > 0
-    out = family.last_finite({"success": success,
-                              "diverged": skipped[np.asarray(wanted)][None]}, ("success",))
-    return np.nan_to_num(out["success"][0], nan=0.0), out["diverged"][0]
 
 
 def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
@@ -366,7 +222,7 @@ def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
     resume: a dict kept for this environment, start and rule across calls with more
     steps (`Scoring.adapt`): a call continues from the state the last one left there,
     through the same compiled steps (bitwise the same scores), and leaves its own."""
-    wanted = _wanted_steps(score_steps, rule.steps)
+    wanted = wanted_steps(score_steps, rule.steps)
     key = (float(rule.lr), rule.momentum, num_demos)
     kept = (resume or {}).get("state")
     if kept is not None and (kept["rule"] != key or kept["t"] > rule.steps
@@ -381,106 +237,22 @@ def adapt_irl(params, row: HouseSplit, rule: Rule, num_demos: int,
     for k in range(t0, rule.steps + 1):
         new = _irl_step(params, state, row, jnp.float32(rule.lr), num_demos=num_demos,
                         momentum=rule.momentum)
-        (params, state), taken[k] = _finite_or_old(new, (params, state))
+        (params, state), taken[k] = finite_or_old(new, (params, state))
         if k in wanted:
             scored[k] = _reward_success_of(params, row)
     if resume is not None:
         resume["state"] = {"rule": key, "t": rule.steps, "params": params,
                            "opt_state": state, "scored": scored, "taken": taken}
-    return _finite_scores(scored, taken, wanted)
+    return finite_scores(scored, taken, wanted)
 
 
 def validate(method: str, cfg: Config, params, val: HouseSplit) -> float:
     """1 - mean success after the meta-trained adaptation (`inner_steps` SGD at inner_lr
     on `train_demos` demos) over the validation environments; lower is better."""
     rule = Rule(cfg.inner_steps, cfg.inner_lr)
-    rates = [adapt_irl(params, _row(val, i), rule, cfg.train_demos)[0][-1]
+    rates = [adapt_irl(params, env_row(val, i), rule, cfg.train_demos)[0][-1]
              for i in range(val.num_envs)]
     return float(1.0 - np.mean(rates))
-
-
-def _bc_loss(params, states, actions, weight, code):
-    logits = policy_net().apply(params, code)[states]  # [M, A]
-    nll = -jnp.take_along_axis(jax.nn.log_softmax(logits), actions[:, None], 1)[:, 0]
-    return jnp.sum(weight * nll) / jnp.maximum(jnp.sum(weight), 1.0)
-
-
-@jax.jit
-def _bc_step(params, opt_state, states, actions, weight, code, lr):
-    tx = optax.adam(lr)  # the rate an argument, as `_irl_step`'s
-    grads = jax.grad(_bc_loss)(params, states, actions, weight, code)
-    updates, opt_state = tx.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state
-
-
-@jax.jit
-def _rollout_labels(key, params, row):
-    """One greedy rollout from the start; its states [T] and the expert's actions [T]."""
-    mdp = env_mdp(row)
-    logits = policy_net().apply(params, row.code)
-    states, _ = planning.sample_trajectories(key, mdp, _greedy(logits), 1)
-    expert_log_pi, _ = _expert(row.next_state, row.init, row.success)
-    t = jnp.arange(task_lib.HORIZON)
-    labels = jnp.argmax(expert_log_pi[t, states[0, :-1]], -1)
-    return states[0, :-1], labels
-
-
-@jax.jit
-def _policy_success_of(params, row):
-    return policy_success(row, policy_net().apply(params, row.code))
-
-
-def clone(key: jax.Array, row: HouseSplit, *, num_demos: int, steps: int, lr: float,
-          dagger_rounds: int = 0, dagger_steps: int = 0,
-          score_steps=None) -> tuple[np.ndarray, np.ndarray]:
-    """BC (dagger_rounds = 0) or DAgger on one environment: the greedy policy's success
-    after 0 .. steps + dagger_rounds * dagger_steps Adam steps, [total + 1], or after
-    each of `score_steps` only (the same values; the others are not computed), and
-    whether it has diverged by then (as `adapt_irl`'s).
-
-    The data set is fixed-size (demos, then one rollout per round, masked until
-    filled) so that every update runs one compiled step. DAgger's rounds follow the
-    BC steps, each rolling out the policy of that moment.
-    """
-    T = task_lib.HORIZON
-    states = np.zeros((num_demos + dagger_rounds) * T, np.int32)
-    actions = np.zeros_like(states)
-    weight = np.zeros(states.size, np.float32)
-    states[:num_demos * T] = np.asarray(row.demo_states[:num_demos, :-1]).ravel()
-    actions[:num_demos * T] = np.asarray(row.demo_actions[:num_demos]).ravel()
-    weight[:num_demos * T] = 1.0
-    key_init, key_roll = jax.random.split(key)
-    params = init_params("bc", None, key_init)
-    tx = _adam(lr)
-    opt_state = tx.init(params)
-    wanted = _wanted_steps(score_steps, steps + dagger_rounds * dagger_steps)
-    scored = {}  # step -> success, at the wanted steps only (each costs a forward pass)
-    taken = {}  # step -> whether it was taken (`_finite_or_old`)
-    done = 0
-
-    def score(params, k):
-        if k in wanted:
-            scored[k] = _policy_success_of(params, row)
-
-    score(params, 0)
-
-    def fit(params, opt_state, n):
-        nonlocal done
-        s, a, w = jnp.asarray(states), jnp.asarray(actions), jnp.asarray(weight)
-        for _ in range(n):
-            new = _bc_step(params, opt_state, s, a, w, row.code, jnp.float32(lr))
-            (params, opt_state), taken[done + 1] = _finite_or_old(new, (params, opt_state))
-            done += 1
-            score(params, done)
-        return params, opt_state
-
-    params, opt_state = fit(params, opt_state, steps)
-    for r in range(dagger_rounds):
-        visited, labels = _rollout_labels(jax.random.fold_in(key_roll, r), params, row)
-        lo = (num_demos + r) * T
-        states[lo:lo + T], actions[lo:lo + T], weight[lo:lo + T] = visited, labels, 1.0
-        params, opt_state = fit(params, opt_state, dagger_steps)
-    return _finite_scores(scored, taken, wanted)
 
 
 # ---- The scoring protocol (`family.Scoring`) --------------------------------------
@@ -525,7 +297,7 @@ def adapt(method: str | Method, cfg: Config, params, data: HouseSplit, *, num_de
     envs = tqdm(range(data.num_envs), desc=f"  {m.name}{rate} {num_demos} demo(s)",
                 unit="env", leave=False, disable=None, dynamic_ncols=True)
     for i in envs:
-        row, k = _row(data, i), jax.random.fold_in(key, i)
+        row, k = env_row(data, i), jax.random.fold_in(key, i)
         # IRL continues a doubled step cap from the state `resume` keeps per environment;
         # cloning starts again (DAgger's schedule is rescaled, not extended).
         state = None if resume is None else resume.setdefault((m.name, seed, split, i), {})
@@ -642,8 +414,8 @@ def references(data_dir: str, split: str, data: HouseSplit) -> dict[str, np.ndar
     del data_dir, split
     out = {"expert": [], "zero_reward": []}
     for i in range(data.num_envs):
-        row = _row(data, i)
-        log_pi, _ = _expert(row.next_state, row.init, row.success)
+        row = env_row(data, i)
+        log_pi, _ = expert(row.next_state, row.init, row.success)
         out["expert"].append(float(task_lib.success_rate(env_mdp(row), row.success, log_pi)))
         out["zero_reward"].append(float(reward_success(row, jnp.zeros_like(row.success))))
     return {k: np.asarray(v) for k, v in out.items()}
