@@ -337,3 +337,18 @@ def test_a_results_file_of_an_unknown_environment_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match=r"results.json: 'env' must be one of 'spriteworld', "
                                          r"'houses', got 'gridworld'\.$"):
         report.read_results(path)
+
+
+def test_the_tuning_table_gives_each_rung_best_first_and_the_pick():
+    pooled = evaluate.pool_seeds([fake_results(0, 2.0)])
+    assert report.tuning_table(pooled) is None  # v1's results keep no tuning
+    pooled["tuning"] = {"democond": {
+        "picked": {"outer_lr": 0.001}, "at_limit": False,
+        "rungs": {"1": {"outer_lr0.0001": 46.41, "outer_lr0.001": 37.36},
+                  "2": {"outer_lr0.001": 33.599}}}}
+    rows = report.tuning_table(pooled).splitlines()
+    assert rows[2] == ("| demo-conditional | outer_lr0.001 37.360; outer_lr0.0001 46.410 | "
+                       "outer_lr0.001 33.599 | outer_lr 0.001 | no |")
+    assert report.headline(pooled)["tuning"] == [{
+        "run": "democond", "picked": {"outer_lr": 0.001}, "at_limit": False,
+        "rungs": pooled["tuning"]["democond"]["rungs"]}]

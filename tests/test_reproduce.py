@@ -338,6 +338,7 @@ def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alik
     text, head = page.read_text(), json.loads(page.with_name("page.json").read_text())
     assert "method minus mandril_expert" in text and "method minus mandril_demos" in text
     assert "## Protocol v1 beside v2" in text and "[2] still to run" in text
+    assert "## What tuning picked" in text and "| pre-train + fine-tune | " in text
     assert {c["method"] for c in head["cells"]} == {
         "mandril_expert", "mandril_demos", "pretrain", "democond", "lstm", "scratch"}
     assert head["headline_mandril"] in ("mandril_expert", "mandril_demos")

@@ -177,6 +177,9 @@ def _run(args) -> int:
     rename = {} if tuning_grids(cfg) else headline_names(cfg)
     results = evaluate.pool_seeds(per_seed, rename=rename)
     results["seeds_planned"] = list(cfg.train_seeds)  # the page says which are still out
+    picks = Path(args.keep) / "tuning" / "picks.json" if args.keep else None
+    if tuning_grids(cfg) and picks is not None and picks.is_file():  # v2: on the page too
+        results["tuning"] = evaluate.read_kept(picks, "tuning picks", "tune again")
     write_json(out / "results.json", results)
     write_text(out / "results.csv", evaluate.to_csv(results))
     for env in ("test", "train"):

@@ -67,6 +67,7 @@ from jmandril.report.tables import (
     plateau_check,
     table,
     tails,
+    tuning_table,
     versus,
 )
 
@@ -79,6 +80,7 @@ __all__ = [
     "load_results", "mandril_forms", "mean_curve", "measured_text", "meta_val_score",
     "paired_table", "per_task", "picks", "plateau_check", "plot", "plot_houses",
     "plot_houses_curves", "plot_houses_training", "plot_rewards", "plot_training",
-    "read_headline", "read_results", "table", "tails", "versus", "write_houses_page",
+    "read_headline", "read_results", "table", "tails", "tuning_table", "versus",
+    "write_houses_page",
     "write_page",
 ]

@@ -24,6 +24,7 @@ from jmandril.report.tables import (
     plateau_check,
     table,
     tails,
+    tuning_table,
 )
 from jmandril.report.tables import versus as versus_table
 
@@ -77,6 +78,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str, *,
             f"v1's figures from `{Path(versus).name}` (docs/protocol.md, protocol v1), "
             "v2's from this page; each mean [low, high] of its 95% interval.",
             versus_table(results, earlier)]),
+        *_tuning_text(results),
         "## What validation picked",
         "```\n" + d_tr_rule(results) + "\n\n" + picks(results) + "\n" + PICKS_LEGEND
         + "\n```",
@@ -139,6 +141,17 @@ def _bars_text(results: dict) -> list[str]:
         label = LABELS.get(form, form) + (" (the headline form, rule 9)" if form == head else "")
         out += [f"### {label}", "\n".join(f"- {line}" for line in bars(results, form))]
     return out
+
+
+def _tuning_text(results: dict) -> list[str]:
+    """Protocol v2's tuning picks at the first seed, where the results keep them."""
+    table = tuning_table(results)
+    if table is None:
+        return []
+    return ["## What tuning picked (the first seed, docs/protocol.md rule 3)",
+            "Successive halving: every candidate trained for the rung-1 steps, the best "
+            "third to the full budget; rates extended at a grid's edge. Candidates are "
+            "named by their config keys; lower scores are better.", table]
 
 
 def _conditional_text(results: dict) -> list[str]:

@@ -413,6 +413,26 @@ def bars(results: dict, mandril: str | None = None) -> list[str]:
     return out
 
 
+def tuning_table(results: dict) -> str | None:
+    """A markdown table of protocol v2's tuning at the first seed (rule 3, kept with the
+    results as `tuning`): per tuned run, each rung's candidates with their best
+    validation scores, the pick, and whether it is at its grid's limit; None where the
+    results keep no tuning."""
+    tuning = results.get("tuning")
+    if not tuning:
+        return None
+    rows = ["| run | rung 1 (best validation score per candidate) | rung 2 | pick | at the "
+            "limit |", "|---|---|---|---|---|"]
+    for name, rec in tuning.items():
+        rung = {k: "; ".join(f"{c} {v:.3f}" for c, v in sorted(
+            rec.get("rungs", {}).get(k, {}).items(), key=lambda kv: kv[1])) or "–"
+            for k in ("1", "2")}
+        pick = ", ".join(f"{k} {v:g}" for k, v in rec.get("picked", {}).items())
+        rows.append(f"| {LABELS.get(name, name)} | {rung['1']} | {rung['2']} | {pick} | "
+                    f"{'yes' if rec.get('at_limit') else 'no'} |")
+    return "\n".join(rows)
+
+
 def conditional_check(results: dict) -> list[str]:
     """Protocol v2's check of the conditional models: with the most demos, in the
     training environment (the one the demos were shown in, where a model that reads
@@ -600,8 +620,9 @@ def headline(results: dict) -> dict:
     minus `against`, each MandRIL form, over the same seeds and tasks); references
     {name: {split: {metric: mean}}}; headline_mandril (rule 5's form); picks {method,
     seed, demos, metric, lr, steps, lrs_tried, steps_cap, at_limit}; training {method,
-    seed, steps, loss, val}; and, for v1's results, the same cells and pairs for runs
-    beside the headline methods ("variants")."""
+    seed, steps, loss, val}; tuning {run, picked, at_limit, rungs} (v2's, where the
+    results keep it); and, for v1's results, the same cells and pairs for runs beside
+    the headline methods ("variants")."""
     demos = [str(n) for n in results["demos"]]
     out = {"seeds": results.get("seeds", [results.get("seed")]),
            "seeds_planned": results.get("seeds_planned", results.get("seeds")),
@@ -658,6 +679,10 @@ def headline(results: dict) -> dict:
                     for pick in per.get("picks", [])]
     out["training"] = [{"method": name, **curve} for name, per in results["methods"].items()
                        for curve in _curves(per)]
+    if results.get("tuning"):  # v2's tuning at the first seed (rule 3)
+        out["tuning"] = [{"run": name, "picked": rec.get("picked"),
+                          "at_limit": bool(rec.get("at_limit")), "rungs": rec.get("rungs")}
+                         for name, rec in results["tuning"].items()]
     for ref in REFERENCES:
         out["references"][ref] = {split: {
             m: results["references"][split][_ref_key(ref, *_metric_parts(m))][0]

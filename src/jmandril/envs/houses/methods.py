@@ -14,12 +14,12 @@
 
 Each is a `Method` value (`METHODS_BY_NAME`): its net, training objective and
 per-environment adaptation. BC and DAgger live in `cloning.py`; the split on the device,
-the expert and the divergence rule's bookkeeping in `split.py`. mandril and pretrain are meta-/pre-trained by `jmandril
-train` (config env "houses"); every method adapts per test environment in `adapt`
-(`evaluate`). The metric
-is the success rate P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the
-policy that is optimal (hard value iteration) under the learned reward, or of the
-policy itself for bc and dagger.
+the expert and the divergence rule's bookkeeping in `split.py`. mandril and pretrain are
+meta-/pre-trained by `jmandril train` (config env "houses"); every method adapts per
+test environment in `adapt` (`evaluate`). The metric is the success rate
+P(s_{T-1} in success) (`envs.houses.task.success_rate`) of the policy that is optimal
+(hard value iteration) under the learned reward, or of the policy itself for bc and
+dagger.
 
 A split lives on the device as `HouseSplit`, one row per environment with its
 house's patch code and dynamics; training strata are [B, K, ...] as in `methods`.
