@@ -291,7 +291,10 @@ def test_the_reproduce_commands_versus_table_is_checked_before_any_work(tmp_path
              f"--versus {tmp_path / 'none.json'}: cannot be read (No such file"),
             (["--ablation", "d_tset", "--keep", str(tmp_path / "k")],
              "--ablation: no ablation 'd_tset'; choose one of d_test."),
-            (["--ablation", "d_test"], "--ablation keeps its results: give --keep DIR.")):
+            (["--ablation", "d_test"], "--ablation keeps its results: give --keep DIR."),
+            (["--only", "pretrain"], "--only goes with --tune-only or --train-only."),
+            (["--train-only", "--only", "pretrain,pretrian"],
+             "--only: no run named ['pretrian']; the runs are mandril_expert, ")):
         with pytest.raises(SystemExit) as exc:
             mod.main(["--data", str(data), "--out", str(tmp_path / "out")] + argv)
         message = str(exc.value)
@@ -361,6 +364,9 @@ def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alik
         printed = capsys.readouterr().out
         assert ("training mandril, seed 0" in printed) != again
         assert "mandril_demos_dtest_demos | " in printed and "method minus mandril_demos" in printed
+    # Runs tuned already train a later seed alone while others may still be tuning.
+    assert mod.main(argv + ["--train-only", "--only", "pretrain", "--seeds", "2"]) == 0
+    assert [p.name for p in (tmp_path / "out" / "seed2").iterdir()] == ["pretrain"]
     kept = json.loads((tmp_path / "keep" / "ablations" / "mandril_demos_dtest_demos.json")
                       .read_text())
     assert kept["protocol"]["picked"] == picks["mandril_demos"]["picked"]

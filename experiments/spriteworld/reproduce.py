@@ -48,7 +48,8 @@ def main(argv=None) -> int:
                              "its records in KEEP/tuning")
     parser.add_argument("--only", default="",
                         help="with --tune-only: comma-separated run names to tune (default: "
-                             "every run with a grid)")
+                             "every run with a grid); with --train-only: the runs to train "
+                             "(their tuning first), at --seeds")
     parser.add_argument("--pack", action="store_true",
                         help="pack every unfinished run under --out, and every finished one "
                              "past tuning's first rung, into KEEP/carried, for a later run "
@@ -127,8 +128,6 @@ def _run(args) -> int:
             raise ValueError("--ablation keeps its results: give --keep DIR.")
     if args.keep:
         check_output(args.keep, "dir", "--keep")
-    if not Path(args.data).exists():
-        dataset.generate(args.data, seed=0)
     overrides = config.parse_overrides(args.set)
     cfg = config.load(args.config, **overrides)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else list(cfg.train_seeds)
@@ -136,6 +135,16 @@ def _run(args) -> int:
         demos = [int(n) for n in args.demos.split(",")]
     except ValueError:
         raise ValueError(f"--demos takes comma-separated ints, got {args.demos!r}.") from None
+    only = [n for n in args.only.split(",") if n] or None
+    if only is not None and not args.tune_only:
+        if not args.train_only:
+            raise ValueError("--only goes with --tune-only or --train-only.")
+        unknown = sorted(set(only) - {s.name for s in run_specs(cfg)})
+        if unknown:
+            raise ValueError(f"--only: no run named {unknown}; the runs are "
+                             f"{', '.join(s.name for s in run_specs(cfg))}.")
+    if not Path(args.data).exists() and not args.pack:
+        dataset.generate(args.data, seed=0)
     if args.pack:
         if not args.keep:
             raise ValueError("--pack keeps the runs: give --keep DIR.")
@@ -167,7 +176,7 @@ def _run(args) -> int:
     per_seed = experiment.reproduce(args.config, data_dir=args.data, out=args.out, seeds=seeds,
                                   specs=run_specs(cfg), demos=demos, overrides=overrides,
                                   train_only=args.train_only, keep=args.keep or None,
-                                  grids=tuning_grids(cfg) or None)
+                                  grids=tuning_grids(cfg) or None, only=only)
     if args.train_only:
         print(f"\ntraining took {time.perf_counter() - t0:.0f} s; runs in {args.out}")
         return 0

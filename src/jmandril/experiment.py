@@ -246,7 +246,11 @@ def tune_runs(base: Config, specs: list[RunSpec], grids: dict[str, dict], *, dat
                                        config_name=config_name, progress=progress,
                                        carry=carry),
             val_key=fam.val_key, code_version=evaluate.code_version(), progress=progress)
-        write_json(picks_path, picks)
+        # Read again before writing: another process may be tuning other runs into the
+        # same KEEP (the picks are each derived from their records, so none is lost).
+        fresh = evaluate.read_kept(picks_path, "readable JSON", "tune again") \
+            if picks_path.is_file() else {}
+        write_json(picks_path, {**fresh, spec.name: picks[spec.name]})
     return picks
 
 
@@ -362,7 +366,8 @@ def reproduce(
 
     `grids` ({spec name: {config key: values}}, protocol v2) tunes those specs first
     (`tune_runs`, records kept in KEEP/tuning, else OUT/tuning); every seed then trains
-    with the picks.
+    with the picks. With `train_only`, `only` trains those runs alone (their tuning, then
+    the seeds), so that runs tuned already train their later seeds while others tune.
     """
     base = config_lib.load(config, **(overrides or {}))
     fam = family_lib.get(base.env)
@@ -387,8 +392,9 @@ def reproduce(
         picks = tune_runs(base, todo, grids, data_dir=data_dir, out=out,
                           keep=str((keep_dir or Path(out)) / "tuning"), config_name=config,
                           progress=progress, carry=carry)
-    if train_only:
-        train_runs(base, specs, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
+    if train_only:  # `only`: those runs alone (others may be tuning elsewhere meanwhile)
+        todo = specs if only is None else [spec for spec in specs if spec.name in only]
+        train_runs(base, todo, [s for s in seeds if kept.get(s) is None], data_dir=data_dir,
                    out=out, config_name=config, progress=progress, tuned=tuned, picks=picks,
                    carry=carry)
         return []
