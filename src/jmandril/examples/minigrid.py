@@ -199,20 +199,31 @@ def _reward(net, params, inputs):
     return np.asarray(net.apply(params, inputs))
 
 
-def curves(method: str, tasks, n: int, lr: float, steps: tuple[int, ...], p, net, key):
+def from_prior(p):
+    """MandRIL's adaptation: `prior.adapt` of the fitted prior `p`."""
+    def adapt(task, demos, *, steps, lr, on, key):
+        del key  # deterministic
+        return prior.adapt(p, task, demos, steps=steps, lr=lr, trace=True, on=on)[1]
+    return adapt
+
+
+def from_scratch(net):
+    """Per-task MaxEnt IRL from a fresh init (`prior.maxent_irl`), keyed per task."""
+    def adapt(task, demos, *, steps, lr, on, key):
+        return prior.maxent_irl(net, task, demos, key=key, steps=steps, lr=lr, trace=True,
+                                on=on)[1]
+    return adapt
+
+
+def curves(adapt, tasks, n: int, lr: float, steps: tuple[int, ...], key):
     """Success on each task's scored layout after each step count: [tasks, len(steps)].
-    The net adapts on the demo layout's first n demos and is read on the scored one."""
+    `adapt` (`from_prior`, `from_scratch`) adapts on the demo layout's first n demos and
+    the reward is read on the scored one."""
     out = np.zeros((len(tasks), len(steps)))
     for i, t in enumerate(tasks):
         g, inputs, true = t["scored"]
-        demos = t["demo"].demos[:n]
-        if method == "mandril":
-            _, rewards = prior.adapt(p, t["demo"], demos, steps=max(steps), lr=lr,
-                                     trace=True, on=inputs)
-        else:
-            _, rewards = prior.maxent_irl(net, t["demo"], demos, key=jax.random.fold_in(key, i),
-                                          steps=max(steps), lr=lr, trace=True, on=inputs)
-        rewards = np.asarray(rewards)
+        rewards = np.asarray(adapt(t["demo"], t["demo"].demos[:n], steps=max(steps), lr=lr,
+                                   on=inputs, key=jax.random.fold_in(key, i)))
         out[i] = [success(g, true, rewards[k]) for k in steps]
     return out
 
@@ -288,14 +299,15 @@ def main(argv=None) -> int:
     p = prior.fit_prior([t["demo"] for t in train], net, cfg, key)
     results = {"config": vars(args), "demos": demos, "prior_config": cfg.__dict__,
                "objects": OBJECTS, "horizon": HORIZON, "cells": {}}
-    for method, lrs, steps in (("mandril", ADAPT_LRS, ADAPT_STEPS),
-                               ("scratch", SCRATCH_LRS, SCRATCH_STEPS)):
+    for method, adapt, lrs, steps in (("mandril", from_prior(p), ADAPT_LRS, ADAPT_STEPS),
+                                      ("scratch", from_scratch(net), SCRATCH_LRS,
+                                       SCRATCH_STEPS)):
         for n in demos:
-            def validate(lr, steps, method=method, n=n):
-                return curves(method, val, n, lr, steps, p, net, jax.random.key(1)).mean(0)
+            def validate(lr, steps, adapt=adapt, n=n):
+                return curves(adapt, val, n, lr, steps, jax.random.key(1)).mean(0)
 
             lr, steps_n, at_limit, tried = pick(validate, lrs, steps)
-            col = curves(method, test, n, lr, steps_n, p, net, jax.random.key(2))[:, -1]
+            col = curves(adapt, test, n, lr, steps_n, jax.random.key(2))[:, -1]
             lo, hi = bootstrap_interval(col)
             results["cells"][f"{method}/{n}"] = {"lr": lr, "steps": steps_n[-1],
                                                  "mean": float(col.mean()), "ci": [lo, hi],
