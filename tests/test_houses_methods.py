@@ -180,7 +180,7 @@ def test_every_method_gives_a_success_rate_and_the_table_has_table5_layout(tiny_
     data = M.load_eval(tiny_data, "test", cfg)
     prior = M.init_params("mandril", cfg, jax.random.key(0))
     res = {m: M.adapt(m, cfg, prior if m in M.TRAIN_METHODS else None, data, num_demos=5,
-                      lr=(M._rates(m, cfg) or [None])[0], seed=1)["success"]
+                      lr=(M.SCORING.rates(m, cfg) or [None])[0], seed=1)["success"]
            for m in M.METHODS}
     for m in M.METHODS:
         assert np.all((res[m] >= -1e-6) & (res[m] <= 1 + 1e-6)), m
