@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 ablation-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
+.PHONY: install test test-slow test-all lint train reproduce reproduce-v2 ablation-v2 check-v2 pack-v2 reproduce-houses reproduce-houses-v2 demo bench bench-houses clean
 
 # The exact versions in requirements.lock (those that made the shipped figures), within
 # pyproject.toml's ranges; LOCK= (empty) installs the newest versions the ranges allow.
@@ -61,6 +61,12 @@ reproduce-v2: $(STAMP)
 # sampled demos) at seed 0 with mandril_demos' tuned pick, beside mandril_demos.
 ablation-v2: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --ablation d_test
+
+# The golden check of a kept v2 cell: seed 0's CELL (RUN:DEMOS) recomputed from its run's
+# checkpoint (unpacked from the carried packs) and compared bitwise; exit 1 if it differs.
+CELL ?= mandril_demos:1
+check-v2: $(STAMP)
+	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --check-cell $(CELL)
 
 pack-v2: $(STAMP)
 	$(BIN)/python experiments/spriteworld/reproduce.py $(V2) --pack

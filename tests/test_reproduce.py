@@ -293,6 +293,9 @@ def test_the_reproduce_commands_versus_table_is_checked_before_any_work(tmp_path
              "--ablation: no ablation 'd_tset'; choose one of d_test."),
             (["--ablation", "d_test"], "--ablation keeps its results: give --keep DIR."),
             (["--only", "pretrain"], "--only goes with --tune-only or --train-only."),
+            (["--check-cell", "mandril_demos", "--keep", str(tmp_path / "k")],
+             "--check-cell takes RUN:DEMOS (e.g. mandril_demos:1) with --keep DIR, got "
+             "'mandril_demos'."),
             (["--train-only", "--only", "pretrain,pretrian"],
              "--only: no run named ['pretrian']; the runs are mandril_expert, ")):
         with pytest.raises(SystemExit) as exc:
@@ -342,6 +345,7 @@ def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alik
     assert "method minus mandril_expert" in text and "method minus mandril_demos" in text
     assert "## Protocol v1 beside v2" in text and "[2] still to run" in text
     assert "## What tuning picked" in text and "| pre-train + fine-tune | " in text
+    assert f"`make check-v2 CELL={head['headline_mandril']}:1`" in text
     assert {c["method"] for c in head["cells"]} == {
         "mandril_expert", "mandril_demos", "pretrain", "democond", "lstm", "scratch"}
     assert head["headline_mandril"] in ("mandril_expert", "mandril_demos")
@@ -364,6 +368,22 @@ def test_the_v2_experiment_tunes_trains_evaluates_and_writes_its_page_twice_alik
         printed = capsys.readouterr().out
         assert ("training mandril, seed 0" in printed) != again
         assert "mandril_demos_dtest_demos | " in printed and "method minus mandril_demos" in printed
+    # The golden check of a kept cell: recomputed from its run's checkpoint, bitwise;
+    # a kept file whose numbers this code does not make fails it.
+    check = argv + ["--check-cell", "mandril_expert:2"]
+    assert mod.main(check) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("evd_test_hard bitwise equal") == 2 and "DIFFERS" not in printed
+    seed0 = tmp_path / "keep" / "seed0.json"
+    good = seed0.read_text()
+    tampered = json.loads(good)
+    cell = tampered["methods"]["mandril_expert"]["splits"]["test_new_sprites"]["2"]
+    cell["tasks_evd_test_soft"][0] += 1e-3
+    seed0.write_text(json.dumps(tampered))
+    assert mod.main(check) == 1
+    assert "test_new_sprites: " in (out := capsys.readouterr().out) and \
+        "evd_test_soft DIFFERS" in out and "is NOT what this code makes" in out
+    seed0.write_text(good)
     # Runs tuned already train a later seed alone while others may still be tuning.
     assert mod.main(argv + ["--train-only", "--only", "pretrain", "--seeds", "2"]) == 0
     assert [p.name for p in (tmp_path / "out" / "seed2").iterdir()] == ["pretrain"]

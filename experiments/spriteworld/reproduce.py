@@ -67,6 +67,10 @@ def main(argv=None) -> int:
                              "seed (d_test: the paper's MandRIL, D_test sampled demos, with "
                              "mandril_demos' tuned pick) and print it beside the run it "
                              "ablates")
+    parser.add_argument("--check-cell", default="", metavar="RUN:DEMOS",
+                        help="with --keep: recompute that cell of the first seed's kept "
+                             "results (a trained run at a demo count, every test split) from "
+                             "its checkpoint and check it bitwise; exit 1 where it differs")
     parser.add_argument("--versus", default="", metavar="EARLIER.json",
                         help="with --page: an earlier protocol's headline JSON (v1's "
                              "docs/results/spriteworld.json), given beside these results "
@@ -109,6 +113,28 @@ def _ablation(args, demos: list[int], overrides: dict) -> int:
     return 0
 
 
+def _check_cell(args, cfg) -> int:
+    """`--check-cell RUN:DEMOS`: the golden check of a kept cell (its run unpacked from
+    KEEP/carried where it is not on this machine)."""
+    name, _, n = args.check_cell.partition(":")
+    first = cfg.train_seeds[0]
+    path = Path(args.keep) / f"seed{first}.json"
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist: the first seed is not evaluated yet.")
+    kept, protocol = evaluate.read_kept(path, "a kept seed's results", "recompute that seed",
+                                        "protocol")
+    run = Path(kept.get("methods", {}).get(name, {}).get("run") or ".")
+    experiment.Carry(Path(args.out), Path(args.keep) / "carried").unpack(run)
+    same = evaluate.check_cell(kept, name, int(n), data_dir=args.data,
+                               eval_limit=protocol.get("eval_limit") or 0)
+    for split, by_metric in same.items():
+        print(f"{name}, {n} demo(s), {split}: " + ", ".join(
+            f"{m} {'bitwise equal' if ok else 'DIFFERS'}" for m, ok in by_metric.items()))
+    ok = all(all(v.values()) for v in same.values())
+    print(f"the kept cell {'is' if ok else 'is NOT'} what this code makes ({path})")
+    return 0 if ok else 1
+
+
 def _run(args) -> int:
     t0 = time.perf_counter()
     if args.page:
@@ -126,6 +152,12 @@ def _run(args) -> int:
                              f"{', '.join(ablation_specs())}.")
         if not args.keep:
             raise ValueError("--ablation keeps its results: give --keep DIR.")
+    if args.check_cell:
+        name, _, n = args.check_cell.partition(":")
+        if not name or not n.isdecimal() or not args.keep:
+            raise ValueError(f"--check-cell takes RUN:DEMOS (e.g. mandril_demos:1) with --keep "
+                             f"DIR, got {args.check_cell!r}" + ("" if args.keep else
+                                                                " without --keep") + ".")
     if args.keep:
         check_output(args.keep, "dir", "--keep")
     overrides = config.parse_overrides(args.set)
@@ -154,6 +186,8 @@ def _run(args) -> int:
         return 0
     if args.ablation:
         return _ablation(args, demos, overrides)
+    if args.check_cell:
+        return _check_cell(args, cfg)
     if args.tune_only:
         if not args.keep:
             raise ValueError("--tune-only keeps its records: give --keep DIR.")

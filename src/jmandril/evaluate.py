@@ -736,3 +736,41 @@ def evaluate_runs(
     write_json(out / "results.json", results)
     write_text(out / "results.csv", to_csv(results))
     return results
+
+
+def check_cell(results: dict, name: str, n: int, *, data_dir: str,
+               eval_limit: int = 0) -> dict[str, dict[str, bool]]:
+    """Recomputes one kept cell of one seed's results (a trained run `name`, `n` demos,
+    every test split) from its run's best checkpoint at the kept picks, as
+    `evaluate_entries` scored it, and compares every per-task score with the kept one.
+    Returns {split: {metric: whether they are bitwise equal}}; a golden check that the
+    code at hand still makes the kept numbers."""
+    from jmandril import train as train_lib
+
+    per = results.get("methods", {}).get(name)
+    if not isinstance(per, dict) or not per.get("run"):
+        raise ValueError(f"no trained run named {name!r} in these results; the runs are "
+                         + ", ".join(k for k, v in results.get("methods", {}).items()
+                                     if v.get("run")) + ".")
+    if str(n) not in per.get("chosen_lr", {}):
+        raise ValueError(f"{name} was not evaluated at {n} demos; it was at "
+                         f"{', '.join(per.get('chosen_lr', {}))}.")
+    method, cfg, params = train_lib.load_params(per["run"], "best")
+    fam = family_lib.get(cfg.env)
+    sc = fam.scoring
+    kinds = list(dict.fromkeys(sc.metric_kind[m] for m in sc.metrics))
+    picked = {kind: (per["chosen_lr" + _suffix(kind)][str(n)],
+                     per["chosen_steps" + _suffix(kind)][str(n)]) for kind in kinds}
+    caps = [p["steps_cap"] for p in per.get("picks", []) if p.get("demos") == n]
+    if caps:  # the cap the picks were made under (rule 7 may have doubled it)
+        cfg = sc.with_step_cap(method, cfg, max(caps))
+    entry = Entry(name, method, cfg, params, per["run"])
+    seed = results.get("seed", cfg.seed)
+    out = {}
+    for j, split in enumerate(sc.test_splits):
+        data = sc.load(data_dir, split, cfg, eval_limit)
+        cell = _score_split(sc, entry, data, n, picked, seed, j, per.get("rates_tried", []))
+        kept = per["splits"][split][str(n)]
+        out[split] = {m: json.dumps(cell[f"tasks_{m}"]) == json.dumps(kept[f"tasks_{m}"])
+                      for m in sc.metrics}
+    return out

@@ -62,6 +62,18 @@ class Carry:
             return None
         return self.dir / f"{rel.as_posix()}.tar.gz"
 
+    def unpack(self, run: Path) -> bool:
+        """Unpacks `run`'s pack where the run is not here (no run.json); whether it did."""
+        from jmandril.io import unpack_dir
+
+        packed = self.path(run)
+        if packed is None or not packed.is_file() or (Path(run) / "run.json").is_file():
+            return False
+        if Path(run).exists() and not any(Path(run).iterdir()):
+            Path(run).rmdir()
+        unpack_dir(packed, Path(run))  # carried from another machine: resume it here
+        return True
+
 
 def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]:
     """Packs every run under `out` that is not finished (and, with `finished`, the
@@ -136,19 +148,13 @@ def _warm_start(src: Path, run: Path, cfg: Config) -> int:
 def _train_one(method, cfg, run: Path, data_dir, config_name, progress,
                carry: Carry | None = None, start_from: str | None = None):
     from jmandril import train as train_lib
-    from jmandril.io import unpack_dir
 
     if start_from is not None and not (run / "run.json").is_file():
         step = _warm_start(Path(start_from), run, cfg)
         if step and progress:
             print(f"{run}: continues {start_from} from its step {step}", flush=True)
-    packed = None if carry is None else carry.path(run)
-    if packed is not None and packed.is_file() and not (run / "run.json").is_file():
-        if run.exists() and not any(run.iterdir()):
-            run.rmdir()
-        unpack_dir(packed, run)  # carried from another machine: resume it here
-        if progress:
-            print(f"{run}: unpacked from {packed}", flush=True)
+    if carry is not None and carry.unpack(run) and progress:
+        print(f"{run}: unpacked from {carry.path(run)}", flush=True)
 
     if progress:
         done = (run / "summary.json").is_file()  # train() checks and reuses it

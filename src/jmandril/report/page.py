@@ -60,6 +60,7 @@ def write_page(results_path: str | Path, page: str | Path, command: str, *,
         f"cell, paired difference and reference); every method's config and per-task "
         f"scores: `{stem}_full.json`; `{stem}.csv`.",
         *_partial_text(results, command),
+        *_golden_text(results),
         _spread_text(results),
         "## Test environment, hard policy (the paper's Figs. 4/5)",
         table(results, "evd_test_hard", markdown=True),
@@ -141,6 +142,16 @@ def _bars_text(results: dict) -> list[str]:
         label = LABELS.get(form, form) + (" (the headline form, rule 9)" if form == head else "")
         out += [f"### {label}", "\n".join(f"- {line}" for line in bars(results, form))]
     return out
+
+
+def _golden_text(results: dict) -> list[str]:
+    """v2's pages name the golden check that the code at hand makes the kept numbers."""
+    head = headline_mandril(results)
+    if "mandril" in results["methods"] or head is None:
+        return []
+    return [f"Golden check: `make check-v2 CELL={head}:{results['demos'][0]}` recomputes "
+            "that cell of the first seed from its run's checkpoint and compares every "
+            "per-task score bitwise with the kept one (exit 1 where one differs)."]
 
 
 def _tuning_text(results: dict) -> list[str]:
