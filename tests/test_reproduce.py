@@ -227,6 +227,17 @@ def test_a_packed_run_resumes_on_another_machine_as_if_never_moved(data_dir, tmp
     assert experiment._packed_finished(packed[0])
     assert len(experiment.pack_runs(str(out), str(tmp_path / "c"), finished=True)) == 1
     assert experiment.pack_runs(str(out), str(tmp_path / "c"), finished=True) == []  # kept
+    # Of a run tuned already, only the pick's finished run is packed.
+    tune = tmp_path / "t" / "seed0" / "tune" / "pretrain"
+    for name in ("r1-a", "r2-a", "r2-b"):
+        (tune / name).mkdir(parents=True)
+        for f in ("run.json", "summary.json"):
+            (tune / name / f).write_text("{}")
+    packs = experiment.pack_runs(str(tmp_path / "t"), str(tmp_path / "tc"), finished=True,
+                                 picked={"pretrain": str(tune / "r2-b")})
+    assert [p.name for p in packs] == ["r2-b.tar.gz"]
+    both = experiment.pack_runs(str(tmp_path / "t"), str(tmp_path / "td"), finished=True)
+    assert [p.name for p in both] == ["r2-a.tar.gz", "r2-b.tar.gz"]  # not tuned yet: both
     # A damaged or hostile pack is refused in one line, naming it.
     from jmandril.io import DataError, unpack_dir
 

@@ -180,8 +180,11 @@ def _run(args) -> int:
     if args.pack:
         if not args.keep:
             raise ValueError("--pack keeps the runs: give --keep DIR.")
+        picks = Path(args.keep) / "tuning" / "picks.json"
+        picked = {name: p["run"] for name, p in (evaluate.read_kept(
+            picks, "tuning picks", "tune again") if picks.is_file() else {}).items()}
         for path in experiment.pack_runs(args.out, str(Path(args.keep) / "carried"),
-                                       finished=True):
+                                       finished=True, picked=picked):
             print(f"packed {path}")
         return 0
     if args.ablation:

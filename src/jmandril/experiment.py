@@ -75,11 +75,16 @@ class Carry:
         return True
 
 
-def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]:
+def pack_runs(out: str, carry_dir: str, *, finished: bool = False,
+              picked: dict[str, str] | None = None) -> list[Path]:
     """Packs every run under `out` that is not finished (and, with `finished`, the
     finished ones too, but for the first rung of tuning, whose record is all that is
     kept) into `carry_dir`; returns the packs written. Stop the training first: a run
-    is packed as it stands on disk. A finished run already packed is not packed again."""
+    is packed as it stands on disk. A finished run already packed is not packed again.
+    `picked` ({tuned run name: its pick's run directory}, from KEEP/tuning/picks.json):
+    a finished tuning run of a name tuned already is packed only if it is the pick (the
+    others' records are all that is needed)."""
+    picked = {name: Path(run).resolve() for name, run in (picked or {}).items()}
     from jmandril.io import pack_dir
 
     carry = Carry(Path(out), Path(carry_dir))
@@ -89,6 +94,9 @@ def pack_runs(out: str, carry_dir: str, *, finished: bool = False) -> list[Path]
         done = (run / "summary.json").is_file()
         if done and (not finished or run.name.startswith("r1-")):
             continue
+        tuned = run.parent.name if run.parent.parent.name == "tune" else None
+        if done and tuned in picked and run.resolve() != picked[tuned]:
+            continue  # tuning is done, and this candidate is not its pick
         dest = carry.path(run)
         if done and dest.is_file() and _packed_finished(dest):
             continue  # a finished run does not change: its pack stands (no new bytes)
