@@ -80,7 +80,9 @@ reproduce-houses: $(STAMP)
 # Houses under protocol v2 (every method's step cap 100, extended in rate and steps).
 reproduce-houses-v2: $(STAMP)
 	$(BIN)/python experiments/houses/reproduce.py --config houses_cpu_v2 \
-		--keep docs/results/houses-seeds/v2 --out runs/houses-v2
+		--keep docs/results/houses-seeds/v2 --out runs/houses-v2 \
+		--page docs/results/houses-v2.md --json docs/results/houses-v2.json \
+		--versus docs/results/houses.json
 
 demo: $(STAMP)
 	$(BIN)/jmandril demo planner --out runs/planner-demo

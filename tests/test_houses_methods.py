@@ -347,14 +347,19 @@ def test_the_reproduce_command_refuses_a_bad_only_before_any_work(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     where = ["--out", str(tmp_path / "out"), "--data", str(tmp_path / "data")]
+    (tmp_path / "bad.json").write_text("[1")
     cases = {("--only", "bc"): "--only keeps its part of each seed in --keep DIR",
+             ("--versus", str(tmp_path / "bad.json")): "--versus puts a table on the results "
+                                                         "page: give --page too.",
+             ("--versus", str(tmp_path / "bad.json"), "--page", str(tmp_path / "p.md")):
+                 "--versus .*bad.json: is not readable JSON.",
              ("--only", "bc,bcx", "--keep", str(tmp_path / "k")):
                  "--only takes methods among mandril, pretrain, scratch, bc, dagger, got "
                  "'bc,bcx'."}
     for argv, message in cases.items():
         with pytest.raises(SystemExit, match=message):
             mod.main([*argv, *where])
-    assert list(tmp_path.iterdir()) == []  # no data generated, nothing written
+    assert list(tmp_path.iterdir()) == [tmp_path / "bad.json"]  # no data, nothing written
 
 
 @pytest.mark.slow
@@ -459,7 +464,9 @@ def test_the_v2_reproduce_command_keeps_seeds_and_writes_its_page_twice_alike(ti
     out = tmp_path / "out"
     argv = ["--config", "houses_cpu_v2", "--data", tiny_data, "--out", str(out),
             "--seeds", "0,1", "--eval-envs", "2", "--keep", str(tmp_path / "keep"),
-            "--page", str(tmp_path / "page.md"), "--json", str(tmp_path / "h.json")]
+            "--page", str(tmp_path / "page.md"), "--json", str(tmp_path / "h.json"),
+            "--versus", str(Path(__file__).resolve().parents[1] / "docs" / "results" /
+                            "houses.json")]
     for item in ("meta_steps=2", "batch_size=2", "val_tasks=2", "eval_every=2",
                  "checkpoint_every=2", "adapt_steps=1", "scratch_steps=1",
                  "houses.bc_steps=1", "houses.dagger_steps=1", "task_chunk=2"):
@@ -475,6 +482,7 @@ def test_the_v2_reproduce_command_keeps_seeds_and_writes_its_page_twice_alike(ti
         (named.get(m, m), s) for m in M.TRAIN_METHODS for s in (0, 1)}
     text = (tmp_path / "page.md").read_text()
     assert "[2] still to run" in text and "(houses_training.png)" in text
+    assert "Protocol v1 beside v2: TOTAL success" in text and "| MandRIL (ours) | " in text
     assert (tmp_path / "houses_training.png").stat().st_size > 10_000
     written = ("page.md", "h.json", "houses_success.png", "houses_adaptation.png",
                "houses_training.png")

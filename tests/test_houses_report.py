@@ -129,3 +129,28 @@ def test_seeds_with_different_step_caps_average_over_the_steps_every_seed_has(tm
     assert (tmp_path / "c.png").stat().st_size > 0
     del cell["curve_success"]
     assert report.mean_curve(per_seed, "mandril", "test") is None
+
+
+def test_the_v1_beside_v2_table_reads_each_headline_s_total_cells():
+    rng = np.random.default_rng(5)
+    heads = []
+    for _ in range(2):
+        per_seed = [_fake_houses_results(s, rng) for s in (0, 1)]
+        tab = report.houses_table(per_seed, list(M.METHODS) + ["expert", "zero_reward"])
+        heads.append(report.houses_json(per_seed, tab, report.houses_paired(
+            per_seed, list(M.METHODS)), report.houses_curves(per_seed)))
+    v1, v2 = heads
+    rows = report.houses_versus(v2, v1).splitlines()
+    assert rows[0] == ("| method | TEST TOTAL, v1 | TEST TOTAL, v2 | UNSEEN HOUSES TOTAL, v1 | "
+                       "UNSEEN HOUSES TOTAL, v2 |")
+    assert len(rows) == 2 + len(M.METHODS)
+    cell = {(c["method"], c["split"]): c for h in (v1, v2) for c in h["cells"]
+            if c["kind"] == "TOTAL" and h is v2}
+    old = next(c for c in v1["cells"] if (c["method"], c["split"], c["kind"])
+               == ("per_task_irl", "unseen", "TOTAL"))
+    new = cell["per_task_irl", "unseen"]
+    row = next(r for r in rows if r.startswith(f"| {report.HOUSES_NAMES['scratch']} |"))
+    assert row.endswith(f"| {old['mean']:.1f} [{old['ci_low']:.1f}, {old['ci_high']:.1f}] | "
+                        f"{new['mean']:.1f} [{new['ci_low']:.1f}, {new['ci_high']:.1f}] |")
+    with pytest.raises(ValueError, match="the earlier results is not a Houses headline JSON"):
+        report.houses_versus(v2, {"cells": [{"method": "mandril"}]})

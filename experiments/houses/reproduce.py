@@ -16,6 +16,7 @@ OUT/results.{json,csv,md}, OUT/houses_success.png and OUT/houses_adaptation.png.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -62,6 +63,9 @@ def main(argv=None) -> int:
                         "bc,dagger, which need no training) at each seed not yet kept, and "
                         "keep them in KEEP/seedN-parts; a later run without --only reuses "
                         "them. Writes no page")
+    p.add_argument("--versus", default="", metavar="EARLIER.json",
+                   help="with --page: an earlier protocol's headline JSON (v1's "
+                        "docs/results/houses.json), given beside these results in one table")
     p.add_argument("--small", action="store_true",
                    help="a smoke run: the small preset (data/houses-small, runs/houses-small) "
                         "and 20 meta-steps")
@@ -77,6 +81,21 @@ def main(argv=None) -> int:
         for flag, path in (("--page", args.page), ("--json", args.json)):
             if path:
                 check_output(path, "file", flag)
+        earlier = None
+        if args.versus:
+            if not args.page:
+                raise ValueError("--versus puts a table on the results page: give --page too.")
+            try:
+                earlier = json.loads(Path(args.versus).read_text())
+            except OSError as err:
+                raise ValueError(f"--versus {args.versus}: cannot be read "
+                                 f"({err.strerror or err}).") from None
+            except ValueError:
+                raise ValueError(f"--versus {args.versus}: is not readable JSON.") from None
+            try:
+                report.houses_versus(earlier, earlier)  # checks its layout
+            except ValueError as err:
+                raise ValueError(f"--versus {args.versus}: {err}") from None
         if args.keep:
             check_output(args.keep, "dir", "--keep")
         elif args.only is not None:
@@ -157,7 +176,9 @@ def main(argv=None) -> int:
     if args.page:
         report.write_houses_page(Path(args.page), per_seed, md, curves, (chosen, rates),
                                  paired, out, command, every_env=args.eval_envs == 0,
-                                 planned=list(cfg.seeds or (cfg.seed,)), paper=PAPER)
+                                 planned=list(cfg.seeds or (cfg.seed,)), paper=PAPER,
+                                 versus=None if earlier is None else (
+                                     Path(args.versus).name, earlier, headline))
         print(f"wrote {args.page}")
     print(f"houses reproduce took {seconds:.0f} s")
     return 0

@@ -21,6 +21,7 @@ from jmandril.report.houses import (
     houses_paired,
     houses_picked,
     houses_table,
+    houses_versus,
     mean_curve,
 )
 from jmandril.report.page import (
@@ -77,10 +78,9 @@ __all__ = [
     "REF_LABELS", "TEST_SPLITS", "bars", "conditional_check", "d_tr_rule", "footer",
     "headline", "headline_mandril", "houses_csv", "houses_curves", "houses_diff",
     "houses_json", "houses_markdown", "houses_paired", "houses_picked", "houses_table",
-    "load_results", "mandril_forms", "mean_curve", "measured_text", "meta_val_score",
-    "paired_table", "per_task", "picks", "plateau_check", "plot", "plot_houses",
-    "plot_houses_curves", "plot_houses_training", "plot_rewards", "plot_training",
-    "read_headline", "read_results", "table", "tails", "tuning_table", "versus",
-    "write_houses_page",
-    "write_page",
+    "houses_versus", "load_results", "mandril_forms", "mean_curve", "measured_text",
+    "meta_val_score", "paired_table", "per_task", "picks", "plateau_check", "plot",
+    "plot_houses", "plot_houses_curves", "plot_houses_training", "plot_rewards",
+    "plot_training", "read_headline", "read_results", "table", "tails", "tuning_table",
+    "versus", "write_houses_page", "write_page",
 ]

@@ -203,6 +203,34 @@ def houses_picked(per_seed: list[dict], key: str) -> dict:
             for r in per_seed}
 
 
+def houses_versus(head: dict, earlier: dict, labels: tuple[str, str] = ("v1", "v2")) -> str:
+    """A markdown table of an earlier protocol's TOTAL success beside these results': a
+    row per method both hold, a column pair per split, each "mean [low, high]". `head`
+    and `earlier` are Houses headline JSONs (`houses_json`); ValueError where `earlier`
+    is not one."""
+    def totals(h: dict, what: str) -> dict:
+        cells = h.get("cells") if isinstance(h, dict) else None
+        if not isinstance(cells, list) or not all(
+                isinstance(c, dict) and {"method", "split", "kind", "mean", "ci_low",
+                                         "ci_high"} <= set(c) for c in cells):
+            raise ValueError(f"{what} is not a Houses headline JSON (cells of method, split, "
+                             "kind, mean, ci_low, ci_high).")
+        return {(c["method"], c["split"]): c for c in cells if c["kind"] == "TOTAL"}
+
+    old, new = totals(earlier, "the earlier results"), totals(head, "these results")
+    names = {v: k for k, v in HOUSES_JSON_NAMES.items()}
+    rows = ["| method | " + " | ".join(f"{HOUSES_SPLITS[s]} TOTAL, {v}" for s in HOUSES_SPLITS
+                                       for v in labels) + " |",
+            "|---" * (1 + 2 * len(HOUSES_SPLITS)) + "|"]
+    for m in dict.fromkeys(m for m, _ in new):
+        if not all((m, s) in old and (m, s) in new for s in HOUSES_SPLITS):
+            continue
+        rows.append(f"| {HOUSES_NAMES.get(names.get(m, m), m)} | " + " | ".join(
+            f"{c['mean']:.1f} [{c['ci_low']:.1f}, {c['ci_high']:.1f}]"
+            for s in HOUSES_SPLITS for c in (old[m, s], new[m, s])) + " |")
+    return "\n".join(rows) if len(rows) > 2 else f"(no method is in both {' and '.join(labels)})"
+
+
 def houses_diff(v: dict) -> str:
     return f"{v['diff_mean']:+.1f} [{v['ci_low']:+.1f}, {v['ci_high']:+.1f}]"
 

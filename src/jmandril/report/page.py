@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from jmandril.io import atomic_path, write_text
-from jmandril.report.houses import HOUSES_NAMES, houses_diff
+from jmandril.report.houses import HOUSES_NAMES, houses_diff, houses_versus
 from jmandril.report.results import HOUSES_SPLITS, load_results
 from jmandril.report.tables import (
     LABELS,
@@ -245,10 +245,13 @@ def _houses_picks_table(steps: dict, rates: dict) -> str:
 
 def write_houses_page(page: Path, per_seed, md: str, curves: dict,
                       chosen: tuple[dict, dict], paired: dict, out: Path, command: str, *,
-                      every_env: bool, planned: list[int], paper: dict) -> None:
+                      every_env: bool, planned: list[int], paper: dict,
+                      versus: tuple[str, dict, dict] | None = None) -> None:
     """The Houses results page: its command, when and where, the table, the curves, the
     plots. chosen: ({seed: {method: steps}}, {seed: {method: rate}}); paper: Table 5's
-    success per method (TEST / UNSEEN x PICK / NAV / TOTAL)."""
+    success per method (TEST / UNSEEN x PICK / NAV / TOTAL); versus: (the earlier
+    headline JSON's name, its contents, these results' headline), for one table of an
+    earlier protocol's figures (v1's) beside these."""
     page.parent.mkdir(parents=True, exist_ok=True)
     measured = measured_text({
         "seeds": [r["seed"] for r in per_seed], "measured": per_seed[0].get("measured", {}),
@@ -278,6 +281,10 @@ def write_houses_page(page: Path, per_seed, md: str, curves: dict,
     trained = ("\n![Every trained run's training loss and validation curve]"
                "(houses_training.png)" if (out / "houses_training.png").is_file() else "")
     scope = " (all of them)" if every_env else " (the first of each split)"
+    beside = "" if versus is None else (
+        f"Protocol v1 beside v2: TOTAL success, v1's from `{versus[0]}` (docs/protocol.md, "
+        f"protocol v1), v2's from this page; each mean [low, high].\n\n"
+        f"{houses_versus(versus[2], versus[1])}\n\n")
     missing = [x for x in planned if x not in [r["seed"] for r in per_seed]]
     partial = (f"**Partial: seeds {[r['seed'] for r in per_seed]} of the pre-registered "
                f"{planned} are in; {missing} still to run.**\n\n" if missing else "")
@@ -309,7 +316,7 @@ TOTAL success against adaptation steps (mean over seeds and environments):
 ![Houses success rates](houses_success.png)
 ![Houses success against adaptation steps](houses_adaptation.png){trained}
 
-Each method's step size and step count, picked on the validation houses, per seed:
+{beside}Each method's step size and step count, picked on the validation houses, per seed:
 
 {_houses_picks_table(*chosen)}
 """
