@@ -144,11 +144,8 @@ def test_the_v1_beside_v2_table_reads_each_headline_s_total_cells():
     assert rows[0] == ("| method | TEST TOTAL, v1 | TEST TOTAL, v2 | UNSEEN HOUSES TOTAL, v1 | "
                        "UNSEEN HOUSES TOTAL, v2 |")
     assert len(rows) == 2 + len(M.METHODS)
-    cell = {(c["method"], c["split"]): c for h in (v1, v2) for c in h["cells"]
-            if c["kind"] == "TOTAL" and h is v2}
-    old = next(c for c in v1["cells"] if (c["method"], c["split"], c["kind"])
-               == ("per_task_irl", "unseen", "TOTAL"))
-    new = cell["per_task_irl", "unseen"]
+    old, new = (next(c for c in h["cells"] if (c["method"], c["split"], c["kind"])
+                     == ("per_task_irl", "unseen", "TOTAL")) for h in (v1, v2))
     row = next(r for r in rows if r.startswith(f"| {report.HOUSES_NAMES['scratch']} |"))
     assert row.endswith(f"| {old['mean']:.1f} [{old['ci_low']:.1f}, {old['ci_high']:.1f}] | "
                         f"{new['mean']:.1f} [{new['ci_low']:.1f}, {new['ci_high']:.1f}] |")

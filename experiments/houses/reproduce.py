@@ -16,7 +16,6 @@ OUT/results.{json,csv,md}, OUT/houses_success.png and OUT/houses_adaptation.png.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -86,16 +85,10 @@ def main(argv=None) -> int:
             if not args.page:
                 raise ValueError("--versus puts a table on the results page: give --page too.")
             try:
-                earlier = json.loads(Path(args.versus).read_text())
-            except OSError as err:
-                raise ValueError(f"--versus {args.versus}: cannot be read "
-                                 f"({err.strerror or err}).") from None
-            except ValueError:
-                raise ValueError(f"--versus {args.versus}: is not readable JSON.") from None
-            try:
-                report.houses_versus(earlier, earlier)  # checks its layout
+                earlier = report.read_headline(
+                    args.versus, check=lambda h: report.houses_versus(h, h))
             except ValueError as err:
-                raise ValueError(f"--versus {args.versus}: {err}") from None
+                raise ValueError(f"--versus {err}") from None
         if args.keep:
             check_output(args.keep, "dir", "--keep")
         elif args.only is not None:

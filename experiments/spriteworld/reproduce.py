@@ -123,8 +123,9 @@ def _check_cell(args, cfg) -> int:
         raise ValueError(f"{path} does not exist: the first seed is not evaluated yet.")
     kept, protocol = evaluate.read_kept(path, "a kept seed's results", "recompute that seed",
                                         "protocol")
-    run = Path(kept.get("methods", {}).get(name, {}).get("run") or ".")
-    experiment.Carry(Path(args.out), Path(args.keep) / "carried").unpack(run)
+    run = kept.get("methods", {}).get(name, {}).get("run")
+    if run:  # else check_cell says which runs there are
+        experiment.Carry(Path(args.out), Path(args.keep) / "carried").unpack(Path(run))
     same = evaluate.check_cell(kept, name, int(n), data_dir=args.data,
                                eval_limit=protocol.get("eval_limit") or 0)
     for split, by_metric in same.items():

@@ -105,9 +105,10 @@ def write_page(results_path: str | Path, page: str | Path, command: str, *,
     return [page] + written
 
 
-def read_headline(path: str | Path) -> dict:
-    """A results page's headline JSON (NAME.json beside NAME.md), read and checked;
-    ValueError naming the file where it is missing, not JSON, or not one."""
+def read_headline(path: str | Path, check=None) -> dict:
+    """A results page's headline JSON (NAME.json beside NAME.md), read and checked by
+    `check` (a function that raises ValueError on a wrong layout; default: SpriteWorld's,
+    `versus`'s); ValueError naming the file where it is missing, not JSON, or not one."""
     try:
         earlier = json.loads(Path(path).read_text())
     except OSError as err:
@@ -115,7 +116,10 @@ def read_headline(path: str | Path) -> dict:
     except ValueError:
         raise ValueError(f"{path}: is not readable JSON.") from None
     try:
-        versus_table({"methods": {}, "demos": []}, earlier)  # checks its layout
+        if check is None:
+            versus_table({"methods": {}, "demos": []}, earlier)  # checks its layout
+        else:
+            check(earlier)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
     return earlier

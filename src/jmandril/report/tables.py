@@ -700,7 +700,7 @@ def _curves(per: dict) -> list[dict]:
 
 
 
-MANDRIL_NAMES = ("mandril_expert", "mandril_demos")  # v2's names of the two forms
+MANDRIL_NAMES = tuple(f"mandril_{form}" for form in methods.MANDRIL_FORMS)  # v2's names
 
 
 def _earlier_names(earlier: dict) -> dict[str, str]:

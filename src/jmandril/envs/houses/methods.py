@@ -334,6 +334,10 @@ def _clone_rates(cfg: Config) -> list[float]:
     return list(cfg.houses.bc_lrs or (cfg.houses.bc_lr,))
 
 
+def _bc_step_cap(cfg: Config) -> int:
+    return cfg.houses.bc_steps
+
+
 def _dagger_step_cap(cfg: Config) -> int:
     """DAgger's last step count: BC's steps, then a round of dagger_steps per demo,
     `train_demos` of them."""
@@ -395,8 +399,8 @@ PRETRAIN = MANDRIL._replace(name="pretrain", objective=_pretrain_objective)
 SCRATCH = Method("scratch", False, None, lambda cfg: list(cfg.scratch_lrs or (cfg.scratch_lr,)),
                  lambda cfg: cfg.scratch_steps,
                  lambda cfg, cap: cfg.replace(scratch_steps=cap), _irl_from_scratch)
-BC = Method("bc", True, None, _clone_rates, lambda cfg: cfg.houses.bc_steps,
-            _scaled_clone(lambda cfg: cfg.houses.bc_steps), _cloned(dagger=False))
+BC = Method("bc", True, None, _clone_rates, _bc_step_cap, _scaled_clone(_bc_step_cap),
+            _cloned(dagger=False))
 DAGGER = BC._replace(name="dagger", step_cap=_dagger_step_cap,
                      with_step_cap=_scaled_clone(_dagger_step_cap), adapt_env=_cloned(True))
 METHODS_BY_NAME = {m.name: m for m in (MANDRIL, PRETRAIN, SCRATCH, BC, DAGGER)}
